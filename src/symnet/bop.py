@@ -1,0 +1,759 @@
+"""BOP data layer: read and write every file of a BOP dataset folder.
+
+Formats follow the BOP toolkit documentation (docs/bop_datasets_format.md):
+
+- ``models_info.json``: ``{obj_id: {diameter, min_x, ..., symmetries_discrete,
+  symmetries_continuous}}``; discrete symmetries are row-major 4x4 matrices (mm),
+  continuous ones ``{axis, offset}`` (offset in mm).
+- ``scene_camera.json``: ``{im_id: {cam_K (9, row-major), depth_scale, [cam_R_w2c, cam_t_w2c]}}``.
+- ``scene_gt.json``: ``{im_id: [{obj_id, cam_R_m2c (9, row-major), cam_t_m2c (3, mm)}]}``.
+- ``scene_gt_info.json``: ``{im_id: [{bbox_obj, bbox_visib, px_count_all, px_count_valid,
+  px_count_visib, visib_fract}]}``; boxes are ``[x, y, w, h]`` in pixels.
+- ``test_targets_bop19.json``: ``[{scene_id, im_id, obj_id, inst_count}]``.
+- results CSV: ``scene_id,im_id,obj_id,score,R,t,time`` with R 9 values row-major and t 3 values
+  in mm, space-separated; time in seconds per image.
+- detections JSON: ``[{scene_id, image_id, category_id, bbox [x, y, w, h], score, time}]``.
+
+Poses are model-to-camera, ``x_cam = R @ x_model + t`` with t in mm.
+Every reader raises :class:`BopFormatError` naming the file, the key or line, and what was
+expected. Every writer writes to a temporary file and renames it.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import csv
+import io
+import json
+import math
+import os
+import tempfile
+from collections.abc import Iterator, Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+MODEL_DIR_NAMES = ("models", "models_cad", "models_eval")
+EVAL_MODEL_DIR_NAMES = ("models_eval", "models_cad", "models")
+
+
+class BopFormatError(ValueError):
+    """A BOP file is missing or does not have the expected content.
+
+    The message always names the file and the key or line that is wrong.
+    """
+
+
+# --------------------------------------------------------------------------------------
+# Atomic writing
+
+
+@contextlib.contextmanager
+def atomic_write(path: str | os.PathLike, mode: str = "w", **kwargs: Any) -> Iterator[Any]:
+    """Open a temporary file beside ``path``; rename it onto ``path`` only on success."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
+    try:
+        with os.fdopen(fd, mode, **kwargs) as f:
+            yield f
+            f.flush()
+            os.fsync(f.fileno())
+        os.replace(tmp, path)
+    except BaseException:
+        with contextlib.suppress(FileNotFoundError):
+            os.unlink(tmp)
+        raise
+
+
+def atomic_write_bytes(path: str | os.PathLike, data: bytes) -> None:
+    with atomic_write(path, "wb") as f:
+        f.write(data)
+
+
+def _load_json(path: Path) -> Any:
+    path = Path(path)
+    if not path.is_file():
+        raise BopFormatError(f"{path}: file not found")
+    try:
+        with open(path) as f:
+            return json.load(f)
+    except json.JSONDecodeError as e:
+        raise BopFormatError(f"{path}: not valid JSON (line {e.lineno}, column {e.colno}: {e.msg})") from None
+
+
+def _float_str(x: float) -> str:
+    return repr(float(x))
+
+
+def _dump_json(obj: Any) -> str:
+    """JSON in the BOP style: one top-level key per line."""
+    if isinstance(obj, dict):
+        lines = [f"  {json.dumps(str(k))}: {json.dumps(v, sort_keys=True)}" for k, v in obj.items()]
+        return "{\n" + ",\n".join(lines) + "\n}\n"
+    if isinstance(obj, list):
+        lines = [f"  {json.dumps(v, sort_keys=True)}" for v in obj]
+        return "[\n" + ",\n".join(lines) + "\n]\n"
+    return json.dumps(obj) + "\n"
+
+
+def save_json(path: str | os.PathLike, obj: Any) -> None:
+    with atomic_write(path) as f:
+        f.write(_dump_json(obj))
+
+
+def _int_key(path: Path, key: str) -> int:
+    try:
+        return int(key)
+    except ValueError:
+        raise BopFormatError(f"{path}: key {key!r} is not an integer id") from None
+
+
+def _get(path: Path, where: str, d: dict, key: str) -> Any:
+    if not isinstance(d, dict) or key not in d:
+        raise BopFormatError(f"{path}: {where}: missing key {key!r}")
+    return d[key]
+
+
+def _array(path: Path, where: str, value: Any, size: int, name: str) -> np.ndarray:
+    try:
+        a = np.asarray(value, dtype=np.float64).reshape(-1)
+    except (TypeError, ValueError):
+        raise BopFormatError(f"{path}: {where}: {name} must be a list of {size} numbers") from None
+    if a.size != size or not np.all(np.isfinite(a)):
+        raise BopFormatError(
+            f"{path}: {where}: {name} must be {size} finite numbers, got {a.size}"
+        )
+    return a
+
+
+# --------------------------------------------------------------------------------------
+# Models
+
+
+def _check_rigid(path: Path, where: str, R: np.ndarray, tol: float = 1e-4) -> None:
+    if not np.allclose(R @ R.T, np.eye(3), atol=tol) or abs(np.linalg.det(R) - 1.0) > tol:
+        raise BopFormatError(
+            f"{path}: {where}: symmetry matrix is not a rigid motion "
+            f"(rotation part must be orthonormal with determinant +1, det={np.linalg.det(R):.6g})"
+        )
+
+
+def load_models_info(path: str | os.PathLike) -> dict[int, dict]:
+    """Read ``models_info.json``; validate diameters and symmetry annotations.
+
+    Returns ``{obj_id: info}`` where ``info`` keeps the JSON fields; ``symmetries_discrete``
+    stays a list of 16-number lists, ``symmetries_continuous`` a list of ``{axis, offset}``.
+    """
+    path = Path(path)
+    raw = _load_json(path)
+    if not isinstance(raw, dict):
+        raise BopFormatError(f"{path}: expected a JSON object {{obj_id: info}}")
+    out: dict[int, dict] = {}
+    for key, info in raw.items():
+        obj_id = _int_key(path, key)
+        where = f"object {key}"
+        if not isinstance(info, dict):
+            raise BopFormatError(f"{path}: {where}: expected an object")
+        diam = _get(path, where, info, "diameter")
+        if not isinstance(diam, (int, float)) or not diam > 0:
+            raise BopFormatError(f"{path}: {where}: 'diameter' must be a positive number, got {diam!r}")
+        for i, sym in enumerate(info.get("symmetries_discrete", [])):
+            m = _array(path, f"{where}: symmetries_discrete[{i}]", sym, 16, "matrix").reshape(4, 4)
+            _check_rigid(path, f"{where}: symmetries_discrete[{i}]", m[:3, :3])
+            if not np.allclose(m[3], [0, 0, 0, 1], atol=1e-6):
+                raise BopFormatError(
+                    f"{path}: {where}: symmetries_discrete[{i}]: last row must be [0, 0, 0, 1]"
+                )
+        for i, sym in enumerate(info.get("symmetries_continuous", [])):
+            w = f"{where}: symmetries_continuous[{i}]"
+            axis = _array(path, w, _get(path, w, sym, "axis"), 3, "axis")
+            _array(path, w, _get(path, w, sym, "offset"), 3, "offset")
+            if np.linalg.norm(axis) < 1e-9:
+                raise BopFormatError(f"{path}: {w}: axis has zero length")
+        out[obj_id] = dict(info)
+    return out
+
+
+def save_models_info(path: str | os.PathLike, models_info: dict[int, dict]) -> None:
+    save_json(path, {str(k): v for k, v in sorted(models_info.items())})
+
+
+def _rotation_about_axis(angle: float, axis: np.ndarray) -> np.ndarray:
+    """Rotation matrix (3x3) by ``angle`` radians about the unit vector ``axis`` (Rodrigues)."""
+    axis = np.asarray(axis, dtype=np.float64)
+    axis = axis / np.linalg.norm(axis)
+    x, y, z = axis
+    c, s = math.cos(angle), math.sin(angle)
+    C = 1.0 - c
+    return np.array(
+        [
+            [c + x * x * C, x * y * C - z * s, x * z * C + y * s],
+            [y * x * C + z * s, c + y * y * C, y * z * C - x * s],
+            [z * x * C - y * s, z * y * C + x * s, c + z * z * C],
+        ]
+    )
+
+
+def symmetry_transformations(info: dict, max_sym_disc_step: float = 0.01) -> tuple[np.ndarray, np.ndarray]:
+    """Symmetry transformations of an object, as the BOP toolkit discretises them.
+
+    Discrete transforms: identity first, then ``symmetries_discrete`` in file order.
+    Continuous symmetry ``{axis, offset}``: ``n = ceil(pi / max_sym_disc_step)`` rotations by
+    ``i * 2 pi / n`` for ``i = 0 .. n-1`` (identity included) about ``axis`` through ``offset``
+    (``t = offset - R @ offset``). Combined: every continuous step composed after every
+    discrete transform, ``R = R_c @ R_d``, ``t = R_c @ t_d + t_c``.
+
+    Returns ``(R, t)``: ``R`` (K, 3, 3) float64 and ``t`` (K, 3) float64 in mm, in the model
+    frame (a pose ``(R_p, t_p)`` has the equivalent ``(R_p @ R_k, R_p @ t_k + t_p)``).
+    """
+    if max_sym_disc_step <= 0:
+        raise ValueError(f"max_sym_disc_step must be positive, got {max_sym_disc_step}")
+    disc_R = [np.eye(3)]
+    disc_t = [np.zeros(3)]
+    for sym in info.get("symmetries_discrete", []):
+        m = np.asarray(sym, dtype=np.float64).reshape(4, 4)
+        disc_R.append(m[:3, :3])
+        disc_t.append(m[:3, 3])
+    cont_R, cont_t = [], []
+    for sym in info.get("symmetries_continuous", []):
+        axis = np.asarray(sym["axis"], dtype=np.float64)
+        offset = np.asarray(sym["offset"], dtype=np.float64)
+        n = int(np.ceil(np.pi / max_sym_disc_step))
+        step = 2.0 * np.pi / n
+        for i in range(n):
+            R = _rotation_about_axis(i * step, axis)
+            cont_R.append(R)
+            cont_t.append(offset - R @ offset)
+    Rs, ts = [], []
+    for Rd, td in zip(disc_R, disc_t):
+        if cont_R:
+            for Rc, tc in zip(cont_R, cont_t):
+                Rs.append(Rc @ Rd)
+                ts.append(Rc @ td + tc)
+        else:
+            Rs.append(Rd)
+            ts.append(td)
+    return np.stack(Rs), np.stack(ts)
+
+
+def symmetry_type(info: dict) -> str:
+    """'continuous', 'discrete' or 'none' from a models_info entry (continuous wins)."""
+    if info.get("symmetries_continuous"):
+        return "continuous"
+    if info.get("symmetries_discrete"):
+        return "discrete"
+    return "none"
+
+
+def load_ply(path: str | os.PathLike) -> tuple[np.ndarray, np.ndarray, np.ndarray | None]:
+    """Read a triangle mesh PLY (via trimesh) without merging or reordering vertices.
+
+    Returns ``vertices`` (N, 3) float32 mm, ``faces`` (M, 3) int64, ``colors`` (N, 3) uint8
+    or None.
+    """
+    import trimesh
+
+    path = Path(path)
+    if not path.is_file():
+        raise BopFormatError(f"{path}: PLY file not found")
+    try:
+        mesh = trimesh.load(path, file_type="ply", process=False, force="mesh")
+    except Exception as e:  # trimesh raises many types
+        raise BopFormatError(f"{path}: PLY does not load as a triangle mesh ({e})") from None
+    vertices = np.asarray(getattr(mesh, "vertices", np.zeros((0, 3))), dtype=np.float32)
+    faces = np.asarray(getattr(mesh, "faces", np.zeros((0, 3))), dtype=np.int64)
+    if vertices.ndim != 2 or vertices.shape[0] == 0:
+        raise BopFormatError(f"{path}: PLY has no vertices")
+    if faces.ndim != 2 or faces.shape[0] == 0 or faces.shape[1] != 3:
+        raise BopFormatError(f"{path}: PLY has no triangle faces")
+    colors = None
+    vc = getattr(getattr(mesh, "visual", None), "vertex_colors", None)
+    if getattr(mesh.visual, "kind", None) == "vertex" and vc is not None and len(vc) == len(vertices):
+        colors = np.asarray(vc)[:, :3].astype(np.uint8)
+    return vertices, faces, colors
+
+
+def save_ply(
+    path: str | os.PathLike,
+    vertices: np.ndarray,
+    faces: np.ndarray,
+    colors: np.ndarray | None = None,
+    normals: np.ndarray | None = None,
+) -> None:
+    """Write an ASCII PLY (BOP style: x y z [nx ny nz] [red green blue], triangles)."""
+    vertices = np.asarray(vertices, dtype=np.float64)
+    faces = np.asarray(faces, dtype=np.int64)
+    header = ["ply", "format ascii 1.0", f"element vertex {len(vertices)}"]
+    header += [f"property float {a}" for a in "xyz"]
+    cols = [vertices]
+    fmt = ["%.6f"] * 3
+    if normals is not None:
+        header += [f"property float {a}" for a in ("nx", "ny", "nz")]
+        cols.append(np.asarray(normals, dtype=np.float64))
+        fmt += ["%.6f"] * 3
+    if colors is not None:
+        header += [f"property uchar {a}" for a in ("red", "green", "blue")]
+        cols.append(np.asarray(colors, dtype=np.float64)[:, :3])
+        fmt += ["%d"] * 3
+    header += [f"element face {len(faces)}", "property list uchar int vertex_indices", "end_header"]
+    buf = io.StringIO()
+    buf.write("\n".join(header) + "\n")
+    np.savetxt(buf, np.hstack(cols), fmt=" ".join(fmt))
+    np.savetxt(buf, np.hstack([np.full((len(faces), 1), 3), faces]), fmt="%d")
+    with atomic_write(path) as f:
+        f.write(buf.getvalue())
+
+
+@dataclass
+class ObjectModel:
+    """One object: its mesh (mm, model frame) and its models_info entry.
+
+    vertices: (N, 3) float32 mm; faces: (M, 3) int64; colors: (N, 3) uint8 or None;
+    info: the raw ``models_info.json`` entry (diameter, bounding box, symmetries).
+    """
+
+    obj_id: int
+    vertices: np.ndarray
+    faces: np.ndarray
+    info: dict
+    colors: np.ndarray | None = None
+    path: Path | None = None
+    _sym_cache: dict = field(default_factory=dict, repr=False, compare=False)
+
+    @property
+    def diameter(self) -> float:
+        return float(self.info["diameter"])
+
+    @property
+    def symmetry_type(self) -> str:
+        return symmetry_type(self.info)
+
+    def sym_transforms(self, max_sym_disc_step: float = 0.01) -> tuple[np.ndarray, np.ndarray]:
+        """``(R (K,3,3), t (K,3) mm)``, identity first; see :func:`symmetry_transformations`."""
+        if max_sym_disc_step not in self._sym_cache:
+            self._sym_cache[max_sym_disc_step] = symmetry_transformations(self.info, max_sym_disc_step)
+        return self._sym_cache[max_sym_disc_step]
+
+    def sym_transforms_4x4(self, max_sym_disc_step: float = 0.01) -> np.ndarray:
+        """(K, 4, 4) float64 symmetry transforms, identity first."""
+        R, t = self.sym_transforms(max_sym_disc_step)
+        T = np.tile(np.eye(4), (len(R), 1, 1))
+        T[:, :3, :3] = R
+        T[:, :3, 3] = t
+        return T
+
+
+def find_models_dir(dataset_dir: str | os.PathLike, name: str | None = None,
+                    preference: Sequence[str] = MODEL_DIR_NAMES) -> Path:
+    """The models folder of a dataset: ``name`` if given, else the first of ``preference`` that
+    holds a ``models_info.json``. A folder that is itself a models folder is returned as is."""
+    root = Path(dataset_dir)
+    if name is not None:
+        d = root / name
+        if not (d / "models_info.json").is_file():
+            raise BopFormatError(f"{d}: no models_info.json in the requested models folder")
+        return d
+    if (root / "models_info.json").is_file():
+        return root
+    for n in preference:
+        if (root / n / "models_info.json").is_file():
+            return root / n
+    raise BopFormatError(
+        f"{root}: no models folder with a models_info.json (looked for {', '.join(preference)})"
+    )
+
+
+def load_object_models(models_dir: str | os.PathLike, obj_ids: Sequence[int] | None = None) -> dict[int, ObjectModel]:
+    """Load ``models_info.json`` and ``obj_XXXXXX.ply`` of the requested objects (default all)."""
+    models_dir = Path(models_dir)
+    info = load_models_info(models_dir / "models_info.json")
+    ids = sorted(info) if obj_ids is None else list(obj_ids)
+    out = {}
+    for obj_id in ids:
+        if obj_id not in info:
+            raise BopFormatError(
+                f"{models_dir / 'models_info.json'}: unknown obj_id {obj_id} (known: {sorted(info)})"
+            )
+        ply = models_dir / f"obj_{obj_id:06d}.ply"
+        v, f, c = load_ply(ply)
+        out[obj_id] = ObjectModel(obj_id=obj_id, vertices=v, faces=f, info=info[obj_id], colors=c, path=ply)
+    return out
+
+
+# --------------------------------------------------------------------------------------
+# Scenes
+
+
+def load_scene_camera(path: str | os.PathLike) -> dict[int, dict]:
+    """``{im_id: {'cam_K': (3,3) float64, 'depth_scale': float, ['cam_R_w2c' (3,3), 'cam_t_w2c' (3,)]}}``."""
+    path = Path(path)
+    raw = _load_json(path)
+    if not isinstance(raw, dict):
+        raise BopFormatError(f"{path}: expected a JSON object {{im_id: camera}}")
+    out = {}
+    for key, cam in raw.items():
+        im_id = _int_key(path, key)
+        where = f"image {key}"
+        entry = {"cam_K": _array(path, where, _get(path, where, cam, "cam_K"), 9, "cam_K").reshape(3, 3)}
+        entry["depth_scale"] = float(cam.get("depth_scale", 1.0))
+        if "cam_R_w2c" in cam:
+            entry["cam_R_w2c"] = _array(path, where, cam["cam_R_w2c"], 9, "cam_R_w2c").reshape(3, 3)
+        if "cam_t_w2c" in cam:
+            entry["cam_t_w2c"] = _array(path, where, cam["cam_t_w2c"], 3, "cam_t_w2c")
+        out[im_id] = entry
+    return out
+
+
+def save_scene_camera(path: str | os.PathLike, scene_camera: dict[int, dict]) -> None:
+    out = {}
+    for im_id, cam in sorted(scene_camera.items()):
+        e = {"cam_K": [float(x) for x in np.asarray(cam["cam_K"]).reshape(-1)],
+             "depth_scale": float(cam.get("depth_scale", 1.0))}
+        for k, n in (("cam_R_w2c", 9), ("cam_t_w2c", 3)):
+            if k in cam:
+                e[k] = [float(x) for x in np.asarray(cam[k]).reshape(n)]
+        out[str(im_id)] = e
+    save_json(path, out)
+
+
+def load_scene_gt(path: str | os.PathLike) -> dict[int, list[dict]]:
+    """``{im_id: [{'obj_id': int, 'cam_R_m2c': (3,3) float64, 'cam_t_m2c': (3,) float64 mm}]}``."""
+    path = Path(path)
+    raw = _load_json(path)
+    if not isinstance(raw, dict):
+        raise BopFormatError(f"{path}: expected a JSON object {{im_id: [gt, ...]}}")
+    out = {}
+    for key, gts in raw.items():
+        im_id = _int_key(path, key)
+        if not isinstance(gts, list):
+            raise BopFormatError(f"{path}: image {key}: expected a list of GT instances")
+        lst = []
+        for i, gt in enumerate(gts):
+            where = f"image {key}, instance {i}"
+            lst.append({
+                "obj_id": int(_get(path, where, gt, "obj_id")),
+                "cam_R_m2c": _array(path, where, _get(path, where, gt, "cam_R_m2c"), 9, "cam_R_m2c").reshape(3, 3),
+                "cam_t_m2c": _array(path, where, _get(path, where, gt, "cam_t_m2c"), 3, "cam_t_m2c"),
+            })
+        out[im_id] = lst
+    return out
+
+
+def save_scene_gt(path: str | os.PathLike, scene_gt: dict[int, list[dict]]) -> None:
+    out = {}
+    for im_id, gts in sorted(scene_gt.items()):
+        out[str(im_id)] = [
+            {"cam_R_m2c": [float(x) for x in np.asarray(g["cam_R_m2c"]).reshape(9)],
+             "cam_t_m2c": [float(x) for x in np.asarray(g["cam_t_m2c"]).reshape(3)],
+             "obj_id": int(g["obj_id"])}
+            for g in gts
+        ]
+    save_json(path, out)
+
+
+GT_INFO_KEYS = ("bbox_obj", "bbox_visib", "px_count_all", "px_count_valid", "px_count_visib", "visib_fract")
+
+
+def load_scene_gt_info(path: str | os.PathLike) -> dict[int, list[dict]]:
+    """``{im_id: [{bbox_obj [x,y,w,h], bbox_visib, px_count_all, px_count_valid, px_count_visib, visib_fract}]}``."""
+    path = Path(path)
+    raw = _load_json(path)
+    if not isinstance(raw, dict):
+        raise BopFormatError(f"{path}: expected a JSON object {{im_id: [info, ...]}}")
+    out = {}
+    for key, infos in raw.items():
+        im_id = _int_key(path, key)
+        lst = []
+        for i, inf in enumerate(infos):
+            where = f"image {key}, instance {i}"
+            for k in ("visib_fract",):
+                _get(path, where, inf, k)
+            lst.append(dict(inf))
+        out[im_id] = lst
+    return out
+
+
+def save_scene_gt_info(path: str | os.PathLike, scene_gt_info: dict[int, list[dict]]) -> None:
+    save_json(path, {str(k): v for k, v in sorted(scene_gt_info.items())})
+
+
+def load_test_targets(path: str | os.PathLike) -> list[dict]:
+    """``[{'scene_id', 'im_id', 'obj_id', 'inst_count'}]`` (ints)."""
+    path = Path(path)
+    raw = _load_json(path)
+    if not isinstance(raw, list):
+        raise BopFormatError(f"{path}: expected a JSON list of targets")
+    out = []
+    for i, t in enumerate(raw):
+        where = f"target {i}"
+        out.append({k: int(_get(path, where, t, k)) for k in ("scene_id", "im_id", "obj_id", "inst_count")})
+    return out
+
+
+def save_test_targets(path: str | os.PathLike, targets: list[dict]) -> None:
+    save_json(path, [{k: int(t[k]) for k in ("im_id", "inst_count", "obj_id", "scene_id")} for t in targets])
+
+
+# --------------------------------------------------------------------------------------
+# Images
+
+
+def load_image(path: str | os.PathLike) -> np.ndarray:
+    """(H, W, 3) uint8 RGB (grey images are repeated to three channels)."""
+    from PIL import Image
+
+    path = Path(path)
+    if not path.is_file():
+        raise BopFormatError(f"{path}: image not found")
+    try:
+        im = np.asarray(Image.open(path).convert("RGB"))
+    except Exception as e:
+        raise BopFormatError(f"{path}: image does not load ({e})") from None
+    return im
+
+
+def save_image(path: str | os.PathLike, image: np.ndarray) -> None:
+    """Write an (H, W, 3) or (H, W) uint8/uint16 image; format from the suffix (png/jpg)."""
+    from PIL import Image
+
+    path = Path(path)
+    image = np.asarray(image)
+    buf = io.BytesIO()
+    fmt = "JPEG" if path.suffix.lower() in (".jpg", ".jpeg") else "PNG"
+    if image.dtype == np.uint16:
+        Image.fromarray(image).save(buf, format="PNG")
+    else:
+        kw = {"quality": 95} if fmt == "JPEG" else {"compress_level": 3}
+        Image.fromarray(image.astype(np.uint8)).save(buf, format=fmt, **kw)
+    atomic_write_bytes(path, buf.getvalue())
+
+
+def load_depth(path: str | os.PathLike, depth_scale: float = 1.0) -> np.ndarray:
+    """(H, W) float32 depth in mm: the uint16 PNG value times ``depth_scale``; 0 = no depth."""
+    from PIL import Image
+
+    path = Path(path)
+    if not path.is_file():
+        raise BopFormatError(f"{path}: depth image not found")
+    try:
+        d = np.asarray(Image.open(path))
+    except Exception as e:
+        raise BopFormatError(f"{path}: depth image does not load ({e})") from None
+    if d.ndim != 2:
+        raise BopFormatError(f"{path}: depth image must have one channel, got shape {d.shape}")
+    return d.astype(np.float32) * np.float32(depth_scale)
+
+
+def save_depth(path: str | os.PathLike, depth_mm: np.ndarray, depth_scale: float = 1.0) -> None:
+    """Write (H, W) depth in mm as a uint16 PNG of ``round(depth_mm / depth_scale)``."""
+    d = np.round(np.asarray(depth_mm, dtype=np.float64) / depth_scale)
+    if d.size and d.max() > 65535:
+        raise ValueError(f"{path}: depth {d.max() * depth_scale:.1f} mm does not fit uint16 at depth_scale {depth_scale}")
+    save_image(path, np.clip(d, 0, 65535).astype(np.uint16))
+
+
+def load_mask(path: str | os.PathLike) -> np.ndarray:
+    """(H, W) bool mask (PNG value > 0)."""
+    from PIL import Image
+
+    path = Path(path)
+    if not path.is_file():
+        raise BopFormatError(f"{path}: mask not found")
+    return np.asarray(Image.open(path).convert("L")) > 0
+
+
+def save_mask(path: str | os.PathLike, mask: np.ndarray) -> None:
+    save_image(path, (np.asarray(mask) > 0).astype(np.uint8) * 255)
+
+
+# --------------------------------------------------------------------------------------
+# Results and detections
+
+
+@dataclass
+class PoseEstimate:
+    """One row of a BOP results CSV. R (3,3) float64, t_mm (3,) float64, time_s per image."""
+
+    scene_id: int
+    im_id: int
+    obj_id: int
+    score: float
+    R: np.ndarray
+    t_mm: np.ndarray
+    time_s: float = -1.0
+
+
+RESULTS_HEADER = "scene_id,im_id,obj_id,score,R,t,time"
+
+
+def load_results_csv(path: str | os.PathLike) -> list[PoseEstimate]:
+    """Read a BOP 2019 results CSV; every malformed row raises naming the file and line."""
+    path = Path(path)
+    if not path.is_file():
+        raise BopFormatError(f"{path}: results file not found")
+    out = []
+    with open(path, newline="") as f:
+        for lineno, line in enumerate(f, start=1):
+            line = line.strip()
+            if not line:
+                continue
+            if lineno == 1 and line.replace(" ", "").startswith("scene_id"):
+                continue
+            parts = line.split(",")
+            if len(parts) != 7:
+                raise BopFormatError(
+                    f"{path}: line {lineno}: expected 7 comma-separated fields "
+                    f"({RESULTS_HEADER}), got {len(parts)}"
+                )
+            try:
+                scene_id, im_id, obj_id = int(parts[0]), int(parts[1]), int(parts[2])
+                score = float(parts[3])
+                time_s = float(parts[6])
+            except ValueError:
+                raise BopFormatError(f"{path}: line {lineno}: scene_id, im_id, obj_id must be integers and score, time numbers") from None
+            try:
+                R = np.array([float(x) for x in parts[4].split()], dtype=np.float64)
+                t = np.array([float(x) for x in parts[5].split()], dtype=np.float64)
+            except ValueError:
+                raise BopFormatError(f"{path}: line {lineno}: R and t must be space-separated numbers") from None
+            if R.size != 9:
+                raise BopFormatError(f"{path}: line {lineno}: R must have 9 values (row-major 3x3), got {R.size}")
+            if t.size != 3:
+                raise BopFormatError(f"{path}: line {lineno}: t must have 3 values (mm), got {t.size}")
+            if not (np.all(np.isfinite(R)) and np.all(np.isfinite(t))):
+                raise BopFormatError(f"{path}: line {lineno}: R and t must be finite")
+            out.append(PoseEstimate(scene_id, im_id, obj_id, score, R.reshape(3, 3), t, time_s))
+    return out
+
+
+def save_results_csv(path: str | os.PathLike, estimates: Sequence[PoseEstimate]) -> None:
+    """Write a BOP 2019 results CSV (R row-major, t in mm, full float precision)."""
+    with atomic_write(path) as f:
+        f.write(RESULTS_HEADER + "\n")
+        for e in estimates:
+            R = " ".join(_float_str(x) for x in np.asarray(e.R).reshape(9))
+            t = " ".join(_float_str(x) for x in np.asarray(e.t_mm).reshape(3))
+            f.write(f"{e.scene_id},{e.im_id},{e.obj_id},{_float_str(e.score)},{R},{t},{_float_str(e.time_s)}\n")
+
+
+@dataclass
+class Detection:
+    """One 2D detection. bbox_xywh in pixels (x, y, w, h); time_s of the detector per image."""
+
+    scene_id: int
+    im_id: int
+    obj_id: int
+    bbox_xywh: np.ndarray
+    score: float = 1.0
+    time_s: float = 0.0
+
+
+def load_detections(path: str | os.PathLike) -> list[Detection]:
+    """Read BOP default detections ``[{scene_id, image_id, category_id, bbox, score, time}]``."""
+    path = Path(path)
+    raw = _load_json(path)
+    if not isinstance(raw, list):
+        raise BopFormatError(f"{path}: expected a JSON list of detections")
+    out = []
+    for i, d in enumerate(raw):
+        where = f"detection {i}"
+        bbox = _array(path, where, _get(path, where, d, "bbox"), 4, "bbox")
+        if bbox[2] <= 0 or bbox[3] <= 0:
+            raise BopFormatError(f"{path}: {where}: bbox [x, y, w, h] must have positive w and h, got {bbox.tolist()}")
+        if bbox[0] < 0 or bbox[1] < 0:
+            raise BopFormatError(f"{path}: {where}: bbox [x, y, w, h] must not be negative, got {bbox.tolist()}")
+        out.append(Detection(
+            scene_id=int(_get(path, where, d, "scene_id")),
+            im_id=int(_get(path, where, d, "image_id")),
+            obj_id=int(_get(path, where, d, "category_id")),
+            bbox_xywh=bbox,
+            score=float(d.get("score", 1.0)),
+            time_s=float(d.get("time", 0.0)),
+        ))
+    return out
+
+
+def save_detections(path: str | os.PathLike, detections: Sequence[Detection]) -> None:
+    save_json(path, [
+        {"scene_id": d.scene_id, "image_id": d.im_id, "category_id": d.obj_id,
+         "bbox": [float(x) for x in d.bbox_xywh], "score": float(d.score), "time": float(d.time_s)}
+        for d in detections
+    ])
+
+
+# --------------------------------------------------------------------------------------
+# Dataset folder
+
+
+class BopDataset:
+    """Paths and readers of one BOP dataset folder (e.g. ``tless/``).
+
+    ``root/{models,models_cad,models_eval}/``, ``root/SPLIT/SCENE/{rgb,depth,mask,mask_visib}``,
+    ``root/test_targets_bop19.json``. Split names are folder names (``train_pbr``, ``test``,
+    ``test_primesense``...).
+    """
+
+    def __init__(self, root: str | os.PathLike):
+        self.root = Path(root)
+        if not self.root.is_dir():
+            raise BopFormatError(f"{self.root}: dataset folder not found")
+
+    def splits(self) -> list[str]:
+        return sorted(p.name for p in self.root.iterdir() if p.is_dir() and any(
+            (s / "scene_gt.json").is_file() or (s / "scene_camera.json").is_file()
+            for s in p.iterdir() if s.is_dir()))
+
+    def find_split(self, prefix: str = "test") -> str:
+        """The split folder named ``prefix`` or starting with ``prefix_`` (first in sort order)."""
+        cands = [s for s in self.splits() if s == prefix or s.startswith(prefix + "_")]
+        if not cands:
+            raise BopFormatError(f"{self.root}: no split folder named {prefix!r} or {prefix}_* (found {self.splits()})")
+        return prefix if prefix in cands else cands[0]
+
+    def split_dir(self, split: str) -> Path:
+        d = self.root / split
+        if not d.is_dir():
+            raise BopFormatError(f"{d}: split folder not found (splits here: {self.splits()})")
+        return d
+
+    def scene_ids(self, split: str) -> list[int]:
+        return sorted(int(p.name) for p in self.split_dir(split).iterdir() if p.is_dir() and p.name.isdigit())
+
+    def scene_dir(self, split: str, scene_id: int) -> Path:
+        return self.root / split / f"{scene_id:06d}"
+
+    def models_dir(self, name: str | None = None, preference: Sequence[str] = MODEL_DIR_NAMES) -> Path:
+        return find_models_dir(self.root, name, preference)
+
+    def scene_camera(self, split: str, scene_id: int) -> dict[int, dict]:
+        return load_scene_camera(self.scene_dir(split, scene_id) / "scene_camera.json")
+
+    def scene_gt(self, split: str, scene_id: int) -> dict[int, list[dict]]:
+        return load_scene_gt(self.scene_dir(split, scene_id) / "scene_gt.json")
+
+    def scene_gt_info(self, split: str, scene_id: int) -> dict[int, list[dict]]:
+        return load_scene_gt_info(self.scene_dir(split, scene_id) / "scene_gt_info.json")
+
+    def rgb_path(self, split: str, scene_id: int, im_id: int) -> Path:
+        d = self.scene_dir(split, scene_id)
+        for sub in ("rgb", "gray"):
+            for ext in (".png", ".jpg", ".tif"):
+                p = d / sub / f"{im_id:06d}{ext}"
+                if p.is_file():
+                    return p
+        raise BopFormatError(f"{d / 'rgb'}: no image {im_id:06d}.png/.jpg")
+
+    def depth_path(self, split: str, scene_id: int, im_id: int) -> Path:
+        return self.scene_dir(split, scene_id) / "depth" / f"{im_id:06d}.png"
+
+    def mask_path(self, split: str, scene_id: int, im_id: int, gt_id: int) -> Path:
+        return self.scene_dir(split, scene_id) / "mask" / f"{im_id:06d}_{gt_id:06d}.png"
+
+    def mask_visib_path(self, split: str, scene_id: int, im_id: int, gt_id: int) -> Path:
+        return self.scene_dir(split, scene_id) / "mask_visib" / f"{im_id:06d}_{gt_id:06d}.png"
+
+    def test_targets_path(self) -> Path:
+        return self.root / "test_targets_bop19.json"

@@ -1,0 +1,245 @@
+"""One typed configuration for training and inference, read from YAML.
+
+A config file has the sections ``model``, ``data``, ``loss``, ``optim``, ``train``; every field
+has a default here. ``key=value`` overrides use dotted names (``optim.lr=3e-4``). The full
+resolved config is written into every run folder and every checkpoint.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from dataclasses import asdict, dataclass, field, fields
+from pathlib import Path
+from typing import Any
+
+import yaml
+
+
+@dataclass
+class ModelConfig:
+    backbone: str = "resnet34"  # resnet18 | resnet34 | resnet50
+    backbone_layers: int = 4  # keep layer1..layerN (3 truncates after layer3: faster on CPU)
+    dilated: bool = False  # stride-8 dilated variant (ZebraPose)
+    pretrained_path: str | None = None  # local torchvision state_dict file; never downloaded
+    input_size: int = 256
+    output_size: int = 128
+    decoder_channels: int = 128
+    bits: int = 16
+    obj_conditioning: str = "channels"  # channels (object-specific output channels) | embedding
+    cpr_channels: int = 128
+    cpr_fc: int = 256
+    cpr_coords: bool = True  # add 2D pixel coordinates to the CPR input
+    channels_last: bool = True
+
+
+@dataclass
+class DataConfig:
+    scheme: str = "symcode"  # symcode | zebrapose
+    code_dir: str | None = None  # default DATASET_DIR/<scheme>
+    split: str = "train_pbr"
+    obj_ids: list[int] | None = None  # default: every object with a code table
+    visib_fract_min: float = 0.1
+    dzi_scale: float = 0.25
+    dzi_shift: float = 0.25
+    dzi_pad: float = 1.5
+    color_aug: bool = True
+    occlusion_aug: float = 0.0  # probability of pasting another instance over the crop
+    background_aug: bool = False  # replace background (for non-PBR real images)
+    sym_aware_labels: bool = False  # ZebraPoseSAT: map GT to the symmetric pose closest to canonical
+    num_workers: int = 0
+    label_source: str = "auto"  # auto (cache if present, else render) | cache | render
+    pre_render: int = 0  # >0: pre-render this many samples into memory before training (CPU)
+
+
+@dataclass
+class LossConfig:
+    # Defaults: the paper's Loss = L_masks + L_code + L_params + L_ADD-S, all weights 1
+    mask_weight: float = 1.0
+    code_weight: float = 1.0
+    code_loss: str = "l1"  # l1 (paper) | bce
+    code_mask: str = "amodal"  # amodal | visible | predicted
+    bit_weighting: bool = False  # ZebraPose hierarchical per-bit weighting
+    rot_weight: float = 1.0
+    trans_weight: float = 1.0
+    pm_weight: float = 1.0  # symmetry-aware point matching (ADD-S style)
+    pm_points: int = 512
+    sym_disc_step: float = 0.05  # discretisation of continuous symmetries for the losses (rad)
+
+
+@dataclass
+class OptimConfig:
+    optimizer: str = "adamw"
+    lr: float = 1e-4
+    weight_decay: float = 0.0
+    warmup_steps: int = 100
+    schedule: str = "cosine"  # cosine | constant
+    grad_clip: float = 10.0
+
+
+@dataclass
+class TrainRunConfig:
+    batch_size: int = 32  # per process
+    max_steps: int = 1000
+    max_minutes: float | None = None  # stop on wall time (the demo); the step count still defines the schedule
+    log_every: int = 20
+    ckpt_every: int = 500
+    seed: int = 0
+    precision: str = "fp32"  # fp32 | bf16 | fp16 (CUDA)
+    compile: bool = False  # torch.compile on CUDA
+    device: str = "auto"
+    metrics: str = "csv"  # csv | tensorboard
+
+
+@dataclass
+class Config:
+    model: ModelConfig = field(default_factory=ModelConfig)
+    data: DataConfig = field(default_factory=DataConfig)
+    loss: LossConfig = field(default_factory=LossConfig)
+    optim: OptimConfig = field(default_factory=OptimConfig)
+    train: TrainRunConfig = field(default_factory=TrainRunConfig)
+
+    def to_dict(self) -> dict[str, Any]:
+        return asdict(self)
+
+    def to_yaml(self) -> str:
+        return yaml.safe_dump(self.to_dict(), sort_keys=False)
+
+
+_SECTIONS = {f.name: f.type for f in fields(Config)}
+
+
+def _section_class(name: str):
+    return {"model": ModelConfig, "data": DataConfig, "loss": LossConfig,
+            "optim": OptimConfig, "train": TrainRunConfig}[name]
+
+
+def _coerce(where: str, value: Any, default: Any, annotation: str) -> Any:
+    ann = str(annotation)
+    if value is None:
+        if "None" in ann:
+            return None
+        raise ValueError(f"{where}: null is not allowed (expected {ann})")
+    if ann.startswith("bool"):
+        if isinstance(value, bool):
+            return value
+        if isinstance(value, str) and value.lower() in ("true", "false", "1", "0", "yes", "no"):
+            return value.lower() in ("true", "1", "yes")
+        raise ValueError(f"{where}: expected true/false, got {value!r}")
+    if ann.startswith("int"):
+        if isinstance(value, bool) or not isinstance(value, (int, str)):
+            raise ValueError(f"{where}: expected an integer, got {value!r}")
+        try:
+            return int(value)
+        except ValueError:
+            raise ValueError(f"{where}: expected an integer, got {value!r}") from None
+    if ann.startswith("float"):
+        try:
+            return float(value)
+        except (TypeError, ValueError):
+            raise ValueError(f"{where}: expected a number, got {value!r}") from None
+    if ann.startswith("list[int]"):
+        if isinstance(value, str):
+            value = [v for v in value.replace("[", "").replace("]", "").split(",") if v.strip()]
+        try:
+            return [int(v) for v in value]
+        except (TypeError, ValueError):
+            raise ValueError(f"{where}: expected a list of integers, got {value!r}") from None
+    if ann.startswith("str"):
+        return str(value)
+    return value
+
+
+def config_from_dict(d: dict[str, Any], source: str = "config") -> Config:
+    """Build a typed :class:`Config`; unknown sections or keys raise naming ``source`` and the key."""
+    cfg = Config()
+    if d is None:
+        return cfg
+    if not isinstance(d, dict):
+        raise ValueError(f"{source}: expected a mapping of sections {sorted(_SECTIONS)}")
+    for sec, values in d.items():
+        if sec not in _SECTIONS:
+            raise ValueError(f"{source}: unknown section {sec!r} (expected one of {sorted(_SECTIONS)})")
+        if values is None:
+            continue
+        if not isinstance(values, dict):
+            raise ValueError(f"{source}: section {sec!r} must be a mapping")
+        obj = getattr(cfg, sec)
+        known = {f.name: f for f in fields(obj)}
+        for k, v in values.items():
+            if k not in known:
+                raise ValueError(f"{source}: unknown key {sec}.{k} (known: {', '.join(sorted(known))})")
+            setattr(obj, k, _coerce(f"{source}: {sec}.{k}", v, getattr(obj, k), known[k].type))
+    validate_config(cfg, source)
+    return cfg
+
+
+def validate_config(cfg: Config, source: str = "config") -> None:
+    m = cfg.model
+    if not 1 <= m.bits <= 20:
+        raise ValueError(f"{source}: model.bits must be between 1 and 20, got {m.bits}")
+    if m.backbone not in ("resnet18", "resnet34", "resnet50"):
+        raise ValueError(f"{source}: model.backbone must be resnet18, resnet34 or resnet50, got {m.backbone!r}")
+    if m.input_size % 32 or m.output_size <= 0 or m.input_size % m.output_size:
+        raise ValueError(f"{source}: model.input_size must be a multiple of 32 and of model.output_size "
+                         f"(got {m.input_size}, {m.output_size})")
+    if cfg.data.scheme not in ("symcode", "zebrapose"):
+        raise ValueError(f"{source}: data.scheme must be symcode or zebrapose, got {cfg.data.scheme!r}")
+    if cfg.loss.code_loss not in ("l1", "bce"):
+        raise ValueError(f"{source}: loss.code_loss must be l1 or bce, got {cfg.loss.code_loss!r}")
+    if cfg.loss.code_mask not in ("amodal", "visible", "predicted"):
+        raise ValueError(f"{source}: loss.code_mask must be amodal, visible or predicted")
+    if cfg.train.precision not in ("fp32", "bf16", "fp16"):
+        raise ValueError(f"{source}: train.precision must be fp32, bf16 or fp16")
+
+
+def apply_overrides(cfg: Config, overrides: list[str]) -> Config:
+    """Apply ``section.key=value`` strings (values parsed as YAML scalars)."""
+    d = cfg.to_dict()
+    for o in overrides:
+        if "=" not in o:
+            raise ValueError(f"override {o!r}: expected section.key=value")
+        key, val = o.split("=", 1)
+        parts = key.strip().split(".")
+        if len(parts) != 2:
+            raise ValueError(f"override {o!r}: key must be section.key (e.g. optim.lr=1e-3)")
+        sec, k = parts
+        d.setdefault(sec, {})
+        if not isinstance(d.get(sec), dict):
+            raise ValueError(f"override {o!r}: unknown section {sec!r}")
+        d[sec][k] = yaml.safe_load(val) if val.strip() else None
+    return config_from_dict(d, source="overrides")
+
+
+def load_config(path: str | Path | None, overrides: list[str] | None = None) -> Config:
+    """Read a YAML config (None: defaults) and apply overrides."""
+    if path is None:
+        cfg = Config()
+    else:
+        path = Path(path)
+        if not path.is_file():
+            # shipped configs can be named without a path: cpu_small, tless_pbr
+            shipped = Path(__file__).parent / "configs" / f"{path.stem}.yaml"
+            if shipped.is_file() and path.suffix in ("", ".yaml"):
+                path = shipped
+            else:
+                raise FileNotFoundError(f"{path}: config file not found")
+        try:
+            raw = yaml.safe_load(path.read_text())
+        except yaml.YAMLError as e:
+            raise ValueError(f"{path}: not valid YAML ({e})") from None
+        cfg = config_from_dict(raw, source=str(path))
+    if overrides:
+        cfg = apply_overrides(cfg, overrides)
+    return cfg
+
+
+def replace(cfg: Config, **sections: dict) -> Config:
+    """Copy of ``cfg`` with some fields changed: ``replace(cfg, train={'max_steps': 5})``."""
+    d = cfg.to_dict()
+    for sec, vals in sections.items():
+        d[sec].update(vals)
+    return config_from_dict(d)
+
+
+__all__ = ["Config", "ModelConfig", "DataConfig", "LossConfig", "OptimConfig", "TrainRunConfig",
+           "load_config", "apply_overrides", "config_from_dict", "replace", "dataclasses"]

@@ -1,0 +1,198 @@
+"""Pose geometry: projection, rotation 6D, allocentric/egocentric rotation, SITE, DZI crops.
+
+Conventions (BOP / OpenCV): ``x_cam = R @ x_model + t`` with t in mm; pixel centres at
+integer coordinates; ``K`` is the 3x3 pinhole matrix.
+
+Rotation 6D is the first two COLUMNS of R, ``r6d = [R[:,0], R[:,1]]`` (Zhou et al., GDR-Net),
+turned back into a matrix with :func:`roma.special_gramschmidt`.
+
+SITE (scale-invariant translation, CDPN / GDR-Net) for a square zoomed-in box with centre
+``c = (cx, cy)`` and side ``s`` pixels, resampled to ``out_size`` pixels:
+``site = ((u - cx) / s, (v - cy) / s, t_z / r)`` where ``(u, v) = project(t)`` and
+``r = out_size / s`` is the zoom ratio.
+
+Functions taking torch tensors work on batches ``(..., ...)``; the numpy ones on single poses
+or stacked arrays as documented.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import roma
+import torch
+
+# --------------------------------------------------------------------------------------
+# Projection
+
+
+def project_points(points: np.ndarray, K: np.ndarray, R: np.ndarray | None = None,
+                   t: np.ndarray | None = None) -> np.ndarray:
+    """Project (N, 3) points (model frame if R, t are given, else camera frame, mm) to (N, 2) px."""
+    p = np.asarray(points, dtype=np.float64)
+    if R is not None:
+        p = p @ np.asarray(R, dtype=np.float64).T + np.asarray(t, dtype=np.float64).reshape(1, 3)
+    uvw = p @ np.asarray(K, dtype=np.float64).T
+    return uvw[:, :2] / uvw[:, 2:3]
+
+
+def backproject_depth(depth_mm: np.ndarray, K: np.ndarray) -> np.ndarray:
+    """(H, W) depth in mm -> (H, W, 3) camera-frame points in mm (zero where depth is 0)."""
+    h, w = depth_mm.shape
+    v, u = np.mgrid[0:h, 0:w].astype(np.float64)
+    Kinv = np.linalg.inv(K)
+    rays = np.stack([u, v, np.ones_like(u)], -1) @ Kinv.T
+    return rays * depth_mm[..., None]
+
+
+# --------------------------------------------------------------------------------------
+# Rotation 6D
+
+
+def matrix_to_rot6d(R: torch.Tensor) -> torch.Tensor:
+    """(..., 3, 3) rotation -> (..., 6): first column then second column."""
+    return torch.cat([R[..., :, 0], R[..., :, 1]], dim=-1)
+
+
+def rot6d_to_matrix(r6d: torch.Tensor) -> torch.Tensor:
+    """(..., 6) [col0, col1] -> (..., 3, 3) rotation via roma's special Gram-Schmidt."""
+    M = torch.stack([r6d[..., 0:3], r6d[..., 3:6]], dim=-1)  # (..., 3, 2)
+    return roma.special_gramschmidt(M)
+
+
+# --------------------------------------------------------------------------------------
+# Allocentric <-> egocentric
+
+
+def _ray_rotation_torch(t: torch.Tensor, eps: float = 1e-8) -> torch.Tensor:
+    """(..., 3) translation -> (..., 3, 3) rotation taking the camera z axis onto the ray to t."""
+    z = torch.zeros_like(t)
+    z[..., 2] = 1.0
+    ray = t / t.norm(dim=-1, keepdim=True).clamp_min(eps)
+    axis = torch.cross(z, ray, dim=-1)
+    sin = axis.norm(dim=-1, keepdim=True)
+    cos = (z * ray).sum(-1, keepdim=True)
+    angle = torch.atan2(sin, cos)
+    unit = axis / sin.clamp_min(eps)
+    rotvec = torch.where(sin > eps, unit * angle, torch.zeros_like(axis))
+    return roma.rotvec_to_rotmat(rotvec)
+
+
+def allo_to_ego(R_allo: torch.Tensor, t: torch.Tensor) -> torch.Tensor:
+    """Allocentric (..., 3, 3) + translation (..., 3) -> egocentric rotation (..., 3, 3).
+
+    The allocentric rotation is the object's orientation as seen from a camera looking
+    straight at it; ``R_ego = R_ray(t) @ R_allo`` where ``R_ray`` takes +z onto ``t/|t|``.
+    """
+    return _ray_rotation_torch(t) @ R_allo
+
+
+def ego_to_allo(R_ego: torch.Tensor, t: torch.Tensor) -> torch.Tensor:
+    """Inverse of :func:`allo_to_ego`: ``R_allo = R_ray(t)^T @ R_ego``."""
+    return _ray_rotation_torch(t).transpose(-1, -2) @ R_ego
+
+
+def allo_to_ego_np(R_allo: np.ndarray, t: np.ndarray) -> np.ndarray:
+    return allo_to_ego(torch.as_tensor(R_allo, dtype=torch.float64),
+                       torch.as_tensor(t, dtype=torch.float64)).numpy()
+
+
+def ego_to_allo_np(R_ego: np.ndarray, t: np.ndarray) -> np.ndarray:
+    return ego_to_allo(torch.as_tensor(R_ego, dtype=torch.float64),
+                       torch.as_tensor(t, dtype=torch.float64)).numpy()
+
+
+# --------------------------------------------------------------------------------------
+# SITE translation
+
+
+def site_encode(t_mm: torch.Tensor, K: torch.Tensor, box_center: torch.Tensor,
+                box_size: torch.Tensor, out_size: int) -> torch.Tensor:
+    """Translation (..., 3) mm -> SITE (..., 3) for square boxes (centre (..., 2), side (...,)) px."""
+    uvw = (K @ t_mm.unsqueeze(-1)).squeeze(-1)
+    uv = uvw[..., :2] / uvw[..., 2:3]
+    s = box_size.unsqueeze(-1)
+    d_uv = (uv - box_center) / s
+    zoom = out_size / box_size
+    return torch.cat([d_uv, (t_mm[..., 2] / zoom).unsqueeze(-1)], dim=-1)
+
+
+def site_decode(site: torch.Tensor, K: torch.Tensor, box_center: torch.Tensor,
+                box_size: torch.Tensor, out_size: int) -> torch.Tensor:
+    """SITE (..., 3) -> translation (..., 3) mm; inverse of :func:`site_encode`."""
+    s = box_size.unsqueeze(-1)
+    uv = site[..., :2] * s + box_center
+    tz = site[..., 2] * (out_size / box_size)
+    uv1 = torch.cat([uv, torch.ones_like(uv[..., :1])], dim=-1)
+    ray = (torch.linalg.inv(K) @ uv1.unsqueeze(-1)).squeeze(-1)
+    return ray / ray[..., 2:3] * tz.unsqueeze(-1)
+
+
+# --------------------------------------------------------------------------------------
+# Dynamic zoom-in and crops
+
+
+def dzi_box(bbox_xywh: np.ndarray, rng: np.random.Generator | None = None, scale_limit: float = 0.25,
+            shift_limit: float = 0.25, pad: float = 1.5) -> tuple[np.ndarray, float]:
+    """Square zoom-in box around a box [x, y, w, h] (px).
+
+    With ``rng`` the box is jittered (dynamic zoom-in, GDR-Net): scale ``1 + U(-scale_limit,
+    scale_limit)``, centre shift ``U(-shift_limit, shift_limit)`` times (w, h). Returns
+    ``(centre (2,) float64 px, side float px)``; side = ``max(w, h) * pad * scale``.
+    """
+    x, y, w, h = (float(v) for v in bbox_xywh)
+    cx, cy = x + 0.5 * w, y + 0.5 * h
+    scale = 1.0
+    if rng is not None:
+        scale = 1.0 + scale_limit * (2.0 * rng.random() - 1.0)
+        sx, sy = shift_limit * (2.0 * rng.random(2) - 1.0)
+        cx, cy = cx + w * sx, cy + h * sy
+    side = max(w, h) * pad * scale
+    return np.array([cx, cy]), float(max(side, 1.0))
+
+
+def crop_affine(center: np.ndarray, side: float, out_size: int) -> np.ndarray:
+    """2x3 affine map image px -> crop px for a square box resampled to ``out_size``.
+
+    Pixel centres are integers in both images: image point ``c - s/2 + (u + 0.5) s/out - 0.5``
+    maps to crop pixel ``u``. Use with ``cv2.warpAffine(img, A, (out, out))``.
+    """
+    k = out_size / float(side)
+    cx, cy = float(center[0]), float(center[1])
+    # u = k (x + 0.5 - (cx - s/2)) - 0.5
+    return np.array([[k, 0.0, k * (0.5 - cx) + 0.5 * out_size - 0.5],
+                     [0.0, k, k * (0.5 - cy) + 0.5 * out_size - 0.5]])
+
+
+def crop_camera(K: np.ndarray, center: np.ndarray, side: float, out_size: int) -> np.ndarray:
+    """Intrinsics (3, 3) of the crop: ``A3 @ K`` with A the image->crop affine map."""
+    A = np.vstack([crop_affine(center, side, out_size), [0.0, 0.0, 1.0]])
+    return A @ np.asarray(K, dtype=np.float64)
+
+
+def crop_image(image: np.ndarray, center: np.ndarray, side: float, out_size: int,
+               interpolation: str = "linear", border_value: float = 0) -> np.ndarray:
+    """Resample a square box of an image (H, W[, C]) to (out, out[, C]).
+
+    ``interpolation``: 'linear' for images, 'nearest' for labels (masks, codes: never
+    interpolate between codes).
+    """
+    import cv2
+
+    A = crop_affine(center, side, out_size)
+    flag = cv2.INTER_NEAREST if interpolation == "nearest" else cv2.INTER_LINEAR
+    return cv2.warpAffine(image, A, (out_size, out_size), flags=flag,
+                          borderMode=cv2.BORDER_CONSTANT, borderValue=border_value)
+
+
+def random_rotation(rng: np.random.Generator, n: int | None = None) -> np.ndarray:
+    """Uniform random rotation(s): (3, 3) or (n, 3, 3) float64."""
+    q = rng.normal(size=(1 if n is None else n, 4))
+    q /= np.linalg.norm(q, axis=1, keepdims=True)
+    R = roma.unitquat_to_rotmat(torch.as_tensor(q)).numpy()
+    return R[0] if n is None else R
+
+
+def rotation_angle_deg(R_a: np.ndarray, R_b: np.ndarray) -> np.ndarray:
+    """Angle (deg) of ``R_a^T R_b`` for (..., 3, 3) arrays."""
+    tr = np.einsum("...ji,...ji->...", R_a, R_b)
+    return np.degrees(np.arccos(np.clip((tr - 1.0) / 2.0, -1.0, 1.0)))
