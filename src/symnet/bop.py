@@ -22,7 +22,6 @@ expected. Every writer writes to a temporary file and renames it.
 from __future__ import annotations
 
 import contextlib
-import csv
 import io
 import json
 import math

@@ -153,14 +153,15 @@ def dzi_box(bbox_xywh: np.ndarray, rng: np.random.Generator | None = None, scale
 def crop_affine(center: np.ndarray, side: float, out_size: int) -> np.ndarray:
     """2x3 affine map image px -> crop px for a square box resampled to ``out_size``.
 
-    Pixel centres are integers in both images: image point ``c - s/2 + (u + 0.5) s/out - 0.5``
-    maps to crop pixel ``u``. Use with ``cv2.warpAffine(img, A, (out, out))``.
+    Pixel centres are integers in both images, so the box covers ``[c - s/2, c + s/2]`` and the
+    crop ``[-0.5, out - 0.5]``: ``u = (x - cx) * out / s + (out - 1) / 2``.
+    Use with ``cv2.warpAffine(img, A, (out, out))``.
     """
     k = out_size / float(side)
     cx, cy = float(center[0]), float(center[1])
-    # u = k (x + 0.5 - (cx - s/2)) - 0.5
-    return np.array([[k, 0.0, k * (0.5 - cx) + 0.5 * out_size - 0.5],
-                     [0.0, k, k * (0.5 - cy) + 0.5 * out_size - 0.5]])
+    c_out = 0.5 * (out_size - 1)
+    return np.array([[k, 0.0, c_out - k * cx],
+                     [0.0, k, c_out - k * cy]])
 
 
 def crop_camera(K: np.ndarray, center: np.ndarray, side: float, out_size: int) -> np.ndarray:

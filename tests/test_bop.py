@@ -1,0 +1,198 @@
+"""symnet.bop: round trips of every BOP file, symmetry discretisation, clear errors."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+
+from symnet import bop
+from symnet.bop import BopFormatError
+
+
+def test_symmetry_transformations_match_fixture_counts(bop_fixture_dir):
+    info = bop.load_models_info(bop_fixture_dir / "tless" / "models_eval" / "models_info.json")
+    counts = {k: len(bop.symmetry_transformations(v, 0.01)[0]) for k, v in info.items()}
+    assert counts == {4: 315, 6: 2, 19: 2, 27: 4}  # the fixture README's table
+
+
+def test_symmetry_transformations_properties():
+    info = {"diameter": 10.0, "symmetries_continuous": [{"axis": [1, 1, 0], "offset": [5, 0, 0]}],
+            "symmetries_discrete": [[1, 0, 0, 0, 0, -1, 0, 0, 0, 0, -1, 0, 0, 0, 0, 1]]}
+    R, t = bop.symmetry_transformations(info, 0.1)
+    n = int(np.ceil(np.pi / 0.1))
+    assert R.shape == (2 * n, 3, 3) and t.shape == (2 * n, 3)
+    assert np.allclose(R[0], np.eye(3)) and np.allclose(t[0], 0)  # identity first
+    assert np.allclose(R @ R.transpose(0, 2, 1), np.eye(3), atol=1e-12)
+    # points on the axis through the offset are fixed by the continuous part
+    axis = np.array([1, 1, 0]) / np.sqrt(2)
+    p = np.array([5.0, 0, 0]) + 3.0 * axis
+    assert np.allclose(R[:n] @ p + t[:n], p, atol=1e-9)
+    # steps are 2 pi / n apart
+    ang = np.degrees(np.arccos(np.clip((np.trace(R[1]) - 1) / 2, -1, 1)))
+    assert abs(ang - 360.0 / n) < 1e-6
+
+
+def test_models_info_round_trip_and_tless(tless_models_dir, tmp_path):
+    info = bop.load_models_info(tless_models_dir / "models_info.json")
+    assert len(info) == 30
+    types = {k: bop.symmetry_type(v) for k, v in info.items()}
+    assert types[1] == "continuous" and types[5] == "discrete" and types[18] == "none"
+    bop.save_models_info(tmp_path / "models_info.json", info)
+    again = bop.load_models_info(tmp_path / "models_info.json")
+    assert again == info
+
+
+def test_models_info_errors(tmp_path):
+    p = tmp_path / "models_info.json"
+    with pytest.raises(BopFormatError, match="file not found"):
+        bop.load_models_info(p)
+    p.write_text("{\"1\": {\"diameter\": 10,}")
+    with pytest.raises(BopFormatError, match=r"models_info.json: not valid JSON \(line 1"):
+        bop.load_models_info(p)
+    p.write_text(json.dumps({"1": {"min_x": 0}}))
+    with pytest.raises(BopFormatError, match="object 1: missing key 'diameter'"):
+        bop.load_models_info(p)
+    shear = [1, 0.5, 0, 0, 0, 1, 0, 0, 0, 0, 1, 0, 0, 0, 0, 1]
+    p.write_text(json.dumps({"1": {"diameter": 5, "symmetries_discrete": [shear]}}))
+    with pytest.raises(BopFormatError, match=r"symmetries_discrete\[0\]: symmetry matrix is not a rigid motion"):
+        bop.load_models_info(p)
+    p.write_text(json.dumps({"1": {"diameter": 5, "symmetries_continuous": [{"axis": [0, 0, 0], "offset": [0, 0, 0]}]}}))
+    with pytest.raises(BopFormatError, match="axis has zero length"):
+        bop.load_models_info(p)
+    p.write_text(json.dumps({"x": {"diameter": 5}}))
+    with pytest.raises(BopFormatError, match="key 'x' is not an integer id"):
+        bop.load_models_info(p)
+
+
+def test_ply_round_trip_and_errors(tmp_path, rng):
+    v = rng.normal(size=(10, 3)).astype(np.float32)
+    f = rng.integers(0, 10, size=(7, 3))
+    c = rng.integers(0, 255, size=(10, 3)).astype(np.uint8)
+    bop.save_ply(tmp_path / "m.ply", v, f, colors=c)
+    v2, f2, c2 = bop.load_ply(tmp_path / "m.ply")
+    assert np.allclose(v2, v, atol=1e-5) and np.array_equal(f2, f) and np.array_equal(c2, c)
+    (tmp_path / "bad.ply").write_text("ply\nformat ascii 1.0\nelement vertex 3\nproperty float x\nend_header\n1\n")
+    with pytest.raises(BopFormatError, match="bad.ply"):
+        bop.load_ply(tmp_path / "bad.ply")
+    with pytest.raises(BopFormatError, match="PLY file not found"):
+        bop.load_ply(tmp_path / "missing.ply")
+
+
+def test_load_object_models_unknown_id(tless_models_dir):
+    models = bop.load_object_models(tless_models_dir, [18])
+    assert models[18].vertices.dtype == np.float32 and models[18].faces.shape[1] == 3
+    with pytest.raises(BopFormatError, match="unknown obj_id 99"):
+        bop.load_object_models(tless_models_dir, [99])
+
+
+def test_scene_files_round_trip(bop_fixture_dir, tmp_path):
+    scene = bop_fixture_dir / "tless" / "test_primesense" / "000001"
+    cam = bop.load_scene_camera(scene / "scene_camera.json")
+    gt = bop.load_scene_gt(scene / "scene_gt.json")
+    info = bop.load_scene_gt_info(scene / "scene_gt_info.json")
+    assert cam[0]["cam_K"].shape == (3, 3) and cam[0]["depth_scale"] == 0.1
+    assert gt[0][0]["obj_id"] == 27 and gt[0][0]["cam_R_m2c"].shape == (3, 3)
+    assert abs(info[0][0]["visib_fract"] - 0.6964660846832548) < 1e-12
+    bop.save_scene_camera(tmp_path / "c.json", cam)
+    bop.save_scene_gt(tmp_path / "g.json", gt)
+    bop.save_scene_gt_info(tmp_path / "i.json", info)
+    cam2, gt2 = bop.load_scene_camera(tmp_path / "c.json"), bop.load_scene_gt(tmp_path / "g.json")
+    assert all(np.array_equal(cam[k]["cam_K"], cam2[k]["cam_K"]) for k in cam)
+    assert all(np.array_equal(a["cam_R_m2c"], b["cam_R_m2c"]) and np.array_equal(a["cam_t_m2c"], b["cam_t_m2c"])
+               for k in gt for a, b in zip(gt[k], gt2[k]))
+    assert bop.load_scene_gt_info(tmp_path / "i.json") == info
+    targets = bop.load_test_targets(bop_fixture_dir / "tless" / "test_targets_bop19.json")
+    assert sum(t["inst_count"] for t in targets) == 19 and len(targets) == 17
+    bop.save_test_targets(tmp_path / "t.json", targets)
+    assert bop.load_test_targets(tmp_path / "t.json") == targets
+
+
+def test_scene_gt_errors(tmp_path):
+    p = tmp_path / "scene_gt.json"
+    p.write_text(json.dumps({"0": [{"obj_id": 1, "cam_R_m2c": [1, 0, 0], "cam_t_m2c": [0, 0, 1]}]}))
+    with pytest.raises(BopFormatError, match="image 0, instance 0: cam_R_m2c must be 9 finite numbers, got 3"):
+        bop.load_scene_gt(p)
+
+
+def test_images_round_trip(bop_fixture_dir, tmp_path, rng):
+    ds = bop.BopDataset(bop_fixture_dir / "tless")
+    assert ds.find_split("test") == "test_primesense"
+    depth = bop.load_depth(ds.depth_path("test_primesense", 1, 0), 0.1)
+    assert depth.dtype == np.float32 and depth.shape == (540, 720) and 500 < depth[depth > 0].min() < 900
+    bop.save_depth(tmp_path / "d.png", depth, 0.1)
+    assert np.allclose(bop.load_depth(tmp_path / "d.png", 0.1), depth, atol=1e-3)
+    mask = bop.load_mask(ds.mask_visib_path("test_primesense", 1, 0, 0))
+    assert mask.dtype == bool and mask.sum() == 14919  # px_count_visib of the fixture
+    rgb = rng.integers(0, 255, (20, 30, 3)).astype(np.uint8)
+    bop.save_image(tmp_path / "x.png", rgb)
+    assert np.array_equal(bop.load_image(tmp_path / "x.png"), rgb)
+    assert ds.rgb_path("test_primesense", 1, 0).name == "000000.png"
+    assert ds.models_dir(preference=bop.EVAL_MODEL_DIR_NAMES).name == "models_eval"
+
+
+def test_results_csv_round_trip(bop_fixture_dir, tmp_path):
+    rows = bop.load_results_csv(bop_fixture_dir / "results" / "mixed_tless-test.csv")
+    assert rows and rows[0].R.shape == (3, 3) and rows[0].t_mm.shape == (3,)
+    bop.save_results_csv(tmp_path / "r_tless-test.csv", rows)
+    again = bop.load_results_csv(tmp_path / "r_tless-test.csv")
+    assert len(again) == len(rows)
+    for a, b in zip(rows, again):
+        assert (a.scene_id, a.im_id, a.obj_id, a.score, a.time_s) == (b.scene_id, b.im_id, b.obj_id, b.score, b.time_s)
+        assert np.array_equal(a.R, b.R) and np.array_equal(a.t_mm, b.t_mm)
+    text = (tmp_path / "r_tless-test.csv").read_text().splitlines()
+    assert text[0] == "scene_id,im_id,obj_id,score,R,t,time"
+    assert len(text[1].split(",")) == 7 and len(text[1].split(",")[4].split()) == 9
+
+
+def test_results_csv_errors(tmp_path):
+    p = tmp_path / "x.csv"
+    R = "1 0 0 0 1 0 0 0 1"
+    p.write_text(f"scene_id,im_id,obj_id,score,R,t,time\n1,0,4,0.9,{R},0 0 700,0.1\n1,0,4,0.9,{R},700,0.1\n")
+    with pytest.raises(BopFormatError, match=r"x.csv: line 3: t must have 3 values \(mm\), got 1"):
+        bop.load_results_csv(p)
+    p.write_text(f"scene_id,im_id,obj_id,score,R,t,time\n1,0,4,0.9,{R},0 0 700\n")
+    with pytest.raises(BopFormatError, match="line 2: expected 7 comma-separated fields"):
+        bop.load_results_csv(p)
+    p.write_text("scene_id,im_id,obj_id,score,R,t,time\n1,0,4,0.9,1 0 0,0 0 700,0.1\n")
+    with pytest.raises(BopFormatError, match="line 2: R must have 9 values"):
+        bop.load_results_csv(p)
+
+
+def test_detections_round_trip_and_errors(tmp_path):
+    dets = [bop.Detection(1, 0, 4, np.array([10.0, 20.0, 30.0, 40.0]), 0.9, 0.05)]
+    bop.save_detections(tmp_path / "d.json", dets)
+    raw = json.loads((tmp_path / "d.json").read_text())
+    assert set(raw[0]) == {"scene_id", "image_id", "category_id", "bbox", "score", "time"}
+    again = bop.load_detections(tmp_path / "d.json")
+    assert again[0].obj_id == 4 and np.array_equal(again[0].bbox_xywh, dets[0].bbox_xywh)
+    raw[0]["bbox"] = [10, 20, -5, 40]
+    (tmp_path / "d.json").write_text(json.dumps(raw))
+    with pytest.raises(BopFormatError, match=r"d.json: detection 0: bbox \[x, y, w, h\] must have positive w and h"):
+        bop.load_detections(tmp_path / "d.json")
+    raw[0]["bbox"] = [-10, 20, 5, 40]
+    (tmp_path / "d.json").write_text(json.dumps(raw))
+    with pytest.raises(BopFormatError, match="must not be negative"):
+        bop.load_detections(tmp_path / "d.json")
+
+
+def test_atomic_write_leaves_nothing_on_failure(tmp_path):
+    target = tmp_path / "out.json"
+    target.write_text("old")
+    with pytest.raises(RuntimeError):
+        with bop.atomic_write(target) as f:
+            f.write("half")
+            raise RuntimeError("interrupted")
+    assert target.read_text() == "old"
+    assert [p.name for p in tmp_path.iterdir()] == ["out.json"]
+
+
+def test_find_models_dir(tmp_path):
+    (tmp_path / "models_cad").mkdir()
+    (tmp_path / "models_cad" / "models_info.json").write_text("{}")
+    assert bop.find_models_dir(tmp_path).name == "models_cad"
+    with pytest.raises(BopFormatError, match="no models_info.json in the requested models folder"):
+        bop.find_models_dir(tmp_path, "models")
+    with pytest.raises(BopFormatError, match="dataset folder not found"):
+        bop.BopDataset(tmp_path / "nope")

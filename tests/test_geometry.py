@@ -1,0 +1,124 @@
+"""Property tests for symnet.geometry: round trips, SITE, DZI crops."""
+
+from __future__ import annotations
+
+import numpy as np
+import torch
+
+from symnet import geometry as g
+
+
+def _random_K(rng: np.random.Generator) -> np.ndarray:
+    f = rng.uniform(400, 1500)
+    return np.array([[f, 0, rng.uniform(200, 500)], [0, f * rng.uniform(0.95, 1.05), rng.uniform(150, 400)], [0, 0, 1]])
+
+
+def test_rot6d_round_trip(rng):
+    R = torch.as_tensor(g.random_rotation(rng, 200))
+    r6 = g.matrix_to_rot6d(R)
+    assert r6.shape == (200, 6)
+    # 6D is the first two columns
+    assert torch.allclose(r6[:, :3], R[:, :, 0]) and torch.allclose(r6[:, 3:], R[:, :, 1])
+    assert torch.allclose(g.rot6d_to_matrix(r6), R, atol=1e-6)
+
+
+def test_rot6d_to_matrix_is_rotation_for_any_input(rng):
+    r6 = torch.as_tensor(rng.normal(size=(100, 6)))
+    R = g.rot6d_to_matrix(r6)
+    eye = torch.eye(3, dtype=R.dtype).expand(100, 3, 3)
+    assert torch.allclose(R @ R.transpose(1, 2), eye, atol=1e-6)
+    assert torch.allclose(torch.linalg.det(R), torch.ones(100, dtype=R.dtype), atol=1e-6)
+
+
+def test_allo_ego_round_trip_and_centre_case(rng):
+    R = torch.as_tensor(g.random_rotation(rng, 100))
+    t = torch.as_tensor(np.c_[rng.uniform(-300, 300, (100, 2)), rng.uniform(300, 1500, 100)])
+    assert torch.allclose(g.allo_to_ego(g.ego_to_allo(R, t), t), R, atol=1e-6)
+    # on the optical axis allocentric == egocentric
+    t0 = torch.tensor([[0.0, 0.0, 700.0]], dtype=torch.float64)
+    assert torch.allclose(g.allo_to_ego(R[:1], t0), R[:1], atol=1e-9)
+
+
+def test_allocentric_rotation_is_appearance_invariant(rng):
+    """Two objects with the same allocentric rotation look the same from their rays: the
+    ray rotation maps the camera z axis onto the object centre direction."""
+    t = torch.as_tensor(np.c_[rng.uniform(-300, 300, (50, 2)), rng.uniform(300, 1500, 50)])
+    Rray = g.allo_to_ego(torch.eye(3, dtype=torch.float64).expand(50, 3, 3), t)
+    z = Rray[:, :, 2]
+    assert torch.allclose(z, t / t.norm(dim=1, keepdim=True), atol=1e-9)
+
+
+def test_site_round_trip_random_boxes_and_K(rng):
+    n = 500
+    K = torch.as_tensor(np.stack([_random_K(rng) for _ in range(n)]))
+    t = torch.as_tensor(np.c_[rng.uniform(-200, 200, (n, 2)), rng.uniform(300, 1500, n)])
+    c = torch.as_tensor(rng.uniform(0, 700, (n, 2)))
+    s = torch.as_tensor(rng.uniform(20, 400, n))
+    for out in (32, 64, 128):
+        site = g.site_encode(t, K, c, s, out)
+        assert torch.allclose(g.site_decode(site, K, c, s, out), t, rtol=0, atol=1e-6 * 1500)
+
+
+def test_site_is_scale_invariant(rng):
+    """Zooming the crop (side s -> k s at the same centre) keeps the depth term t_z / r only
+    if t_z scales with it: SITE depth = t_z * s / out."""
+    K = torch.as_tensor(_random_K(rng))
+    t = torch.tensor([10.0, -20.0, 800.0], dtype=torch.float64)
+    uv = K @ t
+    uv = uv[:2] / uv[2]
+    site = g.site_encode(t, K, uv, torch.tensor(100.0, dtype=torch.float64), 64)
+    assert torch.allclose(site[:2], torch.zeros(2, dtype=torch.float64), atol=1e-9)
+    assert abs(float(site[2]) - 800.0 * 100 / 64) < 1e-9
+
+
+def test_project_and_backproject(rng):
+    K = _random_K(rng)
+    depth = np.full((30, 40), 750.0)
+    pts = g.backproject_depth(depth, K)
+    uv = g.project_points(pts.reshape(-1, 3), K)
+    v, u = np.mgrid[0:30, 0:40]
+    assert np.allclose(uv, np.c_[u.ravel(), v.ravel()], atol=1e-9)
+
+
+def test_crop_affine_maps_box_to_crop_and_camera_agrees(rng):
+    K = _random_K(rng)
+    center, side = np.array([321.3, 210.7]), 97.0
+    A = g.crop_affine(center, side, 64)
+    # the box centre goes to the crop centre (pixel-centre convention)
+    assert np.allclose(A @ [*center, 1.0], [31.5, 31.5])
+    # corners of the box go to the crop's outer pixel edges
+    assert np.allclose(A @ [*(center - side / 2), 1.0], [-0.5, -0.5])
+    # projecting with the crop camera == projecting then mapping with A
+    Kc = g.crop_camera(K, center, side, 64)
+    p = np.c_[rng.uniform(-50, 50, (20, 2)), rng.uniform(500, 900, 20)]
+    uv = g.project_points(p, K)
+    assert np.allclose(g.project_points(p, Kc), (A @ np.c_[uv, np.ones(20)].T).T, atol=1e-9)
+
+
+def test_crop_image_nearest_keeps_label_values(rng):
+    labels = rng.integers(0, 2**16, size=(120, 160)).astype(np.uint16)
+    crop = g.crop_image(labels, np.array([80.0, 60.0]), 50.0, 32, interpolation="nearest")
+    assert crop.shape == (32, 32)
+    assert set(np.unique(crop)) <= set(np.unique(labels)) | {0}
+
+
+def test_crop_image_identity_when_unscaled(rng):
+    img = rng.integers(0, 255, size=(64, 64, 3)).astype(np.uint8)
+    crop = g.crop_image(img, np.array([31.5, 31.5]), 64.0, 64)
+    assert np.array_equal(crop, img)
+
+
+def test_dzi_box_limits(rng):
+    bbox = np.array([100.0, 50.0, 80.0, 40.0])
+    c0, s0 = g.dzi_box(bbox)
+    assert np.allclose(c0, [140, 70]) and s0 == 80 * 1.5
+    for _ in range(200):
+        c, s = g.dzi_box(bbox, rng, 0.25, 0.25, 1.5)
+        assert 0.75 * 120 - 1e-9 <= s <= 1.25 * 120 + 1e-9
+        assert abs(c[0] - 140) <= 0.25 * 80 + 1e-9 and abs(c[1] - 70) <= 0.25 * 40 + 1e-9
+
+
+def test_rotation_angle(rng):
+    R = g.random_rotation(rng)
+    Rz = np.array([[0, -1, 0], [1, 0, 0], [0, 0, 1.0]])
+    assert abs(g.rotation_angle_deg(R, R @ Rz) - 90.0) < 1e-6
