@@ -3,12 +3,13 @@
 Each command parses its arguments and calls one library function (named in its help) that
 a user can call from Python too. No logic lives here. Errors in the user's input
 (:class:`symnet.bop.BopFormatError`, ``ValueError``, ``FileNotFoundError``) are printed as one
-clear line and exit with status 2, never as a traceback.
+clear line and exit with status 2, never as a traceback (``SYMNET_DEBUG=1`` re-raises them).
 """
 
 from __future__ import annotations
 
 import argparse
+import os
 import sys
 from pathlib import Path
 
@@ -207,6 +208,8 @@ def main(argv: list[str] | None = None) -> int:
     try:
         args.func(args)
     except (BopFormatError, ValueError, FileNotFoundError, KeyError) as e:
+        if os.environ.get("SYMNET_DEBUG"):
+            raise
         msg = e.args[0] if isinstance(e, KeyError) and e.args else e
         print(f"symnet {args.command}: error: {msg}", file=sys.stderr)
         return 2
