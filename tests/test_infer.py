@@ -1,0 +1,206 @@
+"""symnet.infer: code decoding, correspondences, EPnP-RANSAC, and predict end to end."""
+
+from __future__ import annotations
+
+from types import SimpleNamespace
+
+import numpy as np
+import pytest
+
+from symnet import bop
+from symnet.geometry import (
+    crop_affine,
+    crop_camera,
+    dzi_box,
+    project_points,
+    random_rotation,
+    rotation_angle_deg,
+)
+from symnet.infer import (
+    code_lookup,
+    correspondences_from_maps,
+    crop_to_image_px,
+    decode_code_bits,
+    solve_epnp_ransac,
+)
+
+K_FULL = np.array([[572.4, 0.0, 320.0], [0.0, 573.6, 240.0], [0.0, 0.0, 1.0]])
+
+
+def test_decode_code_bits_round_trip(rng):
+    bits = 11
+    codes = rng.integers(0, 2 ** bits, size=(2, 5, 7))
+    planes = np.stack([(codes >> (bits - 1 - k)) & 1 for k in range(bits)], axis=1).astype(np.float32)
+    probs = np.where(planes > 0, 0.9, 0.1)
+    assert np.array_equal(decode_code_bits(probs), codes)
+    import torch
+
+    assert np.array_equal(decode_code_bits(torch.from_numpy(probs)), codes)
+
+
+def test_crop_to_image_px_inverts_crop_affine(rng):
+    centre, side, S = np.array([301.3, 222.7]), 97.0, 64
+    xy = rng.uniform(0, 600, size=(20, 2))
+    A = crop_affine(centre, side, S)
+    uv = xy @ A[:, :2].T + A[:, 2]
+    assert np.allclose(crop_to_image_px(uv, centre, side, S), xy, atol=1e-9)
+
+
+def _table(values, offsets, points, main, bits):
+    return SimpleNamespace(bits=bits, obj_id=1, code_values=np.asarray(values, np.uint32),
+                           code_point_offsets=np.asarray(offsets, np.int64),
+                           code_point_values=np.asarray(points, np.float32),
+                           code_main_points=np.asarray(main, np.float32))
+
+
+def test_code_lookup_truncation_merges_sorted_codes():
+    # 3-bit codes 0b000, 0b001, 0b110 with 1, 2, 3 members
+    pts = np.arange(18, dtype=np.float64).reshape(6, 3)
+    main = np.array([[0.0, 0, 0], [3.0, 0, 0], [10.0, 0, 0]])
+    tab = _table([0, 1, 6], [0, 1, 3, 6], pts, main, 3)
+    lk = code_lookup(tab, 2)  # 00 (codes 0, 1) and 11 (code 6)
+    assert lk.values.tolist() == [0, 3]
+    assert lk.offsets.tolist() == [0, 3, 6]
+    assert np.allclose(lk.main_points[0], [(0 * 1 + 3 * 2) / 3, 0, 0])
+    assert np.allclose(lk.main_points[1], [10, 0, 0])
+    with pytest.raises(ValueError, match="bits"):
+        code_lookup(tab, 4)
+
+
+def test_correspondences_members_and_unknown_codes():
+    pts = np.arange(18, dtype=np.float64).reshape(6, 3)
+    tab = _table([2, 5], [0, 1, 6], pts, [[1.0, 1, 1], [2.0, 2, 2]], 3)
+    lk = code_lookup(tab)
+    mask = np.zeros((4, 4), bool)
+    mask[1, 2] = mask[3, 0] = mask[0, 0] = True
+    codes = np.full((4, 4), 7)
+    codes[1, 2], codes[3, 0] = 2, 5  # (0, 0) has code 7: not in the table -> dropped
+    p2, p3 = correspondences_from_maps(mask, codes, lk, np.array([50.0, 60.0]), 8.0)
+    assert p2.shape == (2, 2) and p3.tolist() == [[1, 1, 1], [2, 2, 2]]
+    # crop (u=2, v=1) of a 4 px crop of an 8 px box centred at (50, 60): scale 2, centre 1.5
+    assert np.allclose(p2[0], [50 + (2 - 1.5) * 2, 60 + (1 - 1.5) * 2])
+    p2m, p3m = correspondences_from_maps(mask, codes, lk, np.array([50.0, 60.0]), 8.0, members=True, max_members=3)
+    assert len(p2m) == 1 + 3
+    assert p3m[0].tolist() == pts[0].tolist()
+    assert {tuple(p) for p in p3m[1:]} <= {tuple(p) for p in pts[1:6]}
+    assert np.allclose(p2m[1:], p2[1])
+
+
+def _asym_mesh():
+    import trimesh
+
+    m = trimesh.creation.icosphere(subdivisions=5)
+    v = np.asarray(m.vertices) * np.array([45.0, 30.0, 18.0])
+    v[:, 2] += 0.01 * v[:, 0] ** 2 + 0.2 * v[:, 1]  # no symmetry left
+    return v.astype(np.float32), np.asarray(m.faces, np.int64)
+
+
+def test_epnp_ransac_recovers_pose_from_gt_code_maps(rng):
+    """One-to-one code map (each vertex its own code) rendered at a GT pose -> EPnP -> GT pose."""
+    from symnet.render import Renderer
+    from symnet.viz import vertex_of_pixels
+
+    v, f = _asym_mesh()
+    n = len(v)
+    tab = _table(np.arange(n), np.arange(n + 1), v, v, 16)
+    lk = code_lookup(tab)
+    r = Renderer(64, 64)
+    r.add_model(1, v, f)
+    for trial in range(3):
+        R = random_rotation(rng)
+        t = np.array([rng.uniform(-60, 60), rng.uniform(-40, 40), rng.uniform(400, 700)])
+        uv = project_points(v, K_FULL, R, t)
+        lo, hi = uv.min(0), uv.max(0)
+        centre, side = dzi_box(np.array([lo[0], lo[1], *(hi - lo)]), None)
+        S = 64
+        out = r.render([(1, R, t)], crop_camera(K_FULL, centre, side, S), width=S, height=S, modes=("tri", "mask"))
+        vidx = vertex_of_pixels(f, out.tri_id, out.bary)
+        mask = vidx >= 0
+        p2, p3 = correspondences_from_maps(mask, np.maximum(vidx, 0), lk, centre, side)
+        assert len(p2) > 300
+        ok, R_est, t_est, n_inl = solve_epnp_ransac(p2, p3, K_FULL)
+        assert ok and n_inl > 0.8 * len(p2)
+        assert rotation_angle_deg(R_est, R) < 1.5, trial
+        assert np.linalg.norm(t_est - t) < 5.0, trial  # mm at ~0.5 m
+        reproj = np.abs(project_points(v, K_FULL, R_est, t_est) - uv).max()
+        assert reproj < 2.0
+
+
+def test_epnp_ransac_reports_failure_on_too_few_points():
+    ok, R, t, n = solve_epnp_ransac(np.zeros((3, 2)), np.zeros((3, 3)), K_FULL)
+    assert not ok and n == 0 and np.allclose(R, np.eye(3))
+
+
+# --------------------------------------------------------------------------------------
+# predict end to end (a tiny synthetic dataset and an untrained tiny checkpoint)
+
+
+@pytest.fixture(scope="module")
+def tiny_run(tmp_path_factory):
+    pytest.importorskip("symnet.synth")
+    pytest.importorskip("symnet.train")
+    from symnet.encoding import encode_dataset
+    from symnet.synth import make_dataset
+    from symnet.train import train
+
+    root = tmp_path_factory.mktemp("infer")
+    data = make_dataset(root / "data", n_train=2, n_test=2, seed=0, width=160, height=120)
+    encode_dataset(data, bits=8, scheme="symcode", seed=0)
+    run = train(data, config="cpu_small", out_dir=root / "run", max_steps=1, seed=0, resume=False,
+                overrides=["model.bits=8", "model.input_size=64", "model.output_size=16",
+                           "model.backbone=resnet18", "model.backbone_layers=2", "train.batch_size=2",
+                           "data.pre_render=0", "train.log_every=1", "train.ckpt_every=1"])
+    return SimpleNamespace(data=data, ckpt=root / "run" / "checkpoints" / "last.pt", root=root, run=run)
+
+
+@pytest.mark.parametrize("solver", ["cpr", "epnp-ransac"])
+def test_predict_round_trip(tiny_run, solver):
+    from symnet.infer import gt_box_detections, predict
+
+    out = predict(tiny_run.ckpt, tiny_run.data, gt_boxes=True, out=tiny_run.root / f"res_{solver}.csv",
+                  solver=solver, progress=False)
+    ests = bop.load_results_csv(out)
+    split = bop.BopDataset(tiny_run.data).find_split("test")
+    dets = gt_box_detections(tiny_run.data, split)
+    assert len(ests) == len(dets) > 0
+    lines = out.read_text().strip().splitlines()
+    assert lines[0] == bop.RESULTS_HEADER
+    for line in lines[1:]:
+        parts = line.split(",")
+        assert len(parts[4].split()) == 9 and len(parts[5].split()) == 3
+    times: dict = {}
+    for e in ests:
+        assert np.allclose(e.R @ e.R.T, np.eye(3), atol=1e-5) and np.linalg.det(e.R) > 0
+        times.setdefault((e.scene_id, e.im_id), set()).add(e.time_s)
+        assert e.time_s > 0
+    assert all(len(s) == 1 for s in times.values())
+
+
+def test_predict_bad_inputs(tiny_run, tmp_path):
+    from symnet.infer import predict
+
+    split = bop.BopDataset(tiny_run.data).find_split("test")
+    ests = bop.load_results_csv(predict(tiny_run.ckpt, tiny_run.data, gt_boxes=True,
+                                        out=tmp_path / "r.csv", progress=False))
+    e = ests[0]
+    box = np.array([10.0, 10.0, 30.0, 30.0])
+    empty = tmp_path / "empty.json"
+    bop.save_detections(empty, [])
+    with pytest.raises(ValueError, match="empty"):
+        predict(tiny_run.ckpt, tiny_run.data, split=split, detections=empty, out=tmp_path / "x.csv")
+    missing = tmp_path / "missing.json"
+    bop.save_detections(missing, [bop.Detection(e.scene_id, 999, e.obj_id, box)])
+    with pytest.raises(bop.BopFormatError, match=f"scene {e.scene_id} image 999"):
+        predict(tiny_run.ckpt, tiny_run.data, split=split, detections=missing, out=tmp_path / "x.csv")
+    other = tmp_path / "other.json"
+    bop.save_detections(other, [bop.Detection(e.scene_id, e.im_id, 977, box)])
+    with pytest.raises(ValueError, match="knows objects"):
+        predict(tiny_run.ckpt, tiny_run.data, split=split, detections=other, out=tmp_path / "x.csv")
+    mixed = tmp_path / "mixed.json"
+    bop.save_detections(mixed, [bop.Detection(e.scene_id, e.im_id, 977, box, 0.5, 0.25),
+                                bop.Detection(e.scene_id, e.im_id, e.obj_id, box, 0.7, 0.25)])
+    with pytest.warns(UserWarning, match="977"):
+        out = predict(tiny_run.ckpt, tiny_run.data, split=split, detections=mixed, out=tmp_path / "m.csv",
+                      progress=False)
+    (row,) = bop.load_results_csv(out)
+    assert row.obj_id == e.obj_id and row.score == pytest.approx(0.7) and row.time_s > 0.25
