@@ -1,0 +1,648 @@
+"""Training data: per-instance zoomed-in crops of a BOP training split with their targets.
+
+:func:`build_train_data` indexes a split (``cfg.data.split``: ``train_pbr`` from BOP or
+``symnet synth``, or real ``train_*``), keeps instances of the run's objects whose visible
+fraction (``scene_gt_info.json``) is at least ``cfg.data.visib_fract_min``, and returns a
+:class:`TrainData` whose ``.dataset`` yields the sample dicts of docs/interfaces.md.
+
+Per sample (all randomness from ``np.random.default_rng((seed, epoch, index))``, so a sample
+is a function of the seed, the epoch and its index -- any worker count, any resume):
+
+1. Dynamic zoom-in (GDR-Net): a square box around ``bbox_visib`` jittered by
+   ``cfg.data.dzi_scale/dzi_shift`` and padded by ``dzi_pad`` (:func:`symnet.geometry.dzi_box`),
+   drawn anew for every sample; the image is resampled bilinearly to ``model.input_size``, the
+   labels by nearest neighbour to ``model.output_size`` (codes are never interpolated).
+2. Labels (``cfg.data.label_source``): ``cache`` reads ``symnet labels`` PNGs
+   (:mod:`symnet.labels`); ``render`` renders the code map of the instance alone directly at the
+   crop's intrinsics and output size, in the worker process (lazy GL context), with the visible
+   mask from the dataset's ``mask_visib`` or, when absent, from a depth pass of the whole scene;
+   ``auto`` uses the cache for images it holds (same code tables) and renders the others.
+3. ZebraPoseSAT (``cfg.data.sym_aware_labels``): the GT pose is replaced by the symmetric
+   equivalent whose *allocentric* rotation is closest to identity (Frobenius norm;
+   :func:`symnet.symmetry.closest_symmetric_pose_for_info`) -- allocentric because a crop's
+   appearance depends on it -- and the code map is rendered at that pose (the cache holds GT-pose
+   labels, so it serves only samples the mapping leaves unchanged).
+4. Background replacement (``background_aug``, for real images): pixels outside the visible mask
+   (soft alpha) are replaced by a procedural background (smooth colour field plus noise) or by a
+   random crop of another image of the split.
+5. Occlusion (``occlusion_aug`` = probability): another instance's visible pixels, cut out with
+   its visible mask, are pasted over the crop at a random place and scale; the visible mask
+   target loses the covered pixels (amodal mask and codes stay: they are amodal targets).
+6. Colour (``color_aug``): brightness, contrast, saturation, per-channel gain (white balance /
+   hue-ish), Gaussian blur, Gaussian noise, each with its own probability, vectorised numpy.
+
+Pre-render (``cfg.data.pre_render = N > 0``, for fast CPU training): N instances (a seeded
+draw, repeating the index when it is shorter) are cropped once, with their labels, into memory
+as *base crops* around the visible box large enough to hold every DZI box the jitter can draw
+(side ``2 (shift + pad (1 + scale) / 2) max(w, h)``), at about 2.1x the input / output size (never
+above the image's own resolution). Every epoch still draws a fresh DZI box and augmentation,
+resampled from the base crop, so pre-rendering changes where pixels come from, not what varies.
+The dataset's length is then N. Rendering for the pre-render runs in spawned processes, so the
+calling process never holds a GL context (fork DataLoader workers stay safe).
+
+DataLoader workers: on-the-fly rendering makes a GL context per worker; use
+``multiprocessing_context='spawn'`` (or forkserver) whenever the parent process has made one.
+Call ``dataset.set_epoch(e)`` every epoch (as with DistributedSampler), or index with
+``k >= len(dataset)``: index ``k`` is sample ``k % len`` of epoch ``k // len``.
+"""
+
+from __future__ import annotations
+
+import math
+import multiprocessing as mp
+import os
+from collections import OrderedDict
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from symnet import bop, geometry
+from symnet import labels as lbl
+from symnet.config import Config
+
+# --------------------------------------------------------------------------------------
+# Crops
+
+
+def nearest_crop(array: np.ndarray, center: np.ndarray, side: float, out_size: int,
+                 fill: int | float = 0) -> np.ndarray:
+    """Nearest-neighbour resampling of a square box of ``array`` (H, W[, C], any dtype) to
+    (out, out[, C]); same pixel-centre convention as :func:`symnet.geometry.crop_affine`
+    (crop pixel ``u`` samples image ``x = (u - (out - 1) / 2) * side / out + cx``); ``fill``
+    outside the array."""
+    k = float(side) / out_size
+    grid = (np.arange(out_size) - 0.5 * (out_size - 1)) * k
+    xs = np.floor(grid + float(center[0]) + 0.5).astype(np.int64)
+    ys = np.floor(grid + float(center[1]) + 0.5).astype(np.int64)
+    h, w = array.shape[:2]
+    vx = (xs >= 0) & (xs < w)
+    vy = (ys >= 0) & (ys < h)
+    out = array[np.clip(ys, 0, h - 1)[:, None], np.clip(xs, 0, w - 1)[None, :]]
+    outside = ~(vy[:, None] & vx[None, :])
+    if outside.any():
+        out[outside] = fill
+    return out
+
+
+def _linear_crop(image: np.ndarray, center: np.ndarray, side: float, out_size: int) -> np.ndarray:
+    return geometry.crop_image(image, center, side, out_size, "linear")
+
+
+def _box_in_base(center: np.ndarray, side: float, base_center: np.ndarray, base_side: float,
+                 base_size: int) -> tuple[np.ndarray, float]:
+    """A box (image px) expressed in the pixels of a base crop (centre, side, size)."""
+    A = geometry.crop_affine(base_center, base_side, base_size)
+    c = A[:, :2] @ np.asarray(center, np.float64) + A[:, 2]
+    return c, float(side) * base_size / base_side
+
+
+# --------------------------------------------------------------------------------------
+# Augmentation (numpy, float32 HWC in [0, 1])
+
+
+def color_augment(img: np.ndarray, rng: np.random.Generator) -> np.ndarray:
+    """Brightness, contrast, saturation, channel gains, blur, noise; (H, W, 3) float32 [0, 1]."""
+    import cv2
+
+    if rng.random() < 0.8:
+        img = img * np.float32(rng.uniform(0.6, 1.4))
+    if rng.random() < 0.8:
+        m = img.mean()
+        img = (img - m) * np.float32(rng.uniform(0.6, 1.4)) + m
+    if rng.random() < 0.5:
+        grey = img.mean(axis=2, keepdims=True)
+        img = grey + (img - grey) * np.float32(rng.uniform(0.0, 2.0))
+    if rng.random() < 0.5:
+        img = img * rng.uniform(0.9, 1.1, size=3).astype(np.float32)
+    if rng.random() < 0.3:
+        img = cv2.GaussianBlur(np.ascontiguousarray(img, dtype=np.float32), (0, 0), float(rng.uniform(0.3, 1.2)))
+    if rng.random() < 0.5:
+        img = img + rng.standard_normal(img.shape, dtype=np.float32) * np.float32(rng.uniform(0.0, 0.04))
+    return np.clip(img, 0.0, 1.0).astype(np.float32, copy=False)
+
+
+def procedural_background(size: int, rng: np.random.Generator) -> np.ndarray:
+    """(size, size, 3) float32 [0, 1]: a smooth random colour field plus fine noise."""
+    import cv2
+
+    g = int(rng.integers(2, 9))
+    low = rng.random((g, g, 3)).astype(np.float32)
+    bg = cv2.resize(low, (size, size), interpolation=cv2.INTER_CUBIC)
+    bg = bg + rng.standard_normal((size, size, 3), dtype=np.float32) * np.float32(rng.uniform(0.0, 0.08))
+    return np.clip(bg, 0.0, 1.0)
+
+
+# --------------------------------------------------------------------------------------
+# Index
+
+
+@dataclass
+class _Index:
+    """One row per usable instance. Arrays: scene_id, im_id, gt_id, obj_id, obj_index (n,) int64;
+    R (n,3,3), t_mm (n,3), K (n,3,3) float64; bbox_visib (n,4) float64 [x, y, w, h];
+    visib_fract (n,) float64; image (n,) int64 row of ``images``."""
+
+    scene_id: np.ndarray
+    im_id: np.ndarray
+    gt_id: np.ndarray
+    obj_id: np.ndarray
+    obj_index: np.ndarray
+    R: np.ndarray
+    t_mm: np.ndarray
+    K: np.ndarray
+    bbox_visib: np.ndarray
+    visib_fract: np.ndarray
+    image: np.ndarray
+    images: list = field(default_factory=list)  # [(scene_id, im_id, [(obj_id, R, t), ...], has_masks)]
+
+    def __len__(self) -> int:
+        return len(self.obj_id)
+
+
+def build_index(dataset_dir: Path, split: str, obj_ids: list[int], visib_fract_min: float) -> _Index:
+    ds = bop.BopDataset(dataset_dir)
+    obj_pos = {o: i for i, o in enumerate(obj_ids)}
+    rows: dict[str, list] = {k: [] for k in ("scene_id", "im_id", "gt_id", "obj_id", "obj_index", "R",
+                                             "t_mm", "K", "bbox_visib", "visib_fract", "image")}
+    images = []
+    for scene_id in ds.scene_ids(split):
+        sdir = ds.scene_dir(split, scene_id)
+        if not (sdir / "scene_gt.json").is_file():
+            continue
+        gts = ds.scene_gt(split, scene_id)
+        infos = ds.scene_gt_info(split, scene_id)
+        cams = ds.scene_camera(split, scene_id)
+        has_masks = (sdir / "mask_visib").is_dir()
+        for im_id in sorted(gts):
+            gt = gts[im_id]
+            info = infos.get(im_id)
+            if info is None or len(info) != len(gt):
+                raise bop.BopFormatError(f"{sdir / 'scene_gt_info.json'}: image {im_id}: expected {len(gt)} "
+                                         f"entries like scene_gt.json, got {0 if info is None else len(info)}")
+            if im_id not in cams:
+                raise bop.BopFormatError(f"{sdir / 'scene_camera.json'}: no camera for image {im_id}")
+            img_row = len(images)
+            images.append((scene_id, im_id, [(g["obj_id"], g["cam_R_m2c"], g["cam_t_m2c"]) for g in gt], has_masks))
+            for gt_id, (g, inf) in enumerate(zip(gt, info)):
+                if g["obj_id"] not in obj_pos or float(inf["visib_fract"]) < visib_fract_min:
+                    continue
+                box = np.asarray(inf.get("bbox_visib", [-1, -1, -1, -1]), np.float64)
+                if box[2] <= 0 or box[3] <= 0:
+                    continue
+                for k, v in (("scene_id", scene_id), ("im_id", im_id), ("gt_id", gt_id), ("obj_id", g["obj_id"]),
+                             ("obj_index", obj_pos[g["obj_id"]]), ("R", g["cam_R_m2c"]), ("t_mm", g["cam_t_m2c"]),
+                             ("K", cams[im_id]["cam_K"]), ("bbox_visib", box),
+                             ("visib_fract", float(inf["visib_fract"])), ("image", img_row)):
+                    rows[k].append(v)
+    if not rows["obj_id"]:
+        raise ValueError(f"{dataset_dir / split}: no training instance of objects {obj_ids} with visib_fract >= "
+                         f"{visib_fract_min}")
+    arr = {k: np.asarray(v, dtype=np.int64 if k in ("scene_id", "im_id", "gt_id", "obj_id", "obj_index", "image")
+                         else np.float64) for k, v in rows.items()}
+    return _Index(**arr, images=images)
+
+
+# --------------------------------------------------------------------------------------
+# Dataset
+
+
+class _LRU:
+    """A tiny byte-budgeted LRU cache of arrays (decoded images) per process."""
+
+    def __init__(self, max_bytes: int):
+        self.max_bytes = max_bytes
+        self.items: OrderedDict = OrderedDict()
+        self.bytes = 0
+
+    def get(self, key):
+        v = self.items.get(key)
+        if v is not None:
+            self.items.move_to_end(key)
+        return v
+
+    def put(self, key, value) -> None:
+        nb = getattr(value, "nbytes", 0)
+        if nb > self.max_bytes:
+            return
+        self.items[key] = value
+        self.bytes += nb
+        while self.bytes > self.max_bytes:
+            _, old = self.items.popitem(last=False)
+            self.bytes -= getattr(old, "nbytes", 0)
+
+
+@dataclass
+class _Labels:
+    code: np.ndarray  # (S, S) int64, -1 = no code
+    amodal: np.ndarray  # (S, S) bool
+    visib: np.ndarray  # (S, S) bool
+
+
+class TrainDataset(torch.utils.data.Dataset):
+    """Samples of docs/interfaces.md "A training sample"; see the module docstring."""
+
+    def __init__(self, root: Path, split: str, index: _Index, tables: dict, objects: dict,
+                 obj_ids: list[int], cfg: Config, cache_dir: Path | None, table_bits: int):
+        self.root, self.split, self.index = Path(root), split, index
+        self.tables, self.objects, self.obj_ids = tables, objects, obj_ids
+        self.cfg = cfg
+        self.cache_dir = cache_dir  # None: no usable cache
+        self.table_bits = int(table_bits)
+        self.bits = int(cfg.model.bits)
+        if self.bits > self.table_bits:
+            raise ValueError(f"model.bits = {self.bits} but the code tables have {self.table_bits} bits; "
+                             f"re-run `symnet encode --bits {self.bits}` or lower model.bits")
+        self.s_in, self.s_out = int(cfg.model.input_size), int(cfg.model.output_size)
+        self.seed = int(cfg.train.seed)
+        self.epoch = 0
+        self.ds = bop.BopDataset(root)
+        self._fingerprint = lbl.tables_fingerprint(tables)
+        self._mem = None  # pre-rendered base crops
+        self._mem_rows: np.ndarray | None = None
+        self._init_process_state()
+
+    # ---- process-local state (never pickled) --------------------------------------------
+
+    def _init_process_state(self) -> None:
+        self._renderer = None
+        self._images = _LRU(int(os.environ.get("SYMNET_IMAGE_CACHE_MB", "256")) << 20)
+        self._markers: OrderedDict = OrderedDict()
+        self._occluders = None
+
+    def __getstate__(self):
+        d = dict(self.__dict__)
+        for k in ("_renderer", "_images", "_markers", "_occluders"):
+            d.pop(k, None)
+        return d
+
+    def __setstate__(self, d):
+        self.__dict__.update(d)
+        self._init_process_state()
+
+    def set_epoch(self, epoch: int) -> None:
+        self.epoch = int(epoch)
+
+    def __len__(self) -> int:
+        return len(self._mem_rows) if self._mem_rows is not None else len(self.index)
+
+    # ---- sources -------------------------------------------------------------------------
+
+    def _image(self, row: int) -> np.ndarray:
+        """(H, W, 3) uint8 RGB of the image of index row ``row``."""
+        import cv2
+
+        key = (int(self.index.scene_id[row]), int(self.index.im_id[row]))
+        img = self._images.get(key)
+        if img is None:
+            path = self.ds.rgb_path(self.split, *key)
+            bgr = cv2.imread(str(path), cv2.IMREAD_COLOR)
+            if bgr is None:
+                raise bop.BopFormatError(f"{path}: image does not load")
+            img = cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB)
+            self._images.put(key, img)
+        return img
+
+    def _renderer_get(self):
+        if self._renderer is None:
+            from symnet.render import Renderer
+
+            self._renderer = Renderer(self.s_out, self.s_out, max_fbos=8)
+        return self._renderer
+
+    def _marker(self, scene_id: int, im_id: int) -> dict | None:
+        key = (scene_id, im_id)
+        if key in self._markers:
+            return self._markers[key]
+        m = lbl.read_marker(self.cache_dir, scene_id, im_id) if self.cache_dir is not None else None
+        if m is not None and m.get("fingerprint") != self._fingerprint:
+            m = None
+        self._markers[key] = m
+        if len(self._markers) > 4096:
+            self._markers.popitem(last=False)
+        return m
+
+    def _cached_window(self, row: int):
+        """(code (h, w) int64, mask bits (h, w) uint8, (x0, y0)) from the cache, or None."""
+        if self.cache_dir is None:
+            return None
+        sid, iid, gid = (int(self.index.scene_id[row]), int(self.index.im_id[row]), int(self.index.gt_id[row]))
+        m = self._marker(sid, iid)
+        if m is None:
+            if self.cfg.data.label_source == "cache":
+                raise FileNotFoundError(f"{self.cache_dir}: no cached labels for scene {sid} image {iid}; "
+                                        f"run `symnet labels {self.root} --split {self.split}`")
+            return None
+        rec = next((r for r in m["instances"] if r["gt_id"] == gid), None)
+        if rec is None:
+            return None
+        code, mask = lbl.read_cached_instance(self.cache_dir, sid, iid, gid, self.table_bits)
+        return code, mask, (rec["window"][0], rec["window"][1])
+
+    def _occluder_meshes(self) -> dict:
+        if self._occluders is None:
+            models = bop.load_object_models(self.ds.models_dir())
+            self._occluders = {i: (m.vertices, m.faces) for i, m in models.items() if i not in self.tables}
+        return self._occluders
+
+    def _labels(self, row: int, center: np.ndarray, side: float, size: int, R: np.ndarray,
+                t: np.ndarray, mapped: bool) -> _Labels:
+        """Labels of index row ``row`` in the box (centre, side) at ``size`` px, for pose (R, t)."""
+        if self._mem is not None:
+            j = self._mem_pos[row]
+            c, s = _box_in_base(center, side, self._mem["center"][j], self._mem["side"][j], self._mem["lab_size"][j])
+            code = nearest_crop(self._mem["code"][j], c, s, size, -1).astype(np.int64)
+            mask = nearest_crop(self._mem["mask"][j], c, s, size, 0)
+            return _Labels(code, (mask & lbl.MASK_BIT_AMODAL) > 0, (mask & lbl.MASK_BIT_VISIB) > 0)
+        cached = None if mapped else self._cached_window(row)
+        if cached is not None:
+            code_w, mask_w, (x0, y0) = cached
+            c = np.asarray(center, np.float64) - (x0, y0)
+            code = nearest_crop(code_w, c, side, size, -1)
+            mask = nearest_crop(mask_w, c, side, size, 0)
+            return _Labels(code, (mask & lbl.MASK_BIT_AMODAL) > 0, (mask & lbl.MASK_BIT_VISIB) > 0)
+        if self.cfg.data.label_source == "cache" and not mapped:
+            raise FileNotFoundError(f"{self.root}: no cached labels for row {row}; run `symnet labels`")
+        return self._render_labels(row, center, side, size, R, t)
+
+    def _render_labels(self, row: int, center, side, size, R, t) -> _Labels:
+        scene_id, im_id, insts, has_masks = self.index.images[int(self.index.image[row])]
+        gt_id = int(self.index.gt_id[row])
+        K_crop = geometry.crop_camera(self.index.K[row], center, side, size)
+        instances = list(insts)
+        instances[gt_id] = (instances[gt_id][0], R, t)
+        vis_path = self.ds.mask_visib_path(self.split, scene_id, im_id, gt_id)
+        use_ds_mask = has_masks and vis_path.is_file()
+        occ = {}
+        if not use_ds_mask and any(o not in self.tables for o, _, _ in instances):
+            occ = self._occluder_meshes()
+        w = lbl.render_windows(self._renderer_get(), self.tables, instances, K_crop, size, size,
+                               targets=[gt_id], visib=not use_ds_mask, occluder_meshes=occ, full=True)[0]
+        if use_ds_mask:
+            vis = nearest_crop(bop.load_mask(vis_path), center, side, size, False)
+        else:
+            vis = w["visib"]
+        return _Labels(w["code"], w["amodal"], vis)
+
+    def _visib_alpha(self, row: int, center, side, size: int, labels_out: _Labels | None) -> np.ndarray:
+        """(size, size) float32 soft visible mask of row ``row`` in the box, for compositing."""
+        import cv2
+
+        if self._mem is not None:
+            j = self._mem_pos[row]
+            c, s = _box_in_base(center, side, self._mem["center"][j], self._mem["side"][j], self._mem["lab_size"][j])
+            vis = ((self._mem["mask"][j] & lbl.MASK_BIT_VISIB) > 0).astype(np.float32)
+            return _linear_crop(vis, c, s, size)
+        cached = self._cached_window(row)
+        if cached is not None:
+            _, mask_w, (x0, y0) = cached
+            vis = ((mask_w & lbl.MASK_BIT_VISIB) > 0).astype(np.float32)
+            return _linear_crop(vis, np.asarray(center, np.float64) - (x0, y0), side, size)
+        scene_id, im_id, _, has_masks = self.index.images[int(self.index.image[row])]
+        p = self.ds.mask_visib_path(self.split, scene_id, im_id, int(self.index.gt_id[row]))
+        if has_masks and p.is_file():
+            return _linear_crop(bop.load_mask(p).astype(np.float32), center, side, size)
+        if labels_out is None:
+            labels_out = self._render_labels(row, center, side, self.s_out, self.index.R[row], self.index.t_mm[row])
+        return cv2.resize(labels_out.visib.astype(np.float32), (size, size), interpolation=cv2.INTER_LINEAR)
+
+    def _image_crop(self, row: int, center, side, size: int) -> np.ndarray:
+        """(size, size, 3) float32 [0, 1] bilinear crop of the image of row ``row``."""
+        if self._mem is not None:
+            j = self._mem_pos[row]
+            c, s = _box_in_base(center, side, self._mem["center"][j], self._mem["side"][j], self._mem["img_size"][j])
+            crop = _linear_crop(self._mem["image"][j], c, s, size)
+        else:
+            crop = _linear_crop(self._image(row), center, side, size)
+        return crop.astype(np.float32) * np.float32(1.0 / 255.0)
+
+    # ---- pose ----------------------------------------------------------------------------
+
+    def _pose(self, row: int) -> tuple[np.ndarray, np.ndarray, bool]:
+        """GT pose of a row, ZebraPoseSAT-mapped when configured: (R, t_mm, changed)."""
+        R, t = self.index.R[row], self.index.t_mm[row]
+        if not self.cfg.data.sym_aware_labels:
+            return R, t, False
+        obj = self.objects[int(self.index.obj_id[row])]
+        if obj.symmetry_type == "none":
+            return R, t, False
+        from symnet.symmetry import closest_symmetric_pose_for_info
+
+        R_allo = geometry.ego_to_allo_np(R, t)
+        R_allo_m, t0 = closest_symmetric_pose_for_info(R_allo, np.zeros(3), obj.info)
+        S_R = R_allo.T @ R_allo_m  # the chosen symmetry, model frame
+        S_t = R_allo.T @ t0
+        R_m, t_m = R @ S_R, R @ S_t + t
+        changed = not (np.allclose(S_R, np.eye(3), atol=1e-9) and np.allclose(S_t, 0, atol=1e-9))
+        return R_m, t_m, changed
+
+    # ---- augmentation ----------------------------------------------------------------------
+
+    def _rows(self) -> np.ndarray:
+        return self._mem_rows if self._mem_rows is not None else np.arange(len(self.index))
+
+    def _background(self, size: int, rng: np.random.Generator) -> np.ndarray:
+        if rng.random() < 0.5 or self._mem is not None:
+            return procedural_background(size, rng)
+        row = int(rng.choice(self._rows()))
+        img = self._image(row)
+        h, w = img.shape[:2]
+        side = float(rng.uniform(0.2, 0.6)) * min(h, w)
+        c = np.array([rng.uniform(side / 2, w - side / 2), rng.uniform(side / 2, h - side / 2)])
+        return _linear_crop(img, c, side, size).astype(np.float32) / 255.0
+
+    def _occlude(self, img: np.ndarray, row: int, side: float, rng: np.random.Generator) -> np.ndarray:
+        """Paste another instance over ``img`` (in place); returns its (S_in, S_in) bool coverage."""
+        rows = self._rows()
+        other = int(rng.choice(rows))
+        x, y, w, h = self.index.bbox_visib[other]
+        o_side = max(w, h) * 1.05
+        o_center = np.array([x + w / 2, y + h / 2])
+        size = int(np.clip(o_side * self.s_in / side * rng.uniform(0.7, 1.2), 0.2 * self.s_in, 0.8 * self.s_in))
+        patch = self._image_crop(other, o_center, o_side, size)
+        alpha = self._visib_alpha(other, o_center, o_side, size, None)
+        # place the patch so that its centre falls inside the middle 80% of the crop
+        cx, cy = (rng.uniform(0.1, 0.9, size=2) * self.s_in - size / 2).astype(int)
+        x0, y0 = max(cx, 0), max(cy, 0)
+        x1, y1 = min(cx + size, self.s_in), min(cy + size, self.s_in)
+        cover = np.zeros((self.s_in, self.s_in), np.float32)
+        if x1 <= x0 or y1 <= y0:
+            return cover > 0.5
+        a = alpha[y0 - cy:y1 - cy, x0 - cx:x1 - cx, None]
+        img[y0:y1, x0:x1] = a * patch[y0 - cy:y1 - cy, x0 - cx:x1 - cx] + (1 - a) * img[y0:y1, x0:x1]
+        cover[y0:y1, x0:x1] = a[..., 0]
+        return cover > 0.5
+
+    # ---- sample ----------------------------------------------------------------------------
+
+    def __getitem__(self, k: int) -> dict:
+        import cv2
+
+        n = len(self)
+        i, epoch = int(k) % n, self.epoch + int(k) // n
+        row = int(self._mem_rows[i]) if self._mem_rows is not None else i
+        rng = np.random.default_rng((self.seed, epoch, i))
+        d = self.cfg.data
+        R, t, mapped = self._pose(row)
+        center, side = geometry.dzi_box(self.index.bbox_visib[row], rng, d.dzi_scale, d.dzi_shift, d.dzi_pad)
+        img = self._image_crop(row, center, side, self.s_in)
+        labels = self._labels(row, center, side, self.s_out, R, t, mapped)
+        if d.background_aug:
+            alpha = self._visib_alpha(row, center, side, self.s_in, labels)[..., None]
+            img = alpha * img + (1.0 - alpha) * self._background(self.s_in, rng)
+        visib = labels.visib
+        if d.occlusion_aug > 0 and rng.random() < d.occlusion_aug:
+            cover = self._occlude(img, row, side, rng)
+            cover_out = cv2.resize(cover.astype(np.float32), (self.s_out, self.s_out),
+                                   interpolation=cv2.INTER_AREA) > 0.5
+            visib = visib & ~cover_out
+        if d.color_aug:
+            img = color_augment(img, rng)
+        return self._sample(row, img, labels, visib, R, t, center, side)
+
+    def _sample(self, row, img, labels: _Labels, visib, R, t, center, side) -> dict:
+        code = labels.code
+        has = code >= 0
+        prefix = np.where(has, code, 0) >> (self.table_bits - self.bits)
+        shifts = np.arange(self.bits - 1, -1, -1, dtype=np.int64)
+        bits = ((prefix[None] >> shifts[:, None, None]) & 1) * has[None]
+        K = torch.as_tensor(self.index.K[row], dtype=torch.float32)
+        t_t = torch.as_tensor(t, dtype=torch.float32)
+        R_t = torch.as_tensor(R, dtype=torch.float32)
+        c_t = torch.as_tensor(center, dtype=torch.float32)
+        s_t = torch.tensor(side, dtype=torch.float32)
+        site = geometry.site_encode(t_t.double(), K.double(), c_t.double(), s_t.double(), self.s_out).float()
+        R_allo = torch.as_tensor(geometry.ego_to_allo_np(R, t), dtype=torch.float32)
+        return {
+            "image": torch.from_numpy(np.ascontiguousarray(img.transpose(2, 0, 1), dtype=np.float32)),
+            "obj_index": torch.tensor(int(self.index.obj_index[row]), dtype=torch.int64),
+            "obj_id": torch.tensor(int(self.index.obj_id[row]), dtype=torch.int64),
+            "mask_visib": torch.from_numpy(visib.astype(np.float32)),
+            "mask_amodal": torch.from_numpy(labels.amodal.astype(np.float32)),
+            "code_bits": torch.from_numpy(bits.astype(np.float32)),
+            "R": R_t, "R_allo": R_allo, "t_mm": t_t, "site": site,
+            "box_center": c_t, "box_size": s_t, "K": K,
+        }
+
+    # ---- pre-render ------------------------------------------------------------------------
+
+    def base_box(self, row: int) -> tuple[np.ndarray, float, int, int]:
+        """Base crop of a row: (centre (2,) px, side px, image size px, label size px) holding
+        every DZI box the configured jitter can draw."""
+        d = self.cfg.data
+        x, y, w, h = self.index.bbox_visib[row]
+        m = max(w, h)
+        side = 2.0 * (d.dzi_shift * m + 0.5 * m * d.dzi_pad * (1 + d.dzi_scale)) * 1.02 + 2.0
+        min_side = max(m * d.dzi_pad * (1 - d.dzi_scale), 1.0)
+        img_size = int(math.ceil(min(self.s_in * side / min_side, side + 1)))
+        lab_size = int(math.ceil(min(self.s_out * side / min_side, side + 1)))
+        return np.array([x + w / 2, y + h / 2]), float(side), max(img_size, 8), max(lab_size, 8)
+
+    def base_crop(self, row: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """(image (Si, Si, 3) uint8, code (Sl, Sl) int32, mask bits (Sl, Sl) uint8) of a row."""
+        c, s, si, sl = self.base_box(row)
+        img = _linear_crop(self._image(row), c, s, si)
+        R, t, mapped = self._pose(row)
+        lab = self._labels(row, c, s, sl, R, t, mapped)
+        mask = (lab.amodal * lbl.MASK_BIT_AMODAL + lab.visib * lbl.MASK_BIT_VISIB).astype(np.uint8)
+        return img, lab.code.astype(np.int32), mask
+
+    def pre_render(self, n: int, workers: int = 1, progress: bool = True) -> None:
+        """Crop ``n`` instances (seeded draw) with their labels into memory; see module docstring."""
+        from tqdm import tqdm
+
+        rng = np.random.default_rng((self.seed, 7919))
+        reps = int(math.ceil(n / len(self.index)))
+        rows = np.concatenate([rng.permutation(len(self.index)) for _ in range(reps)])[:n]
+        uniq = np.unique(rows)
+        needs_gl = self.cache_dir is None or self.cfg.data.sym_aware_labels or self.cfg.data.label_source == "render"
+        bar = tqdm(total=len(uniq), desc="pre-render", unit="crop", disable=not progress)
+        results = {}
+        if needs_gl:
+            # render in spawned processes: this process must stay free of GL contexts
+            ctx = mp.get_context("spawn")
+            chunks = np.array_split(uniq, max(1, min(len(uniq), 4 * max(1, workers))))
+            with ctx.Pool(max(1, workers)) as pool:
+                for part in pool.imap(_base_crops_worker, [(self, c.tolist()) for c in chunks]):
+                    results.update(part)
+                    bar.update(len(part))
+        else:
+            for r in uniq:
+                results[int(r)] = self.base_crop(int(r))
+                bar.update(1)
+        bar.close()
+        self._mem_pos = {int(r): j for j, r in enumerate(uniq)}
+        boxes = [self.base_box(int(r)) for r in uniq]
+        self._mem = {"image": [results[int(r)][0] for r in uniq], "code": [results[int(r)][1] for r in uniq],
+                     "mask": [results[int(r)][2] for r in uniq], "center": [b[0] for b in boxes],
+                     "side": [b[1] for b in boxes], "img_size": [b[2] for b in boxes],
+                     "lab_size": [b[3] for b in boxes]}
+        self._mem_rows = rows
+        self._images = _LRU(0)
+
+
+def _base_crops_worker(args) -> dict:
+    dataset, rows = args
+    return {int(r): dataset.base_crop(int(r)) for r in rows}
+
+
+# --------------------------------------------------------------------------------------
+# Entry point
+
+
+@dataclass
+class TrainData:
+    """What training needs: ``dataset`` (torch Dataset of sample dicts), ``obj_ids`` (the run's
+    objects, the order of ``obj_index``), ``objects`` ({obj_id: bop.ObjectModel} of the dataset's
+    models), ``code_dir``, ``tables`` ({obj_id: CodeTable}), ``scheme``, ``bits`` (of the tables)."""
+
+    dataset: TrainDataset
+    obj_ids: list[int]
+    objects: dict
+    code_dir: Path
+    tables: dict
+    scheme: str = "symcode"
+    bits: int = 16
+    label_cache: Path | None = None
+
+
+def build_train_data(dataset_dir: str | os.PathLike, cfg: Config, *, progress: bool = True) -> TrainData:
+    """Index ``cfg.data.split`` of a BOP dataset and build the training dataset (module docstring).
+
+    Raises FileNotFoundError when the code tables are missing (telling the user to run
+    ``symnet encode``) and ValueError for unusable settings.
+    """
+    root = Path(dataset_dir)
+    d = cfg.data
+    if d.label_source not in ("auto", "cache", "render"):
+        raise ValueError(f"data.label_source must be auto, cache or render, got {d.label_source!r}")
+    code_dir = Path(d.code_dir) if d.code_dir else lbl.default_code_dir(root, d.scheme)
+    tables = lbl.load_code_tables(code_dir, d.obj_ids, dataset_dir=root, scheme=d.scheme)
+    obj_ids = sorted(tables)
+    bits = {int(t.bits) for t in tables.values()}
+    if len(bits) != 1:
+        raise ValueError(f"{code_dir}: code tables disagree on the number of bits ({sorted(bits)})")
+    table_bits = bits.pop()
+    objects = bop.load_object_models(bop.find_models_dir(root), obj_ids)
+    index = build_index(root, d.split, obj_ids, float(d.visib_fract_min))
+    cache_dir = None
+    fingerprint = lbl.tables_fingerprint(tables)
+    if d.label_source in ("auto", "cache"):
+        cand = lbl.labels_dir(root, d.split, d.scheme)
+        info = lbl.read_labels_info(cand)
+        if info is not None and info.get("fingerprint") == fingerprint:
+            cache_dir = cand
+        elif d.label_source == "cache":
+            why = "is missing" if info is None else "was made from other code tables"
+            raise FileNotFoundError(f"{cand}: the label cache {why}; run `symnet labels {root} --split {d.split} "
+                                    f"--scheme {d.scheme}` (or set data.label_source=auto)")
+    dataset = TrainDataset(root, d.split, index, tables, objects, obj_ids, cfg, cache_dir, table_bits)
+    if d.pre_render > 0:
+        dataset.pre_render(int(d.pre_render), workers=max(1, int(d.num_workers)), progress=progress)
+    return TrainData(dataset=dataset, obj_ids=obj_ids, objects=objects, code_dir=code_dir, tables=tables,
+                     scheme=d.scheme, bits=table_bits, label_cache=cache_dir)
+
+
+__all__ = ["TrainData", "TrainDataset", "build_train_data", "build_index", "nearest_crop",
+           "color_augment", "procedural_background"]

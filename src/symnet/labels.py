@@ -1,0 +1,529 @@
+"""Training labels: visible mask, amodal mask and code map per instance, rendered or cached.
+
+Code map rule: a pixel covered by a face of the (densified) code-table mesh takes the code of
+the face vertex with the largest barycentric weight at the pixel centre; codes are never
+interpolated. Each instance is rendered alone, so pixels hidden by other instances still get
+a code (the amodal code map). The visible mask is the amodal mask minus pixels where another
+instance is nearer (scene depth pass), or the dataset's ``mask_visib`` when it has one.
+
+Rendering "for a crop": pass the crop intrinsics (:func:`symnet.geometry.crop_camera`) and the
+crop size as ``K, width, height``.
+
+Cache layout (``symnet labels``; :func:`cache_labels`), per split:
+
+``DATASET/labels_<scheme>/SPLIT/labels_info.json``  format version, scheme, bits, code_dir and
+a fingerprint of the code tables (a cache made from other tables is redone, never mixed).
+
+``DATASET/labels_<scheme>/SPLIT/SCENE/`` (SCENE = 6 digits), per GT instance ``IM_GT``
+(``IM``, ``GT`` 6 digits, ``GT`` = index in ``scene_gt.json``):
+
+- ``IM_GT_code.png`` uint16 PNG: the low 16 bits of the code of each pixel of the instance's
+  *window* (a rectangle of the image holding its whole silhouette, see below); 65535 where the
+  instance has no code. Since 65535 is also a valid code when d = 16, validity is bit 2 of the
+  mask PNG, not the value.
+- ``IM_GT_codehi.png`` uint16 PNG, only when d > 16: ``code >> 16`` (0 where no code).
+- ``IM_GT_mask.png`` uint8 PNG over the same window: bit 0 amodal mask, bit 1 visible mask
+  (from the dataset's ``mask``/``mask_visib`` when present, else rendered), bit 2 "has a code"
+  (the rendered amodal mask of the code-table mesh).
+- ``IM.json``: the per-image done marker, written last: ``{"fingerprint", "instances":
+  [{"gt_id", "obj_id", "window": [x0, y0, w, h], "px_amodal", "px_visib", "mask_source"}]}``;
+  instances whose object has no code table are left out.
+
+Window: the pixel box of the instance's projected mesh vertices (and of the dataset mask),
+grown by 2 px and rounded up to a multiple of 32 px (few framebuffer sizes), inside the image.
+A pixel ``(row i, col j)`` of a window is image pixel ``(y0 + i, x0 + j)``.
+
+Every file is written atomically (temporary file + rename) and the marker last, so a killed
+run leaves only complete files; the next run skips images that have a marker with the same
+fingerprint and redoes the rest, byte for byte the same.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import multiprocessing as mp
+import os
+from collections.abc import Sequence
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from symnet import bop
+
+LABELS_FORMAT = 1
+NO_CODE_PNG = 65535  # value of code PNG pixels without a code (validity: mask bit 2)
+MASK_BIT_AMODAL, MASK_BIT_VISIB, MASK_BIT_CODE = 1, 2, 4
+WINDOW_MARGIN_PX = 2
+WINDOW_QUANTUM_PX = 32
+_LABEL_KEY_BASE = 1 << 40  # renderer keys of code-table meshes, apart from callers' own keys
+
+
+@dataclass
+class InstanceLabels:
+    """Labels of one instance in one image (or crop).
+
+    visib_mask (H, W) bool: visible pixels (None when not requested); amodal_mask (H, W) bool:
+    full silhouette; code_map (H, W) int64: code of each amodal pixel, -1 outside.
+    """
+
+    obj_id: int
+    visib_mask: np.ndarray | None
+    amodal_mask: np.ndarray
+    code_map: np.ndarray
+
+
+# --------------------------------------------------------------------------------------
+# Code tables
+
+
+def default_code_dir(dataset_dir: str | os.PathLike, scheme: str = "symcode") -> Path:
+    return Path(dataset_dir) / scheme
+
+
+def load_code_tables(code_dir: str | os.PathLike, obj_ids: Sequence[int] | None = None, *,
+                     dataset_dir: str | os.PathLike | None = None, scheme: str = "symcode") -> dict:
+    """``{obj_id: CodeTable}`` from ``code_dir/obj_XXXXXX.npz`` (all of them unless ``obj_ids``).
+
+    A missing folder or table raises FileNotFoundError telling the user to run ``symnet encode``.
+    """
+    code_dir = Path(code_dir)
+    ds = dataset_dir if dataset_dir is not None else code_dir.parent
+    hint = f"run `symnet encode {ds} --scheme {scheme}` first (it writes {code_dir}/obj_XXXXXX.npz)"
+    paths = sorted(code_dir.glob("obj_*.npz")) if code_dir.is_dir() else []
+    if not paths:
+        raise FileNotFoundError(f"{code_dir}: no code tables (obj_XXXXXX.npz); {hint}")
+    from symnet.encoding import load_code_table
+
+    found = {int(p.stem.split("_")[1]): p for p in paths}
+    ids = sorted(found) if obj_ids is None else [int(i) for i in obj_ids]
+    missing = [i for i in ids if i not in found]
+    if missing:
+        raise FileNotFoundError(f"{code_dir}: no code table for objects {missing}; {hint}")
+    return {i: load_code_table(found[i]) for i in ids}
+
+
+def tables_fingerprint(tables: dict) -> str:
+    """Hex digest of the code tables (object ids, bits, meshes, codes): tells caches apart."""
+    h = hashlib.blake2b(digest_size=12)
+    for obj_id in sorted(tables):
+        t = tables[obj_id]
+        h.update(f"{obj_id}:{int(t.bits)}:{np.asarray(t.faces).shape}".encode())
+        h.update(np.ascontiguousarray(t.codes, dtype=np.uint32).tobytes())
+        h.update(np.ascontiguousarray(t.vertices, dtype=np.float32).tobytes())
+    return h.hexdigest()
+
+
+_MESH_KEYS: dict[int, tuple[object, int]] = {}  # id(table) -> (table, renderer key)
+
+
+def _mesh_key(renderer, table) -> int:
+    """Renderer key of a code-table mesh (added on first use; keyed by the mesh's content)."""
+    hit = _MESH_KEYS.get(id(table))
+    if hit is None or hit[0] is not table:
+        v = np.ascontiguousarray(table.vertices, dtype=np.float32)
+        f = np.ascontiguousarray(table.faces, dtype=np.int64)
+        digest = hashlib.blake2b(v.tobytes() + f.tobytes(), digest_size=5).digest()
+        hit = (table, _LABEL_KEY_BASE + int.from_bytes(digest, "little"))
+        _MESH_KEYS[id(table)] = hit
+    key = hit[1]
+    if not renderer.has_model(key):
+        renderer.add_model(key, table.vertices, table.faces)
+    return key
+
+
+def _occluder_key(renderer, obj_id: int, mesh) -> int:
+    """Renderer key of a plain mesh ``(vertices, faces)`` used only to occlude."""
+    key = _LABEL_KEY_BASE - 1 - int(obj_id)
+    if not renderer.has_model(key):
+        renderer.add_model(key, mesh[0], mesh[1])
+    return key
+
+
+# --------------------------------------------------------------------------------------
+# Rendering
+
+
+def codes_from_tri(table, tri_id: np.ndarray, bary: np.ndarray) -> np.ndarray:
+    """(H, W) int64 code map from face ids (H, W) int32 (-1 = none) and barycentrics (H, W, 3):
+    each covered pixel takes the code of its face's vertex with the largest weight."""
+    out = np.full(tri_id.shape, -1, np.int64)
+    covered = tri_id >= 0
+    tri = tri_id[covered]
+    corner = np.argmax(bary[covered], axis=1)
+    vertex = np.asarray(table.faces)[tri, corner]
+    out[covered] = np.asarray(table.codes)[vertex].astype(np.int64)
+    return out
+
+
+def project_window(vertices: np.ndarray, R: np.ndarray, t_mm: np.ndarray, K: np.ndarray,
+                   width: int, height: int, extra_box: Sequence[int] | None = None) -> tuple[int, int, int, int]:
+    """Window ``(x0, y0, w, h)`` px holding the projection of ``vertices`` (N, 3 mm, model frame)
+    at pose ``R, t_mm`` (and ``extra_box`` [x0, y0, x1, y1] if given), grown by 2 px, rounded
+    up to a multiple of 32 px and kept inside the ``width x height`` image."""
+    p = np.asarray(vertices, np.float64) @ np.asarray(R, np.float64).T + np.asarray(t_mm, np.float64).reshape(1, 3)
+    if np.any(p[:, 2] <= 1e-6):  # behind the camera: the projection is unbounded
+        return 0, 0, int(width), int(height)
+    uv = p[:, :2] / p[:, 2:3] @ np.asarray(K, np.float64)[:2, :2].T + np.asarray(K, np.float64)[:2, 2]
+    lo = np.floor(uv.min(0)) - WINDOW_MARGIN_PX
+    hi = np.ceil(uv.max(0)) + WINDOW_MARGIN_PX + 1
+    if extra_box is not None:
+        lo = np.minimum(lo, np.asarray(extra_box[:2], np.float64) - WINDOW_MARGIN_PX)
+        hi = np.maximum(hi, np.asarray(extra_box[2:], np.float64) + WINDOW_MARGIN_PX)
+    size_img = np.array([width, height])
+    lo = np.clip(lo, 0, size_img)
+    hi = np.clip(hi, 0, size_img)
+    size = np.maximum(hi - lo, 1)
+    size = np.minimum(np.ceil(size / WINDOW_QUANTUM_PX) * WINDOW_QUANTUM_PX, size_img)
+    lo = np.clip(np.minimum(lo, size_img - size), 0, None)
+    return int(lo[0]), int(lo[1]), int(size[0]), int(size[1])
+
+
+def _shift_K(K: np.ndarray, x0: int, y0: int) -> np.ndarray:
+    Kw = np.array(K, dtype=np.float64, copy=True)
+    Kw[0, 2] -= x0
+    Kw[1, 2] -= y0
+    return Kw
+
+
+def render_windows(renderer, tables: dict, instances: Sequence[tuple[int, np.ndarray, np.ndarray]],
+                   K: np.ndarray, width: int, height: int, *, targets: Sequence[int] | None = None,
+                   visib: bool = True, occluder_meshes: dict | None = None,
+                   windows: Sequence[tuple[int, int, int, int]] | None = None, full: bool = False) -> list[dict]:
+    """Labels of ``targets`` (indices into ``instances``, default those with a table), each in
+    its own window. Returns per target ``{'window': (x0, y0, w, h), 'code' (h, w) int64 (-1 =
+    none), 'amodal' (h, w) bool, 'visib' (h, w) bool or None}``.
+
+    ``instances``: ``(obj_id, R (3, 3), t_mm (3,))`` of every object in the image (all occlude).
+    ``occluder_meshes``: ``{obj_id: (vertices, faces)}`` for instances without a code table.
+    ``windows``: given windows instead of projected ones; ``full``: the whole image each.
+    """
+    occluder_meshes = occluder_meshes or {}
+
+    def key_of(obj_id: int) -> int:
+        if obj_id in tables:
+            return _mesh_key(renderer, tables[obj_id])
+        if obj_id in occluder_meshes:
+            return _occluder_key(renderer, obj_id, occluder_meshes[obj_id])
+        raise ValueError(f"object {obj_id}: no code table and no mesh to render it with")
+
+    if targets is None:
+        targets = [i for i, inst in enumerate(instances) if inst[0] in tables]
+    for i in targets:
+        if instances[i][0] not in tables:
+            raise ValueError(f"instance {i}: object {instances[i][0]} has no code table")
+    scene_depth = None
+    if visib and len(instances) > 1:
+        scene = [(key_of(o), R, t) for o, R, t in instances]
+        scene_depth = renderer.render(scene, K, width=width, height=height, modes=("depth",)).depth_mm
+    out = []
+    for j, i in enumerate(targets):
+        obj_id, R, t = instances[i]
+        table = tables[obj_id]
+        if windows is not None:
+            x0, y0, w, h = windows[j]
+        elif full:
+            x0, y0, w, h = 0, 0, int(width), int(height)
+        else:
+            x0, y0, w, h = project_window(table.vertices, R, t, K, width, height)
+        r = renderer.render([(key_of(obj_id), R, t)], _shift_K(K, x0, y0), width=w, height=h,
+                            modes=("tri", "depth"))
+        code = codes_from_tri(table, r.tri_id, r.bary)
+        amodal = code >= 0
+        vis = None
+        if visib:
+            if scene_depth is None:
+                vis = amodal.copy()
+            else:
+                # visible where this instance's own surface is the nearest one (same z up to
+                # float noise of the two passes' different near/far planes)
+                d_scene = scene_depth[y0:y0 + h, x0:x0 + w]
+                vis = amodal & (r.depth_mm <= d_scene * (1.0 + 1e-4) + 1e-3)
+        out.append({"window": (x0, y0, w, h), "code": code, "amodal": amodal, "visib": vis})
+    return out
+
+
+def render_labels(renderer, tables: dict, instances: Sequence[tuple[int, np.ndarray, np.ndarray]],
+                  K: np.ndarray, width: int, height: int, *, targets: Sequence[int] | None = None,
+                  visib: bool = True, occluder_meshes: dict | None = None) -> list[InstanceLabels]:
+    """Full-size labels (H = height, W = width) of the instances that have a code table.
+
+    ``renderer``: a :class:`symnet.render.Renderer` (the code-table meshes are added to it);
+    ``tables``: ``{obj_id: CodeTable}``; ``instances``: ``(obj_id, R (3, 3), t_mm (3,))`` of all
+    objects in the image; ``K`` (3, 3): image intrinsics, or those of a crop (then width and
+    height are the crop's). ``targets``: indices of the instances to label (default: all with a
+    table); ``visib=False`` skips the occlusion pass (visib_mask None). Instances without a
+    table must come with ``occluder_meshes[obj_id] = (vertices, faces)``.
+    """
+    wins = render_windows(renderer, tables, instances, K, width, height, targets=targets,
+                          visib=visib, occluder_meshes=occluder_meshes)
+    if targets is None:
+        targets = [i for i, inst in enumerate(instances) if inst[0] in tables]
+    out = []
+    for i, w in zip(targets, wins):
+        x0, y0, ww, hh = w["window"]
+        code = np.full((height, width), -1, np.int64)
+        code[y0:y0 + hh, x0:x0 + ww] = w["code"]
+        vis = None
+        if w["visib"] is not None:
+            vis = np.zeros((height, width), bool)
+            vis[y0:y0 + hh, x0:x0 + ww] = w["visib"]
+        out.append(InstanceLabels(int(instances[i][0]), vis, code >= 0, code))
+    return out
+
+
+# --------------------------------------------------------------------------------------
+# Cache: paths, reading
+
+
+def labels_dir(dataset_dir: str | os.PathLike, split: str, scheme: str = "symcode") -> Path:
+    return Path(dataset_dir) / f"labels_{scheme}" / split
+
+
+def _stem(im_id: int, gt_id: int) -> str:
+    return f"{im_id:06d}_{gt_id:06d}"
+
+
+def read_labels_info(out_dir: Path) -> dict | None:
+    p = Path(out_dir) / "labels_info.json"
+    if not p.is_file():
+        return None
+    try:
+        return json.loads(p.read_text())
+    except json.JSONDecodeError as e:
+        raise bop.BopFormatError(f"{p}: not valid JSON ({e.msg})") from None
+
+
+def read_marker(out_dir: Path, scene_id: int, im_id: int) -> dict | None:
+    p = Path(out_dir) / f"{scene_id:06d}" / f"{im_id:06d}.json"
+    if not p.is_file():
+        return None
+    try:
+        return json.loads(p.read_text())
+    except json.JSONDecodeError:
+        return None  # a marker is written atomically; a bad one means redo the image
+
+
+def _imread(path: Path) -> np.ndarray:
+    import cv2
+
+    a = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
+    if a is None:
+        raise bop.BopFormatError(f"{path}: label PNG missing or unreadable (rerun `symnet labels`)")
+    return a
+
+
+def read_cached_instance(out_dir: Path, scene_id: int, im_id: int, gt_id: int,
+                         bits: int) -> tuple[np.ndarray, np.ndarray]:
+    """``(code (h, w) int64 (-1 = none), mask (h, w) uint8 bits)`` of one cached instance window."""
+    d = Path(out_dir) / f"{scene_id:06d}"
+    stem = _stem(im_id, gt_id)
+    mask = _imread(d / f"{stem}_mask.png")
+    code = _imread(d / f"{stem}_code.png").astype(np.int64)
+    if bits > 16:
+        code |= _imread(d / f"{stem}_codehi.png").astype(np.int64) << 16
+    code[(mask & MASK_BIT_CODE) == 0] = -1
+    return code, mask
+
+
+def _write_png(path: Path, array: np.ndarray) -> None:
+    import cv2
+
+    ok, buf = cv2.imencode(".png", array, [cv2.IMWRITE_PNG_COMPRESSION, 1])
+    if not ok:
+        raise RuntimeError(f"{path}: PNG encoding failed")
+    bop.atomic_write_bytes(path, buf.tobytes())
+
+
+# --------------------------------------------------------------------------------------
+# Cache: writing
+
+
+def list_images(dataset_dir: str | os.PathLike, split: str) -> list[tuple[int, int]]:
+    """Every ``(scene_id, im_id)`` of a split that has GT, sorted."""
+    ds = bop.BopDataset(dataset_dir)
+    out = []
+    for scene_id in ds.scene_ids(split):
+        p = ds.scene_dir(split, scene_id) / "scene_gt.json"
+        if p.is_file():
+            out += [(scene_id, im_id) for im_id in sorted(bop.load_scene_gt(p))]
+    return out
+
+
+def shard_images(images: Sequence, shard: tuple[int, int]) -> list:
+    """Shard ``I/N``: the images whose position in the sorted list is I modulo N."""
+    i, n = int(shard[0]), int(shard[1])
+    if not (n >= 1 and 0 <= i < n):
+        raise ValueError(f"shard {i}/{n}: need 0 <= I < N")
+    return list(images[i::n])
+
+
+def _image_size(ds: bop.BopDataset, split: str, scene_id: int, im_id: int) -> tuple[int, int]:
+    from PIL import Image
+
+    with Image.open(ds.rgb_path(split, scene_id, im_id)) as im:
+        return im.size  # (width, height), header only
+
+
+class _LabelJob:
+    """State of one labelling process: dataset, tables, renderer, scene files (cached)."""
+
+    def __init__(self, dataset_dir: str, split: str, scheme: str, code_dir: str, out_dir: str):
+        self.ds = bop.BopDataset(dataset_dir)
+        self.split, self.scheme = split, scheme
+        self.out_dir = Path(out_dir)
+        self.tables = load_code_tables(code_dir, dataset_dir=dataset_dir, scheme=scheme)
+        self.fingerprint = tables_fingerprint(self.tables)
+        self.bits = int(next(iter(self.tables.values())).bits)
+        self.renderer = None
+        self._scene: dict = {}
+        self._occluders: dict | None = None
+
+    def scene_files(self, scene_id: int) -> tuple[dict, dict]:
+        if scene_id not in self._scene:
+            self._scene = {scene_id: (self.ds.scene_gt(self.split, scene_id),
+                                      self.ds.scene_camera(self.split, scene_id))}
+        return self._scene[scene_id]
+
+    def occluder_meshes(self) -> dict:
+        if self._occluders is None:
+            models = bop.load_object_models(self.ds.models_dir())
+            self._occluders = {i: (m.vertices, m.faces) for i, m in models.items() if i not in self.tables}
+        return self._occluders
+
+    def done(self, scene_id: int, im_id: int) -> bool:
+        m = read_marker(self.out_dir, scene_id, im_id)
+        return m is not None and m.get("fingerprint") == self.fingerprint
+
+    def run(self, scene_id: int, im_id: int) -> int:
+        """Label one image (unless done); returns the number of instances written."""
+        if self.done(scene_id, im_id):
+            return 0
+        from symnet.render import Renderer
+
+        gts, cams = self.scene_files(scene_id)
+        if im_id not in cams:
+            raise bop.BopFormatError(f"{self.ds.scene_dir(self.split, scene_id) / 'scene_camera.json'}: "
+                                     f"no camera for image {im_id}")
+        K = cams[im_id]["cam_K"]
+        width, height = _image_size(self.ds, self.split, scene_id, im_id)
+        if self.renderer is None:
+            self.renderer = Renderer(width, height, max_fbos=16)
+        gt = gts[im_id]
+        instances = [(g["obj_id"], g["cam_R_m2c"], g["cam_t_m2c"]) for g in gt]
+        targets = [i for i, g in enumerate(gt) if g["obj_id"] in self.tables]
+        # dataset masks, when present, give the visible/amodal masks and extend the windows
+        ds_masks = {}
+        for i in targets:
+            pv = self.ds.mask_visib_path(self.split, scene_id, im_id, i)
+            pa = self.ds.mask_path(self.split, scene_id, im_id, i)
+            if pv.is_file():
+                vis = bop.load_mask(pv)
+                amo = bop.load_mask(pa) if pa.is_file() else None
+                ds_masks[i] = (vis, amo)
+        windows = []
+        for i in targets:
+            obj_id, R, t = instances[i]
+            box = None
+            if i in ds_masks:
+                m = ds_masks[i][1] if ds_masks[i][1] is not None else ds_masks[i][0]
+                ys, xs = np.nonzero(m)
+                if len(xs):
+                    box = (xs.min(), ys.min(), xs.max() + 1, ys.max() + 1)
+            windows.append(project_window(self.tables[obj_id].vertices, R, t, K, width, height, box))
+        need_render_visib = any(i not in ds_masks for i in targets)
+        occ = {}
+        if need_render_visib and any(g["obj_id"] not in self.tables for g in gt):
+            occ = self.occluder_meshes()
+        wins = render_windows(self.renderer, self.tables, instances, K, width, height,
+                              targets=targets, visib=need_render_visib, occluder_meshes=occ,
+                              windows=windows)
+        scene_out = self.out_dir / f"{scene_id:06d}"
+        records = []
+        for i, w in zip(targets, wins):
+            x0, y0, ww, hh = w["window"]
+            code = w["code"]
+            if i in ds_masks:
+                vis_full, amo_full = ds_masks[i]
+                vis = vis_full[y0:y0 + hh, x0:x0 + ww]
+                amo = amo_full[y0:y0 + hh, x0:x0 + ww] if amo_full is not None else w["amodal"] | vis
+                source = "dataset"
+            else:
+                vis, amo, source = w["visib"], w["amodal"], "render"
+            mask = (amo * MASK_BIT_AMODAL + vis * MASK_BIT_VISIB + (code >= 0) * MASK_BIT_CODE).astype(np.uint8)
+            stem = _stem(im_id, i)
+            low = np.where(code >= 0, code & 0xFFFF, NO_CODE_PNG).astype(np.uint16)
+            _write_png(scene_out / f"{stem}_code.png", low)
+            if self.bits > 16:
+                _write_png(scene_out / f"{stem}_codehi.png", np.where(code >= 0, code >> 16, 0).astype(np.uint16))
+            _write_png(scene_out / f"{stem}_mask.png", mask)
+            records.append({"gt_id": int(i), "obj_id": int(instances[i][0]), "window": [x0, y0, ww, hh],
+                            "px_amodal": int(amo.sum()), "px_visib": int(vis.sum()), "mask_source": source})
+        marker = {"fingerprint": self.fingerprint, "width": int(width), "height": int(height),
+                  "instances": records}
+        bop.save_json(scene_out / f"{im_id:06d}.json", marker)
+        return len(records)
+
+
+_WORKER_JOB: _LabelJob | None = None
+
+
+def _worker_init(args: tuple) -> None:
+    global _WORKER_JOB
+    _WORKER_JOB = _LabelJob(*args)
+
+
+def _worker_run(item: tuple[int, int]) -> int:
+    return _WORKER_JOB.run(*item)
+
+
+def cache_labels(dataset_dir: str | os.PathLike, split: str = "train_pbr", scheme: str = "symcode",
+                 code_dir: str | os.PathLike | None = None, workers: int = 1,
+                 shard: tuple[int, int] = (0, 1), *, progress: bool = True,
+                 start_method: str = "spawn") -> Path:
+    """Render and cache the labels of every (image, instance) of ``split`` (this shard's images).
+
+    Layout and format: see the module docstring. ``workers`` > 1 runs that many processes
+    (``start_method`` spawn or forkserver; each makes its own GL context). ``shard=(I, N)``
+    takes the images at positions I, I + N, ... of the sorted image list. Resumable: images
+    with a done marker for the same code tables are skipped. Returns the split's label folder.
+    """
+    from tqdm import tqdm
+
+    dataset_dir = Path(dataset_dir)
+    code_dir = Path(code_dir) if code_dir is not None else default_code_dir(dataset_dir, scheme)
+    out_dir = labels_dir(dataset_dir, split, scheme)
+    job = _LabelJob(str(dataset_dir), split, scheme, str(code_dir), str(out_dir))  # validates early
+    images = shard_images(list_images(dataset_dir, split), shard)
+    info = {"format": LABELS_FORMAT, "scheme": scheme, "bits": job.bits, "code_dir": str(code_dir),
+            "fingerprint": job.fingerprint, "no_code_png": NO_CODE_PNG,
+            "mask_bits": {"amodal": MASK_BIT_AMODAL, "visib": MASK_BIT_VISIB, "code": MASK_BIT_CODE}}
+    old = read_labels_info(out_dir)
+    if old != info:
+        bop.save_json(out_dir / "labels_info.json", info)
+    todo = [im for im in images if not job.done(*im)]
+    bar = tqdm(total=len(images), initial=len(images) - len(todo), desc=f"labels {split} {shard[0]}/{shard[1]}",
+               unit="img", disable=not progress)
+    n_inst = 0
+    if workers <= 1:
+        for item in todo:
+            n_inst += job.run(*item)
+            bar.update(1)
+            bar.set_postfix(instances=n_inst)
+    else:
+        ctx = mp.get_context(start_method)
+        args = (str(dataset_dir), split, scheme, str(code_dir), str(out_dir))
+        with ctx.Pool(int(workers), initializer=_worker_init, initargs=(args,)) as pool:
+            for n in pool.imap_unordered(_worker_run, todo, chunksize=4):
+                n_inst += n
+                bar.update(1)
+                bar.set_postfix(instances=n_inst)
+    bar.close()
+    return out_dir
+
+
+__all__ = ["InstanceLabels", "render_labels", "render_windows", "codes_from_tri", "cache_labels",
+           "load_code_tables", "tables_fingerprint", "labels_dir", "read_cached_instance",
+           "read_marker", "read_labels_info", "list_images", "shard_images", "project_window",
+           "default_code_dir", "NO_CODE_PNG", "MASK_BIT_AMODAL", "MASK_BIT_VISIB", "MASK_BIT_CODE"]
