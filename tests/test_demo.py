@@ -1,0 +1,64 @@
+"""symnet.demo: the whole pipeline end to end with a tiny budget writes the report."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from symnet import bop
+
+
+def test_chordal_mean_rotation(rng):
+    from symnet.demo import chordal_mean_rotation
+    from symnet.geometry import random_rotation, rotation_angle_deg
+
+    R0 = random_rotation(rng)
+    # small perturbations about R0: their chordal mean is close to R0
+    import roma
+    import torch
+
+    noise = roma.rotvec_to_rotmat(torch.as_tensor(rng.normal(scale=0.05, size=(200, 3)))).numpy()
+    M = chordal_mean_rotation(R0 @ noise)
+    assert np.linalg.det(M) > 0 and rotation_angle_deg(M, R0) < 1.0
+
+
+def test_report_tables_and_files(tmp_path):
+    from symnet.demo import score_rows, write_report
+
+    s = {"bop19_average_recall": 0.5, "bop19_average_recall_vsd": None, "bop19_average_recall_mssd": 0.4,
+         "bop19_average_recall_mspd": 0.6, "bop19_average_time_per_image": 0.01,
+         "adds_recall_0.1d": {"recall": 0.7, "by_symmetry": {"none": 0.8, "continuous": 0.6, "discrete": None},
+                              "obj_recalls": {"1": 0.8, "2": 0.6}},
+         "paper_vsd_tau20mm_recall_0.3": None, "symmetry_types": {"1": "none", "2": "continuous"}}
+    header, rows = score_rows([("a", s)])
+    assert rows[0][:5] == ["a", "0.500", "n/a", "0.400", "0.600"]
+    assert rows[0][header.index("ADD(-S) continuous")] == "0.600"
+    (tmp_path / "figures").mkdir()
+    png = tmp_path / "figures" / "x.png"
+    png.write_bytes(b"")
+    report = write_report(tmp_path, {"k": "v"}, [("a", s), ("b", s)], {"loss": [png]})
+    text = report.read_text()
+    assert "figures/x.png" in text and "<table>" in text
+    assert "| object | symmetry | ADD(-S) a | ADD(-S) b |" in (tmp_path / "report.md").read_text()
+
+
+def test_demo_end_to_end(tmp_path):
+    pytest.importorskip("symnet.synth")
+    pytest.importorskip("symnet.train")
+    from symnet.demo import run_demo
+
+    report = run_demo(tmp_path / "demo", minutes=0.2, seed=0, n_train=3, n_test=2, width=200, height=150,
+                      overrides=["model.input_size=64", "model.output_size=16", "model.backbone=resnet18",
+                                 "model.backbone_layers=2", "model.bits=8", "train.batch_size=4",
+                                 "train.log_every=1", "data.pre_render=0"], max_overlays=1)
+    html = report.read_text()
+    for section in ("Scores", "trivial baseline", "SymNet (CPR)", "Loss curves", "Code maps",
+                    "Estimated poses"):
+        assert section in html, section
+    assert (report.parent / "report.md").is_file()
+    for sub in ("figures/loss_curves.png", "figures/overlay", "figures/code"):
+        assert (report.parent / sub).exists(), sub
+    assert list((report.parent / "figures" / "overlay").glob("*.png"))
+    ests = bop.load_results_csv(report.parent / "results_cpr.csv")
+    base = bop.load_results_csv(report.parent / "results_baseline.csv")
+    assert len(ests) == len(base) > 0
