@@ -59,6 +59,7 @@ class LossConfig:
     code_loss: str = "l1"  # l1 (paper) | bce
     code_mask: str = "amodal"  # amodal | visible | predicted
     bit_weighting: bool = False  # ZebraPose hierarchical per-bit weighting
+    bit_weight_sigma: float = 0.5  # sigma of the ZebraPose weights exp(sigma * min(H, 0.5 - H))
     rot_weight: float = 1.0
     trans_weight: float = 1.0
     pm_weight: float = 1.0  # symmetry-aware point matching (ADD-S style)

@@ -1,0 +1,179 @@
+"""SymNet training losses (paper Sec. III-D, Eq. ``Loss = L_masks + L_code + L_params + L_ADD-S``).
+
+Terms and defaults (``symnet.config.LossConfig``; every weight defaults to 1, as the paper sums
+the four terms without weights):
+
+- ``L_masks``: L1 between the sigmoid probabilities and the GT visible and amodal masks (paper:
+  "L1 loss for both the visible mask, amodal mask and SymCode maps"), mean over pixels, the two
+  masks summed. Weight ``mask_weight``.
+- ``L_code``: L1 (paper) or BCE (``code_loss='bce'``, ZebraPose) between the d code bit
+  probabilities and the GT bits, averaged over the pixels of the GT amodal mask (default, as
+  GDR-Net / ZebraPose supervise the full silhouette), the GT visible mask, or the predicted
+  visible mask (``code_mask``). Optional ZebraPose hierarchical per-bit weighting
+  (``bit_weighting``): ``lambda_i = exp(sigma * min(H_i, 0.5 - H_i))`` with ``H_i`` the batch
+  error rate of bit i, normalised to mean 1 (no gradient). Weight ``code_weight``.
+- ``L_params``: L1 on R6d (allocentric) and on t_SITE (GDR-Net / CDPN). The rotation target is
+  the symmetric equivalent of the GT closest to the prediction (GDR-Net): ``R_allo_gt @ S_k``
+  over the object's discrete symmetries and its continuous ones discretised at
+  ``sym_disc_step`` rad. SITE z is compared in the head's units (``site_z / z_scale``).
+  Weights ``rot_weight``, ``trans_weight``.
+- ``L_ADD-S`` (PoseCNN's ShapeMatch-Loss): symmetry-aware point matching, the minimum over the
+  symmetric GT poses of the mean distance between model points under the predicted and the GT
+  rotation, points (and symmetry offsets) divided by the object's extent so that every object
+  weighs the same. Weight ``pm_weight``.
+
+The per-object tables come from ``bop.ObjectModel`` (this module does not import bop).
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import torch
+from torch import nn
+
+from symnet.config import LossConfig
+from symnet.geometry import matrix_to_rot6d, rot6d_to_matrix
+
+
+def object_tables(objects: list, sym_disc_step: float, n_points: int, seed: int = 0
+                  ) -> tuple[list[torch.Tensor], list[torch.Tensor], list[torch.Tensor], list[float]]:
+    """Loss tables from ``bop.ObjectModel``-like objects (``.vertices``, ``.info``, ``.sym_transforms``).
+
+    Returns per object (in the given order): symmetry rotations (K_i,3,3) and offsets (K_i,3) mm
+    (identity first), ``n_points`` model points (n_points,3) mm (a seeded subset of vertices),
+    and the extent (mm, the largest side of the bounding box).
+    """
+    rng = np.random.default_rng(seed)
+    sym_R, sym_t, points, extents = [], [], [], []
+    for obj in objects:
+        R, t = obj.sym_transforms(sym_disc_step)
+        sym_R.append(torch.as_tensor(R, dtype=torch.float32))
+        sym_t.append(torch.as_tensor(t, dtype=torch.float32))
+        v = np.asarray(obj.vertices, dtype=np.float32)
+        idx = rng.choice(len(v), size=n_points, replace=len(v) < n_points)
+        points.append(torch.as_tensor(v[idx]))
+        extents.append(float((v.max(0) - v.min(0)).max()))
+    return sym_R, sym_t, points, extents
+
+
+def _pad_stack(tensors: list[torch.Tensor]) -> torch.Tensor:
+    """Stack (K_i, ...) tensors to (n, K_max, ...), padding with each one's first entry (the
+    identity for symmetry tables: a duplicate never changes a minimum)."""
+    k = max(t.shape[0] for t in tensors)
+    out = []
+    for t in tensors:
+        pad = t[:1].expand(k - t.shape[0], *t.shape[1:])
+        out.append(torch.cat([t, pad], dim=0))
+    return torch.stack(out)
+
+
+def bit_weights(code_prob: torch.Tensor, code_bits: torch.Tensor, mask: torch.Tensor,
+                sigma: float = 0.5) -> torch.Tensor:
+    """ZebraPose hierarchical weights (d,): ``exp(sigma * min(H_i, 0.5 - H_i))`` normalised to mean 1.
+
+    code_prob, code_bits (B,d,H,W); mask (B,1,H,W). ``H_i``: fraction of wrong bit i in the mask.
+    Bits the network already gets right (H near 0) or cannot learn yet (H near 0.5) weigh less
+    than those it is learning.
+    """
+    with torch.no_grad():
+        wrong = ((code_prob > 0.5).float() != code_bits).float() * mask
+        h = wrong.sum(dim=(0, 2, 3)) / mask.sum().clamp_min(1.0)
+        w = torch.exp(sigma * torch.minimum(h, 0.5 - h))
+        return w / w.mean()
+
+
+class SymNetLoss(nn.Module):
+    """All training losses; per-object tables indexed by ``obj_index``.
+
+    sym_R: list of (K_i,3,3) symmetry rotations per object (identity first); sym_t: list of
+    (K_i,3) offsets in mm (None: zeros); points: list of (P,3) model points in mm (same P);
+    extents: per-object scale in mm. z_scale: the SITE depth unit of the model
+    (``symnet.model.site_z_scale``).
+    """
+
+    def __init__(self, cfg: LossConfig, sym_R: list[torch.Tensor], points: list[torch.Tensor],
+                 extents: list[float], z_scale: float, sym_t: list[torch.Tensor] | None = None,
+                 bit_weight_sigma: float = 0.5):
+        super().__init__()
+        if not (len(sym_R) == len(points) == len(extents)):
+            raise ValueError("SymNetLoss: sym_R, points and extents need one entry per object")
+        if sym_t is None:
+            sym_t = [torch.zeros(r.shape[0], 3) for r in sym_R]
+        self.cfg = cfg
+        self.z_scale = float(z_scale)
+        self.bit_weight_sigma = bit_weight_sigma
+        ext = torch.as_tensor(extents, dtype=torch.float32).clamp_min(1e-6)
+        self.register_buffer("sym_R", _pad_stack([torch.as_tensor(r, dtype=torch.float32) for r in sym_R]))
+        self.register_buffer("sym_t", _pad_stack([torch.as_tensor(t, dtype=torch.float32) for t in sym_t])
+                             / ext[:, None, None])
+        self.register_buffer("points", torch.stack([torch.as_tensor(p, dtype=torch.float32) for p in points])
+                             / ext[:, None, None])
+
+    def closest_symmetric(self, R_pred: torch.Tensor, R_gt: torch.Tensor, obj_index: torch.Tensor
+                          ) -> tuple[torch.Tensor, torch.Tensor]:
+        """Index (B,) and rotation (B,3,3) of the symmetric GT ``R_gt @ S_k`` closest to ``R_pred``
+        (Frobenius distance, i.e. smallest rotation angle)."""
+        S = self.sym_R[obj_index]  # (B,K,3,3)
+        cand = R_gt.unsqueeze(1) @ S
+        d = (cand - R_pred.detach().unsqueeze(1)).pow(2).sum(dim=(-1, -2))
+        k = d.argmin(dim=1)
+        return k, cand[torch.arange(len(k), device=k.device), k]
+
+    def point_matching(self, R_pred: torch.Tensor, R_gt: torch.Tensor, obj_index: torch.Tensor) -> torch.Tensor:
+        """(B,) ADD-S style distance: min over k of mean_p |R_pred x_p - R_gt (S_k x_p + t_k)|
+        in object extents."""
+        x = self.points[obj_index]  # (B,P,3)
+        S = self.sym_R[obj_index]  # (B,K,3,3)
+        t = self.sym_t[obj_index]  # (B,K,3)
+        pred = x @ R_pred.transpose(1, 2)  # (B,P,3)
+        gt_sym = (x.unsqueeze(1) @ S.transpose(-1, -2) + t.unsqueeze(2)) @ R_gt.transpose(1, 2).unsqueeze(1)
+        dist = (pred.unsqueeze(1) - gt_sym).norm(dim=-1).mean(dim=-1)  # (B,K)
+        return dist.min(dim=1).values
+
+    def forward(self, out: dict[str, torch.Tensor], batch: dict[str, torch.Tensor]) -> dict[str, torch.Tensor]:
+        """Loss terms and their weighted sum ``loss`` (scalars).
+
+        out: the model's output dict; batch: a collated training batch (``docs/interfaces.md``).
+        """
+        c = self.cfg
+        obj = batch["obj_index"]
+        vis = batch["mask_visib"].unsqueeze(1).float()
+        amo = batch["mask_amodal"].unsqueeze(1).float()
+        p_vis = torch.sigmoid(out["mask_visib_logits"].float())
+        p_amo = torch.sigmoid(out["mask_amodal_logits"].float())
+        l_mask = (p_vis - vis).abs().mean() + (p_amo - amo).abs().mean()
+
+        logits = out["code_logits"].float()
+        bits = batch["code_bits"].float()
+        p_code = torch.sigmoid(logits)
+        m = {"amodal": amo, "visible": vis, "predicted": (p_vis.detach() > 0.5).float()}[c.code_mask]
+        if c.code_loss == "l1":
+            per_px = (p_code - bits).abs()
+        else:
+            per_px = nn.functional.binary_cross_entropy_with_logits(logits, bits, reduction="none")
+        per_bit = (per_px * m).sum(dim=(0, 2, 3)) / m.sum().clamp_min(1.0)  # (d,)
+        if c.bit_weighting:
+            per_bit = per_bit * bit_weights(p_code, bits, m, self.bit_weight_sigma)
+        l_code = per_bit.mean()
+
+        R_allo_gt = batch["R_allo"].float()
+        R_allo_pred = out["R_allo"] if "R_allo" in out else rot6d_to_matrix(out["r6d"])
+        _, R_target = self.closest_symmetric(R_allo_pred, R_allo_gt, obj)
+        l_rot = (out["r6d"] - matrix_to_rot6d(R_target)).abs().mean()
+        site_t = batch["site"].float()
+        site_p = out["site"]
+        scale = site_p.new_tensor([1.0, 1.0, 1.0 / self.z_scale])
+        l_trans = ((site_p - site_t) * scale).abs().mean()
+        l_pm = self.point_matching(R_allo_pred, R_allo_gt, obj).mean()
+
+        loss = (c.mask_weight * l_mask + c.code_weight * l_code + c.rot_weight * l_rot
+                + c.trans_weight * l_trans + c.pm_weight * l_pm)
+        return {"loss": loss, "mask": l_mask.detach(), "code": l_code.detach(), "rot": l_rot.detach(),
+                "trans": l_trans.detach(), "pm": l_pm.detach()}
+
+
+def build_loss(cfg: LossConfig, objects: list, z_scale: float) -> SymNetLoss:
+    """:class:`SymNetLoss` for ``objects`` (``bop.ObjectModel``, in the run's obj_ids order)."""
+    sym_R, sym_t, points, extents = object_tables(objects, cfg.sym_disc_step, cfg.pm_points)
+    return SymNetLoss(cfg, sym_R, points, extents, z_scale, sym_t=sym_t,
+                      bit_weight_sigma=cfg.bit_weight_sigma)

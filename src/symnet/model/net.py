@@ -1,0 +1,342 @@
+"""SymNet (paper Sec. III-D, Fig. 5): ResNet encoder, U-Net style decoder, CPR pose head.
+
+Given a zoomed-in RoI (a square DZI crop of side ``box_size`` px centred at ``box_center`` in
+the full image, resampled to ``input_size`` px), the network predicts at ``output_size`` px
+
+- the visible and the amodal mask (1 logit channel each),
+- ``d = cfg.bits`` SymCode bit maps (logits; bit order of ``docs/interfaces.md``),
+
+and the Correspondence-based Pose Regression module (CPR) regresses the pose directly from
+those maps: R as the 6D representation of the allocentric rotation (Zhou et al.) and t as
+SITE (CDPN / GDR-Net). Everything is differentiable, so the pose losses train the encoder too.
+
+One network serves many objects (the public reference code trains one per object):
+
+- ``obj_conditioning='channels'``: the decoder head has ``2 + d`` output channels per object;
+  the channels of each sample's object are gathered by ``obj_index``.
+- ``obj_conditioning='embedding'``: a learned per-object embedding modulates the decoder
+  features (FiLM: ``x * (1 + gamma) + beta``) before a shared ``2 + d`` channel head.
+
+In both modes the CPR gets a learned object embedding appended to its flattened features, so
+it knows which object's code book the maps refer to.
+
+Images are normalised with the ImageNet mean/std inside the model: callers pass RGB in [0, 1].
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import torch
+import torch.nn.functional as F
+import torchvision
+from torch import nn
+
+from symnet.config import ModelConfig
+from symnet.geometry import allo_to_ego, rot6d_to_matrix, site_decode
+
+IMAGENET_MEAN = (0.485, 0.456, 0.406)
+IMAGENET_STD = (0.229, 0.224, 0.225)
+OBJ_EMBED_DIM = 32
+
+
+def site_z_scale(output_size: int) -> float:
+    """Scale (mm) between the SITE head's raw depth output and SITE z = ``t_z * s / S_out``.
+
+    ``raw = site_z / scale = t_z[m] * s / 64``: about 0.5-3 for T-LESS-like crops whatever the
+    output size, so the head and the L1 loss see numbers of order one.
+    """
+    return 1000.0 * 64.0 / float(output_size)
+
+
+# --------------------------------------------------------------------------------------
+# Encoder
+
+
+def _dilate_layer(layer: nn.Sequential, dilation: int) -> None:
+    """Turn a torchvision ResNet stage into a stride-1 stage with dilated 3x3 convolutions.
+
+    torchvision's BasicBlock (ResNet-18/34) refuses ``replace_stride_with_dilation``, so the
+    stride-8 variant (ZebraPose) is made by editing the convolutions in place: the first
+    block's stride-2 convs (3x3 and the 1x1 downsample) become stride 1 and every 3x3 conv gets
+    ``dilation`` (padding = dilation keeps the size).
+    """
+    for m in layer.modules():
+        if isinstance(m, nn.Conv2d):
+            if m.stride == (2, 2):
+                m.stride = (1, 1)
+            if m.kernel_size == (3, 3):
+                m.dilation = (dilation, dilation)
+                m.padding = (dilation, dilation)
+
+
+class Encoder(nn.Module):
+    """torchvision ResNet trunk returning multi-scale features.
+
+    forward(x (B,3,S,S) normalised) -> list of (feature (B,C_i,S/s_i,S/s_i), stride s_i), from the
+    stem (stride 2) to the last kept stage (layer1..layer{backbone_layers}).
+    """
+
+    def __init__(self, cfg: ModelConfig):
+        super().__init__()
+        ctor = {"resnet18": torchvision.models.resnet18, "resnet34": torchvision.models.resnet34,
+                "resnet50": torchvision.models.resnet50}[cfg.backbone]
+        net = ctor(weights=None)  # never download: weights only from a local file
+        if cfg.pretrained_path:
+            load_pretrained_backbone(net, cfg.pretrained_path)
+        if not 2 <= cfg.backbone_layers <= 4:
+            raise ValueError(f"model.backbone_layers must be 2, 3 or 4, got {cfg.backbone_layers}")
+        self.stem = nn.Sequential(net.conv1, net.bn1, net.relu)
+        self.pool = net.maxpool
+        layers = [net.layer1, net.layer2, net.layer3, net.layer4][: cfg.backbone_layers]
+        strides = [4, 8, 16, 32][: cfg.backbone_layers]
+        if cfg.dilated:
+            # stride 8: layer3 dilation 2, layer4 dilation 4 (DeepLab / ZebraPose)
+            for i, dil in ((2, 2), (3, 4)):
+                if i < len(layers):
+                    _dilate_layer(layers[i], dil)
+                    strides[i] = 8
+        self.layers = nn.ModuleList(layers)
+        self.strides = [2, *strides]
+        widths = [64, 64, 128, 256, 512] if cfg.backbone != "resnet50" else [64, 256, 512, 1024, 2048]
+        self.channels = widths[: 1 + cfg.backbone_layers]
+
+    def forward(self, x: torch.Tensor) -> list[torch.Tensor]:
+        x = self.stem(x)
+        feats = [x]
+        x = self.pool(x)
+        for layer in self.layers:
+            x = layer(x)
+            feats.append(x)
+        return feats
+
+
+def load_pretrained_backbone(net: nn.Module, path: str | Path) -> None:
+    """Load a torchvision ResNet state_dict (e.g. ImageNet) from a local file; ``fc.*`` ignored."""
+    path = Path(path)
+    if not path.is_file():
+        raise FileNotFoundError(f"{path}: model.pretrained_path does not exist (weights are never downloaded)")
+    try:
+        sd = torch.load(path, map_location="cpu", weights_only=True)
+    except Exception as e:  # torch raises several types for bad files
+        raise ValueError(f"{path}: not a readable torch state_dict ({e})") from None
+    if isinstance(sd, dict) and "state_dict" in sd:
+        sd = sd["state_dict"]
+    sd = {k: v for k, v in sd.items() if not k.startswith("fc.")}
+    missing, unexpected = net.load_state_dict(sd, strict=False)
+    missing = [k for k in missing if not k.startswith("fc.")]
+    if missing or unexpected:
+        raise ValueError(f"{path}: state_dict does not match the backbone (missing {missing[:5]}, "
+                         f"unexpected {unexpected[:5]})")
+
+
+# --------------------------------------------------------------------------------------
+# Decoder
+
+
+def _conv_bn_relu(cin: int, cout: int) -> nn.Sequential:
+    return nn.Sequential(nn.Conv2d(cin, cout, 3, padding=1, bias=False), nn.BatchNorm2d(cout),
+                         nn.ReLU(inplace=True))
+
+
+def _decoder_width(stride: int, base: int) -> int:
+    # full width at stride >= 8, halving per octave above: the high-resolution levels dominate
+    # the cost (a 128x128 map at 128 channels would cost as much as the whole ResNet-34)
+    return max(base * min(stride, 8) // 8, 16)
+
+
+class Decoder(nn.Module):
+    """Upsampling with skip connections from the deepest feature to stride ``out_stride``.
+
+    At every encoder level with stride >= out_stride (deep to shallow) the running map is
+    upsampled bilinearly to the level's size, concatenated with the skip feature and fused by a
+    3x3 conv + BN + ReLU. Below the stem's stride (out_stride 1) it upsamples without skips.
+    Output: (B, out_channels, S/out_stride, S/out_stride).
+    """
+
+    def __init__(self, enc_channels: list[int], enc_strides: list[int], out_stride: int, base: int):
+        super().__init__()
+        if out_stride not in (1, 2, 4, 8):
+            raise ValueError(f"input_size / output_size must be 1, 2, 4 or 8, got {out_stride}")
+        deep = len(enc_channels) - 1
+        cur = _decoder_width(enc_strides[deep], base)
+        self.entry = nn.Sequential(nn.Conv2d(enc_channels[deep], cur, 1, bias=False), nn.BatchNorm2d(cur),
+                                   nn.ReLU(inplace=True))
+        self.skip_ids = [i for i in range(deep - 1, -1, -1) if enc_strides[i] >= out_stride]
+        fuse = []
+        for i in self.skip_ids:
+            w = _decoder_width(enc_strides[i], base)
+            fuse.append(_conv_bn_relu(cur + enc_channels[i], w))
+            cur = w
+        self.fuse = nn.ModuleList(fuse)
+        last_stride = enc_strides[self.skip_ids[-1]] if self.skip_ids else enc_strides[deep]
+        extra = []
+        s = last_stride
+        while s > out_stride:
+            s //= 2
+            w = _decoder_width(s, base)
+            extra.append(_conv_bn_relu(cur, w))
+            cur = w
+        self.extra = nn.ModuleList(extra)
+        self.out_channels = cur
+
+    def forward(self, feats: list[torch.Tensor]) -> torch.Tensor:
+        x = self.entry(feats[-1])
+        for i, fuse in zip(self.skip_ids, self.fuse):
+            skip = feats[i]
+            if x.shape[-1] != skip.shape[-1]:
+                x = F.interpolate(x, size=skip.shape[-2:], mode="bilinear", align_corners=False)
+            x = fuse(torch.cat([x, skip], dim=1))
+        for block in self.extra:
+            x = block(F.interpolate(x, scale_factor=2.0, mode="bilinear", align_corners=False))
+        return x
+
+
+# --------------------------------------------------------------------------------------
+# CPR
+
+
+class CPR(nn.Module):
+    """Correspondence-based Pose Regression, as the paper states it.
+
+    Three 3x3 stride-2 convolutions (``channels``), each followed by GroupNorm and ReLU; the
+    flattened features (plus an object embedding) go through two fully connected layers, then
+    two parallel FC heads: ``r6d`` (6, allocentric) and ``site_raw`` (3: dx, dy, z / z_scale).
+
+    forward(maps (B, C_in, So, So), obj_index (B,)) -> (r6d (B,6), site_raw (B,3)).
+    """
+
+    def __init__(self, in_channels: int, map_size: int, n_objects: int, channels: int = 128,
+                 fc: int = 256):
+        super().__init__()
+        groups = 32 if channels % 32 == 0 else 1
+        convs = []
+        cin = in_channels
+        for _ in range(3):
+            convs += [nn.Conv2d(cin, channels, 3, stride=2, padding=1, bias=False),
+                      nn.GroupNorm(groups, channels), nn.ReLU(inplace=True)]
+            cin = channels
+        self.convs = nn.Sequential(*convs)
+        side = map_size
+        for _ in range(3):
+            side = (side + 1) // 2
+        self.obj_embed = nn.Embedding(n_objects, OBJ_EMBED_DIM)
+        self.fc = nn.Sequential(nn.Linear(channels * side * side + OBJ_EMBED_DIM, fc), nn.ReLU(inplace=True),
+                                nn.Linear(fc, fc), nn.ReLU(inplace=True))
+        self.head_r6d = nn.Linear(fc, 6)
+        self.head_site = nn.Linear(fc, 3)
+        # start at the identity rotation and a typical depth so early poses are sensible
+        with torch.no_grad():
+            self.head_r6d.weight.mul_(0.1)
+            self.head_r6d.bias.copy_(torch.tensor([1.0, 0.0, 0.0, 0.0, 1.0, 0.0]))
+            self.head_site.weight.mul_(0.1)
+            self.head_site.bias.copy_(torch.tensor([0.0, 0.0, 1.0]))
+
+    def forward(self, maps: torch.Tensor, obj_index: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        x = self.convs(maps).flatten(1)
+        x = torch.cat([x, self.obj_embed(obj_index)], dim=1)
+        x = self.fc(x)
+        return self.head_r6d(x), self.head_site(x)
+
+
+# --------------------------------------------------------------------------------------
+# SymNet
+
+
+class SymNet(nn.Module):
+    """The whole network; see the module docstring and ``docs/interfaces.md`` "The model".
+
+    ``SymNet(cfg, obj_ids)``: ``obj_index`` in :meth:`forward` indexes ``obj_ids``.
+    """
+
+    def __init__(self, cfg: ModelConfig, obj_ids: list[int]):
+        super().__init__()
+        if not obj_ids:
+            raise ValueError("SymNet needs at least one object id")
+        if cfg.input_size % cfg.output_size:
+            raise ValueError(f"model.input_size ({cfg.input_size}) must be a multiple of "
+                             f"model.output_size ({cfg.output_size})")
+        if cfg.obj_conditioning not in ("channels", "embedding"):
+            raise ValueError(f"model.obj_conditioning must be channels or embedding, got {cfg.obj_conditioning!r}")
+        self.cfg = cfg
+        self.obj_ids = [int(i) for i in obj_ids]
+        self.n_objects = len(self.obj_ids)
+        self.bits = cfg.bits
+        self.out_per_obj = 2 + cfg.bits
+        self.register_buffer("mean", torch.tensor(IMAGENET_MEAN).view(1, 3, 1, 1), persistent=False)
+        self.register_buffer("std", torch.tensor(IMAGENET_STD).view(1, 3, 1, 1), persistent=False)
+        self.encoder = Encoder(cfg)
+        out_stride = cfg.input_size // cfg.output_size
+        self.decoder = Decoder(self.encoder.channels, self.encoder.strides, out_stride, cfg.decoder_channels)
+        c = self.decoder.out_channels
+        n_head = self.out_per_obj * (self.n_objects if cfg.obj_conditioning == "channels" else 1)
+        self.head = nn.Sequential(_conv_bn_relu(c, c), nn.Conv2d(c, n_head, 1))
+        if cfg.obj_conditioning == "embedding":
+            self.film = nn.Embedding(self.n_objects, 2 * c)
+            nn.init.zeros_(self.film.weight)  # start as the identity modulation
+        cpr_in = 2 + cfg.bits + (2 if cfg.cpr_coords else 0)
+        self.cpr = CPR(cpr_in, cfg.output_size, self.n_objects, cfg.cpr_channels, cfg.cpr_fc)
+        self.z_scale = site_z_scale(cfg.output_size)
+
+    # -- pieces, usable alone (the benchmarks time them) --------------------------------
+    def dense(self, image: torch.Tensor, obj_index: torch.Tensor) -> torch.Tensor:
+        """Encoder + decoder + head: (B, 2 + d, So, So) logits of each sample's object."""
+        x = (image - self.mean) / self.std
+        feats = self.encoder(x)
+        y = self.head[0](self.decoder(feats))
+        if self.cfg.obj_conditioning == "embedding":
+            gamma, beta = self.film(obj_index).chunk(2, dim=1)
+            y = y * (1.0 + gamma[:, :, None, None]) + beta[:, :, None, None]
+        y = self.head[1](y)
+        if self.cfg.obj_conditioning == "channels" and self.n_objects > 1:
+            b, _, h, w = y.shape
+            y = y.view(b, self.n_objects, self.out_per_obj, h, w)
+            y = y[torch.arange(b, device=y.device), obj_index]
+        return y
+
+    def cpr_input(self, dense_logits: torch.Tensor) -> torch.Tensor:
+        """CPR input: sigmoid of the 2 mask + d code logits (+ crop pixel coordinates in [-1, 1])."""
+        x = torch.sigmoid(dense_logits)
+        if self.cfg.cpr_coords:
+            b, _, h, w = x.shape
+            v = torch.linspace(-1.0, 1.0, h, device=x.device, dtype=x.dtype)
+            u = torch.linspace(-1.0, 1.0, w, device=x.device, dtype=x.dtype)
+            vv, uu = torch.meshgrid(v, u, indexing="ij")
+            coords = torch.stack([uu, vv]).unsqueeze(0).expand(b, -1, -1, -1)
+            x = torch.cat([x, coords], dim=1)
+        return x
+
+    def forward(self, image: torch.Tensor, obj_index: torch.Tensor, box_center: torch.Tensor,
+                box_size: torch.Tensor, K: torch.Tensor) -> dict[str, torch.Tensor]:
+        """Predict masks, codes and the pose of each crop.
+
+        image (B,3,S,S) float RGB in [0,1]; obj_index (B,) int64; box_center (B,2) px and
+        box_size (B,) px: the square DZI box in the full image; K (B,3,3) full-image intrinsics.
+        Returns ``mask_visib_logits``, ``mask_amodal_logits`` (B,1,So,So), ``code_logits``
+        (B,d,So,So), ``r6d`` (B,6) allocentric, ``site`` (B,3) (dx, dy in box sides; z =
+        t_z * box_size / So in mm), ``R`` (B,3,3) egocentric, ``t_mm`` (B,3), all float32.
+        """
+        if self.cfg.channels_last and image.device.type in ("cpu", "cuda"):
+            image = image.contiguous(memory_format=torch.channels_last)
+        dense = self.dense(image, obj_index)
+        r6d, site_raw = self.cpr(self.cpr_input(dense), obj_index)
+        r6d = r6d.float()
+        site_raw = site_raw.float()
+        site = torch.cat([site_raw[:, :2], site_raw[:, 2:] * self.z_scale], dim=1)
+        with torch.autocast(device_type=image.device.type, enabled=False):
+            K32, c32, s32 = K.float(), box_center.float(), box_size.float()
+            t_mm = site_decode(site, K32, c32, s32, self.cfg.output_size)
+            R_allo = rot6d_to_matrix(r6d)
+            R = allo_to_ego(R_allo, t_mm)
+        dense = dense.float()
+        return {"mask_visib_logits": dense[:, 0:1], "mask_amodal_logits": dense[:, 1:2],
+                "code_logits": dense[:, 2:], "r6d": r6d, "site": site, "R_allo": R_allo, "R": R,
+                "t_mm": t_mm}
+
+
+def build_model(cfg: ModelConfig, obj_ids: list[int]) -> SymNet:
+    """:class:`SymNet` (in channels_last memory format when ``cfg.channels_last``)."""
+    model = SymNet(cfg, obj_ids)
+    if cfg.channels_last:
+        model = model.to(memory_format=torch.channels_last)
+    return model

@@ -1,0 +1,166 @@
+"""SymNet network: shapes, gradients of every output, object conditioning, pose decoding, CPR."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+from _synth_crops import (
+    BITS,
+    BoxObject,
+    SynthCrops,
+    make_sample,
+    random_poses,
+    sym_rotation_error_deg,
+)
+
+from symnet.config import LossConfig, ModelConfig
+from symnet.geometry import allo_to_ego, rot6d_to_matrix, site_decode
+from symnet.model import CPR, SymNet, site_z_scale
+from symnet.model.losses import build_loss
+
+
+@pytest.fixture(autouse=True)
+def _one_thread():
+    # the test machine is shared by several jobs: one thread avoids oversubscription stalls
+    n = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(n)
+
+
+TINY = dict(backbone="resnet18", backbone_layers=3, input_size=64, output_size=32, bits=BITS,
+            decoder_channels=32, cpr_channels=32, cpr_fc=64, channels_last=False)
+
+
+def _inputs(b: int, s: int, seed: int = 0):
+    g = torch.Generator().manual_seed(seed)
+    K = torch.tensor([[572.4, 0, 320], [0, 573.6, 240], [0, 0, 1.0]]).expand(b, 3, 3).clone()
+    return (torch.rand(b, 3, s, s, generator=g), torch.arange(b) % 3,
+            torch.rand(b, 2, generator=g) * 200 + 200, torch.rand(b, generator=g) * 100 + 80, K)
+
+
+@pytest.mark.parametrize("kw", [
+    {}, {"obj_conditioning": "embedding"}, {"output_size": 64}, {"output_size": 16, "cpr_coords": False},
+    {"dilated": True, "backbone_layers": 4}, {"backbone": "resnet50", "backbone_layers": 2},
+])
+def test_shapes_and_gradients_of_every_output(kw):
+    torch.manual_seed(0)
+    cfg = ModelConfig(**{**TINY, **kw})
+    model = SymNet(cfg, [1, 5, 7])
+    img, obj, c, s, K = _inputs(2, cfg.input_size)
+    img.requires_grad_(True)
+    out = model(img, obj, c, s, K)
+    so, b = cfg.output_size, 2
+    shapes = {"mask_visib_logits": (b, 1, so, so), "mask_amodal_logits": (b, 1, so, so),
+              "code_logits": (b, BITS, so, so), "r6d": (b, 6), "site": (b, 3), "R": (b, 3, 3),
+              "R_allo": (b, 3, 3), "t_mm": (b, 3)}
+    for key, shape in shapes.items():
+        assert tuple(out[key].shape) == shape, key
+        assert torch.isfinite(out[key]).all(), key
+        model.zero_grad()
+        img.grad = None
+        out = model(img, obj, c, s, K)
+        out[key].float().pow(2).sum().backward()
+        # end to end: every output reaches the image and the first encoder conv
+        assert img.grad is not None and img.grad.abs().sum() > 0, key
+        assert model.encoder.stem[0].weight.grad.abs().sum() > 0, key
+    R = out["R"].detach()
+    assert torch.allclose(R @ R.transpose(1, 2), torch.eye(3).expand(b, 3, 3), atol=1e-5)
+    assert torch.allclose(torch.linalg.det(R), torch.ones(b), atol=1e-5)
+
+
+def test_pose_outputs_are_decoded_from_r6d_and_site():
+    torch.manual_seed(0)
+    cfg = ModelConfig(**TINY)
+    model = SymNet(cfg, [3]).eval()
+    img, obj, c, s, K = _inputs(3, 64)
+    obj = torch.zeros(3, dtype=torch.long)
+    with torch.no_grad():
+        out = model(img, obj, c, s, K)
+    t = site_decode(out["site"], K, c, s, cfg.output_size)
+    assert torch.allclose(out["t_mm"], t)
+    assert torch.allclose(out["R"], allo_to_ego(rot6d_to_matrix(out["r6d"]), t), atol=1e-6)
+    # the head starts near a sensible pose: identity rotation, depth of a few hundred mm
+    assert (out["t_mm"][:, 2] > 100).all()
+    assert site_z_scale(32) == pytest.approx(2000.0)
+
+
+def test_object_channels_select_each_samples_object():
+    torch.manual_seed(0)
+    cfg = ModelConfig(**TINY)
+    model = SymNet(cfg, [1, 2]).eval()
+    img, _, c, s, K = _inputs(1, 64)
+    img2 = img.expand(2, -1, -1, -1)
+    with torch.no_grad():
+        a = model(img2, torch.tensor([0, 1]), c.expand(2, 2), s.expand(2), K.expand(2, 3, 3))
+    # same image, different objects: the object-specific channels differ
+    assert not torch.allclose(a["code_logits"][0], a["code_logits"][1])
+    with torch.no_grad():
+        b = model(img, torch.tensor([1]), c, s, K)
+    assert torch.allclose(a["code_logits"][1], b["code_logits"][0], atol=1e-5)
+
+
+def test_missing_pretrained_file_is_a_clear_error(tmp_path):
+    with pytest.raises(FileNotFoundError, match="pretrained_path"):
+        SymNet(ModelConfig(**TINY, pretrained_path=str(tmp_path / "none.pth")), [1])
+    bad = tmp_path / "bad.pth"
+    bad.write_bytes(b"not a checkpoint")
+    with pytest.raises(ValueError, match="bad.pth"):
+        SymNet(ModelConfig(**TINY, pretrained_path=str(bad)), [1])
+
+
+def test_pretrained_backbone_weights_are_loaded(tmp_path):
+    import torchvision
+
+    torch.manual_seed(1)
+    ref = torchvision.models.resnet18(weights=None)
+    torch.save(ref.state_dict(), tmp_path / "r18.pth")
+    model = SymNet(ModelConfig(**TINY, pretrained_path=str(tmp_path / "r18.pth")), [1])
+    assert torch.equal(model.encoder.stem[0].weight, ref.conv1.weight)
+    assert torch.equal(model.encoder.layers[2][0].conv1.weight, ref.layer3[0].conv1.weight)
+
+
+def test_cpr_regresses_pose_of_rendered_code_maps():
+    """CPR alone, fed GT masks + code bits of analytic renderings, learns the rotation
+    (symmetry-aware) of crops it has not seen far better than chance."""
+    torch.manual_seed(0)
+    train = [make_sample(R, t, 64, 32) for R, t in random_poses(384, seed=1)]
+    test = [make_sample(R, t, 64, 32) for R, t in random_poses(64, seed=2)]
+
+    def maps(samples):
+        x = torch.stack([torch.cat([s["mask_visib"][None], s["mask_amodal"][None], s["code_bits"]])
+                         for s in samples])
+        return x, torch.stack([s["R_allo"] for s in samples])
+
+    x_tr, R_tr = maps(train)
+    x_te, R_te = maps(test)
+    cpr = CPR(2 + BITS, 32, 1, channels=64, fc=256)
+    loss_fn = build_loss(LossConfig(), [BoxObject()], z_scale=1.0)
+    opt = torch.optim.Adam(cpr.parameters(), 2e-3)
+    obj = torch.zeros(len(x_tr), dtype=torch.long)
+    g = torch.Generator().manual_seed(0)
+    for _ in range(400):
+        idx = torch.randint(0, len(x_tr), (64,), generator=g)
+        r6d, _ = cpr(x_tr[idx], obj[idx])
+        R = rot6d_to_matrix(r6d)
+        _, target = loss_fn.closest_symmetric(R, R_tr[idx], obj[idx])
+        loss = loss_fn.point_matching(R, R_tr[idx], obj[idx]).mean() + (R - target).abs().mean()
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+    with torch.no_grad():
+        R_pred = rot6d_to_matrix(cpr(x_te, torch.zeros(len(x_te), dtype=torch.long))[0]).numpy()
+    err = sym_rotation_error_deg(R_pred, R_te.numpy())
+    # chance (identity for every crop, 4 symmetries) is about 90 degrees median
+    chance = sym_rotation_error_deg(np.tile(np.eye(3), (len(R_te), 1, 1)), R_te.numpy())
+    assert np.median(chance) > 60
+    print("CPR held-out median rotation error (deg):", float(np.median(err)))
+    assert np.median(err) < 12, np.median(err)
+
+
+def test_dataset_helper_matches_the_sample_contract():
+    s = SynthCrops(1)[0]
+    assert s["image"].shape == (3, 64, 64) and 0 <= s["image"].min() and s["image"].max() <= 1
+    assert s["code_bits"].shape == (BITS, 32, 32)
+    assert (s["code_bits"] * (1 - s["mask_amodal"])).sum() == 0
