@@ -255,6 +255,19 @@ def test_error_functions_properties(rng):
     assert ev.te(t + d, t) == pytest.approx(5.0)
 
 
+def test_mssd_mspd_blocks_give_the_same_value(rng, monkeypatch):
+    pts = rng.normal(size=(300, 3)) * 40
+    angles = np.linspace(0, 2 * np.pi, 50, endpoint=False)
+    sym_R = np.stack([bop._rotation_about_axis(a, np.array([0.0, 0.0, 1.0])) for a in angles])
+    sym_t = np.zeros((50, 3))
+    R, t = bop._rotation_about_axis(0.4, np.array([1.0, 0.0, 1.0])), np.array([0.0, 10.0, 650.0])
+    R_e = bop._rotation_about_axis(0.05, np.array([0.0, 1.0, 0.0])) @ R
+    K = np.array([[900.0, 0, 300], [0, 900.0, 200], [0, 0, 1]])
+    whole = (ev.mssd(R_e, t + 2, R, t, pts, sym_R, sym_t), ev.mspd(R_e, t + 2, R, t, K, pts, sym_R, sym_t))
+    monkeypatch.setattr(ev, "_CHUNK_ELEMS", 700)  # blocks of 2 symmetries
+    assert (ev.mssd(R_e, t + 2, R, t, pts, sym_R, sym_t), ev.mspd(R_e, t + 2, R, t, K, pts, sym_R, sym_t)) == whole
+
+
 def test_vsd_from_depths_on_planes():
     K = np.array([[500.0, 0, 20], [0, 500.0, 15], [0, 0, 1]])
     gt = np.zeros((30, 40), np.float32)

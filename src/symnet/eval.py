@@ -143,20 +143,36 @@ def _sym_gt_poses(R_gt: np.ndarray, t_gt: np.ndarray, sym_R: np.ndarray,
     return R_gt @ sym_R, sym_t @ R_gt.T + t_gt
 
 
+_CHUNK_ELEMS = 1 << 22  # symmetries x points per block: bounds memory for big models
+
+
+def _min_max_distance(x_est: np.ndarray, pts: np.ndarray, Rs: np.ndarray, ts: np.ndarray,
+                      K: np.ndarray | None) -> float:
+    """``min_k max_n ||x_est[n] - f(Rs[k] pts[n] + ts[k])||`` with f = identity (K None) or
+    the projection by K; x_est (N, 3) camera points or (N, 2) pixels. Vectorised over blocks
+    of symmetries ((k, N, 3) float64 at a time, k * N <= 4M)."""
+    step = max(1, _CHUNK_ELEMS // max(1, len(pts)))
+    best = math.inf
+    for i in range(0, len(Rs), step):
+        x_gt = np.einsum("kij,nj->kni", Rs[i:i + step], pts) + ts[i:i + step, None, :]
+        if K is not None:
+            x_gt = _project(x_gt, K)
+        d = np.sqrt(((x_est[None] - x_gt) ** 2).sum(-1))  # (k, N)
+        best = min(best, float(d.max(axis=1).min()))
+    return best
+
+
 def mssd(R_est: np.ndarray, t_est: np.ndarray, R_gt: np.ndarray, t_gt: np.ndarray,
          pts: np.ndarray, sym_R: np.ndarray, sym_t: np.ndarray) -> float:
     """MSSD (mm): ``min_S max_x ||(R_est x + t_est) - (R_gt (S_R x + S_t) + t_gt)||``.
 
     pts: (N, 3) model points mm; sym_R (K, 3, 3), sym_t (K, 3) mm: the object's symmetry
     transformations (model frame, identity included), e.g. ``ObjectModel.sym_transforms``.
-    Vectorised over symmetries and points ((K, N, 3) float64 at once).
+    Vectorised over symmetries and points.
     """
     pts = np.asarray(pts, dtype=np.float64)
-    p_est = transform_points(pts, R_est, t_est)
     Rs, ts = _sym_gt_poses(R_gt, t_gt, sym_R, sym_t)
-    p_gt = np.einsum("kij,nj->kni", Rs, pts) + ts[:, None, :]
-    d = np.sqrt(((p_est[None] - p_gt) ** 2).sum(-1))  # (K, N)
-    return float(d.max(axis=1).min())
+    return _min_max_distance(transform_points(pts, R_est, t_est), pts, Rs, ts, None)
 
 
 def _project(pts_cam: np.ndarray, K: np.ndarray) -> np.ndarray:
@@ -173,11 +189,9 @@ def mspd(R_est: np.ndarray, t_est: np.ndarray, R_gt: np.ndarray, t_gt: np.ndarra
     :func:`mssd`. Raw pixels (not rescaled to a 640 px wide image).
     """
     pts = np.asarray(pts, dtype=np.float64)
-    uv_est = _project(transform_points(pts, R_est, t_est), K)
     Rs, ts = _sym_gt_poses(R_gt, t_gt, sym_R, sym_t)
-    uv_gt = _project(np.einsum("kij,nj->kni", Rs, pts) + ts[:, None, :], K)
-    d = np.sqrt(((uv_est[None] - uv_gt) ** 2).sum(-1))
-    return float(d.max(axis=1).min())
+    uv_est = _project(transform_points(pts, R_est, t_est), K)
+    return _min_max_distance(uv_est, pts, Rs, ts, _f64(K, (3, 3)))
 
 
 def sphere_projections_overlap(t_est: np.ndarray, t_gt: np.ndarray, radius: float) -> bool:
