@@ -74,3 +74,24 @@ def test_viz_overlay_bad_csv(bop_fixture_dir, tmp_path):
     bad.write_text(bop.RESULTS_HEADER + "\n1,0,4,1.0,1 0 0 0 1 0 0 0,0 0 500,1\n")
     with pytest.raises(bop.BopFormatError, match="line 2"):
         viz_overlay(bad, bop_fixture_dir / "tless", split="test_primesense", out_dir=tmp_path / "o")
+
+
+def test_viz_code_writes_model_and_crop_pictures(bop_fixture_dir, tmp_path):
+    """Code tables of two T-LESS fixture models (continuous and discrete symmetry, coarse mesh
+    for speed) -> model views and per-bit crop maps from the fixture's split."""
+    from PIL import Image
+
+    from symnet.encoding import encode_dataset
+    from symnet.viz import viz_code
+
+    ds_dir = bop_fixture_dir / "tless"
+    codes = encode_dataset(ds_dir, models_dir_name="models_cad", obj_ids=[4, 27], bits=8,
+                           out_dir=tmp_path / "codes", min_vertices=3000, verbose=False)
+    out = viz_code(ds_dir, tmp_path / "viz", code_dir=codes, split="test_primesense", n_crops=1)
+    names = sorted(p.name for p in out.glob("*.png"))
+    assert names == ["crops_obj_000004.png", "crops_obj_000027.png", "models_obj_000004.png",
+                     "models_obj_000027.png"]
+    im = np.asarray(Image.open(out / "models_obj_000027.png").convert("RGB")).astype(int)
+    assert im.std() > 20  # not a blank picture
+    with pytest.raises(FileNotFoundError, match="code table"):
+        viz_code(ds_dir, tmp_path / "v2", obj_ids=[19], code_dir=codes)

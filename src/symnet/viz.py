@@ -72,7 +72,8 @@ def view_poses(diameter_mm: float, n_views: int = 4, size_px: int = 256,
     K = np.array([[f, 0, (size_px - 1) / 2], [0, f, (size_px - 1) / 2], [0, 0, 1.0]])
     poses = []
     for i in range(n_views):
-        az = 2 * np.pi * i / n_views + 0.4
+        # 0.85 x even spacing: no two views differ by a typical symmetry angle (90, 120, 180 deg)
+        az = 0.85 * 2 * np.pi * i / n_views + 0.4
         el = np.radians(-elevation_deg if i == n_views - 1 and n_views > 2 else elevation_deg)
         cam_pos = np.array([np.cos(el) * np.cos(az), np.cos(el) * np.sin(az), np.sin(el)])
         R = look_at_rotation(-cam_pos)
