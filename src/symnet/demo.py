@@ -4,7 +4,9 @@ Stages (each a library call a user can make too), all under ``OUT_DIR``:
 
 1. ``dataset/``: a synthetic BOP dataset (:func:`symnet.synth.make_dataset`, built-in objects).
 2. ``dataset/symcode/``: SymCode tables (:func:`symnet.encoding.encode_dataset`).
-3. ``run/``: ``cpu_small`` training for the time budget (``train.max_minutes``).
+3. ``run/``: ``cpu_small`` training (:func:`symnet.data.build_train_data` then
+   :func:`symnet.train.fit`, i.e. :func:`symnet.train.train` in two steps) for the time budget
+   (``train.max_minutes``).
 4. ``results_cpr.csv``, ``results_epnp.csv``: :func:`symnet.infer.predict` with GT boxes on the
    test split, with the CPR head and with EPnP-RANSAC on the predicted code maps.
 5. ``results_baseline.csv``: a trivial baseline — every object at the chordal mean of its
@@ -114,12 +116,14 @@ def read_metrics(path: str | Path) -> dict[str, np.ndarray]:
 
 
 def plot_loss_curves(metrics_csv: str | Path, out_png: str | Path) -> Path | None:
-    """Plot every ``*loss*`` column of a metrics CSV against ``step`` (log y); None if empty."""
+    """Plot every loss column of a metrics CSV (all but step, epoch, lr, samples_per_s,
+    elapsed_s) against ``step`` (log y); None if there is none."""
     from symnet.viz import _plt, _save_fig
 
     m = read_metrics(metrics_csv)
     step = m.get("step")
-    losses = [k for k in m if "loss" in k.lower() and np.isfinite(m[k]).any()]
+    not_losses = {"step", "epoch", "lr", "samples_per_s", "elapsed_s"}
+    losses = [k for k in m if k not in not_losses and np.isfinite(m[k]).any()]
     if step is None or not losses:
         return None
     plt = _plt()
@@ -236,6 +240,25 @@ def write_report(out_dir: Path, facts: dict, named_scores: list[tuple[str, dict]
 # --------------------------------------------------------------------------------------
 # The demo
 
+DEMO_MARKER = ".symnet_demo"
+
+
+def _prepare_out_dir(out_dir: Path) -> None:
+    """Create ``out_dir``, or clear a previous demo's outputs in it (recognised by its marker
+    file); a non-empty folder that is not a demo folder is refused rather than overwritten."""
+    import shutil
+
+    if out_dir.exists() and any(out_dir.iterdir()):
+        if not (out_dir / DEMO_MARKER).is_file():
+            raise ValueError(f"{out_dir}: folder exists, is not empty and is not a symnet demo folder; "
+                             f"choose another --out")
+        for sub in ("dataset", "run", "figures"):
+            if (out_dir / sub).is_dir():
+                shutil.rmtree(out_dir / sub)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    (out_dir / DEMO_MARKER).write_text("written by `symnet demo`; its outputs here are replaced on the next run\n")
+
+
 
 def run_demo(out_dir: str | Path = "demo_out", minutes: float | None = None, seed: int = 0, *,
              n_train: int = 300, n_test: int = 12, width: int = 640, height: int = 480,
@@ -248,16 +271,17 @@ def run_demo(out_dir: str | Path = "demo_out", minutes: float | None = None, see
     ``total_minutes``). ``n_train``/``n_test`` images and ``width``x``height`` size the synthetic
     dataset; ``config``/``overrides`` the training (``section.key=value``).
     """
+    from symnet.data import build_train_data
     from symnet.encoding import encode_dataset
     from symnet.eval import evaluate
     from symnet.infer import predict
     from symnet.synth import make_dataset
-    from symnet.train import train
+    from symnet.train import fit
     from symnet.viz import viz_code, viz_overlay
 
     t0 = time.perf_counter()
     out_dir = Path(out_dir)
-    out_dir.mkdir(parents=True, exist_ok=True)
+    _prepare_out_dir(out_dir)
     fig_dir = out_dir / "figures"
     fig_dir.mkdir(exist_ok=True)
     data_dir = out_dir / "dataset"
@@ -271,14 +295,20 @@ def run_demo(out_dir: str | Path = "demo_out", minutes: float | None = None, see
     _log(f"SymCode tables ({cfg.model.bits} bits)", t0)
     encode_dataset(data_dir, bits=cfg.model.bits, scheme="symcode", seed=seed)
 
+    # train() = build_train_data (pre-renders crops) + fit; called in two steps here so that the
+    # budget given to fit's train.max_minutes accounts for the pre-rendering actually measured
+    _log("training crops", t0)
+    cfg.train.seed = int(seed)
+    data = build_train_data(data_dir, cfg, progress=False)
     if minutes is None:
         elapsed_min = (time.perf_counter() - t0) / 60.0
         minutes = max(MIN_TRAIN_MINUTES, total_minutes - elapsed_min - POST_TRAIN_RESERVE_MIN)
+    cfg.train.max_minutes = float(minutes)
     _log(f"training {config} for {minutes:.2f} min", t0)
     t_train = time.perf_counter()
     run_dir = out_dir / "run"
-    train(data_dir, config=config, out_dir=run_dir, max_steps=None, seed=seed, resume=False,
-          overrides=list(overrides or []) + [f"train.max_minutes={minutes}"])
+    fit_result = fit(data, cfg, run_dir)
+    del data
     train_s = time.perf_counter() - t_train
     ckpt = run_dir / "checkpoints" / "last.pt"
 
@@ -311,7 +341,7 @@ def run_demo(out_dir: str | Path = "demo_out", minutes: float | None = None, see
 
     ds = bop.BopDataset(data_dir)
     info = bop.load_models_info(ds.models_dir() / "models_info.json")
-    step = _last_step(ckpt)
+    step = fit_result.step
     facts = {
         "objects": ", ".join(f"{o} ({bop.symmetry_type(i)})" for o, i in sorted(info.items())),
         "dataset": f"{data_dir} ({n_train} train, {n_test} test images, {width}x{height})",
@@ -327,15 +357,6 @@ def run_demo(out_dir: str | Path = "demo_out", minutes: float | None = None, see
     report = write_report(out_dir, facts, named_scores, figures)
     _log(f"report: {report}", t0)
     return report
-
-
-def _last_step(ckpt: Path) -> int | str:
-    try:
-        import torch
-
-        return int(torch.load(ckpt, map_location="cpu", weights_only=True).get("step", -1))
-    except Exception:
-        return "?"
 
 
 __all__ = ["run_demo", "trivial_baseline", "chordal_mean_rotation", "plot_loss_curves", "read_metrics",
