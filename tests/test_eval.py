@@ -214,12 +214,12 @@ def test_pose_error_cases(bop_fixture_dir):
 
 def test_renders_reproduce_fixture_depth(bop_fixture_dir):
     """Our toolkit-convention renders of the GT reproduce the fixture's depth images (vispy):
-    same silhouettes, depth within the PNG's 0.1 mm quantisation."""
+    same silhouettes, depth within the PNG's 0.1 mm quantisation (but for a stray pixel)."""
     ds = bop.BopDataset(bop_fixture_dir / "tless")
     split = "test_primesense"
     models = bop.load_object_models(ds.models_dir("models_eval"))
     cams, gts = ds.scene_camera(split, 1), ds.scene_gt(split, 1)
-    for im_id in (0, 3):
+    for im_id in (0, 2, 3):
         cam = cams[im_id]
         depth = bop.load_depth(ds.depth_path(split, 1, im_id), cam["depth_scale"])
         h, w = depth.shape
@@ -231,7 +231,8 @@ def test_renders_reproduce_fixture_depth(bop_fixture_dir):
         scene[np.isinf(scene)] = 0
         assert np.array_equal(scene > 0, depth > 0)
         both = (scene > 0) & (depth > 0)
-        assert np.abs(scene - depth)[both].max() < 0.06
+        dz = np.abs(scene - depth)[both]
+        assert np.mean(dz < 0.06) > 0.9999 and dz.max() < 0.5, (im_id, np.sort(dz)[-5:])
 
 
 def test_error_functions_properties(rng):
@@ -369,6 +370,20 @@ def test_split_without_depth_reports_mssd_mspd(bop_fixture_dir, tmp_path):
     assert json.loads(out.read_text())["bop19_average_recall_vsd"] is None
     text = ev.format_scores(scores)
     assert "AR_VSD  n/a" in text and "VSD cannot be computed" in text
+
+
+def test_results_for_no_target_say_so(bop_fixture_dir, tmp_path):
+    lines = _results(bop_fixture_dir, "exact").read_text().splitlines()
+    csv = tmp_path / "other_tless-test.csv"
+    csv.write_text("\n".join([lines[0]] + [",".join(["9", *ln.split(",")[1:]]) for ln in lines[1:]]) + "\n")
+    scores = ev.evaluate(csv, bop_fixture_dir / "tless", progress=False)
+    assert scores["bop19_average_recall"] == 0.0
+    assert any("wrong dataset or split" in w for w in scores["warnings"])
+    empty = tmp_path / "empty_tless-test.csv"
+    empty.write_text(lines[0] + "\n")
+    scores = ev.evaluate(empty, bop_fixture_dir / "tless", progress=False)
+    assert scores["bop19_average_recall"] == 0.0 and scores["bop19_average_time_per_image"] == -1.0
+    assert any("no result rows" in w for w in scores["warnings"])
 
 
 def test_inconsistent_time_per_image_is_an_error(bop_fixture_dir, tmp_path):

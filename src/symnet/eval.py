@@ -743,6 +743,11 @@ def compute_errors(results_csv: str | os.PathLike, dataset_dir: str | os.PathLik
             bar.update(1)
     bar.close()
 
+    if not ests:
+        warnings.append(f"{results_csv}: no result rows; every recall is 0")
+    elif n_evaluated == 0:
+        warnings.append(f"{results_csv}: none of its {len(ests)} rows is for a target of "
+                        f"{targets_path} (wrong dataset or split?); every recall is 0")
     n_gt = sum(len(scene_gt[s][i]) for s, i in target_images)
     return {
         "groups": groups,
