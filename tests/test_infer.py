@@ -136,32 +136,39 @@ def test_epnp_ransac_reports_failure_on_too_few_points():
 
 
 @pytest.fixture(scope="module")
-def tiny_run(tmp_path_factory):
-    pytest.importorskip("symnet.synth")
-    pytest.importorskip("symnet.train")
-    from symnet.encoding import encode_dataset
-    from symnet.synth import make_dataset
-    from symnet.train import train
+def tiny_run(tmp_path_factory, bop_fixture_dir):
+    """An untrained tiny SymNet checkpoint for the BOP fixture's T-LESS objects, with code tables
+    (coarse meshes for speed), in the checkpoint format of ``symnet.train``."""
+    import torch
 
+    from symnet.config import load_config
+    from symnet.encoding import encode_dataset
+    from symnet.model.net import build_model
+    from symnet.train import save_checkpoint
+
+    data = bop_fixture_dir / "tless"
     root = tmp_path_factory.mktemp("infer")
-    data = make_dataset(root / "data", n_train=2, n_test=2, seed=0, width=160, height=120)
-    encode_dataset(data, bits=8, scheme="symcode", seed=0)
-    run = train(data, config="cpu_small", out_dir=root / "run", max_steps=1, seed=0, resume=False,
-                overrides=["model.bits=8", "model.input_size=64", "model.output_size=16",
-                           "model.backbone=resnet18", "model.backbone_layers=2", "train.batch_size=2",
-                           "data.pre_render=0", "train.log_every=1", "train.ckpt_every=1"])
-    return SimpleNamespace(data=data, ckpt=root / "run" / "checkpoints" / "last.pt", root=root, run=run)
+    obj_ids = [4, 6, 19, 27]
+    codes = encode_dataset(data, models_dir_name="models_cad", obj_ids=obj_ids, bits=8,
+                           out_dir=root / "codes", min_vertices=3000, verbose=False)
+    cfg = load_config("cpu_small", ["model.bits=8", "model.backbone_layers=2", "model.decoder_channels=16",
+                                    "model.cpr_channels=16", "model.cpr_fc=32"])
+    torch.manual_seed(0)
+    model = build_model(cfg.model, obj_ids)
+    ckpt = root / "last.pt"
+    save_checkpoint(ckpt, {"model": model.state_dict(), "step": 0, "config": cfg.to_dict(),
+                           "obj_ids": obj_ids, "scheme": "symcode", "bits": 8, "code_dir": str(codes)})
+    return SimpleNamespace(data=data, ckpt=ckpt, root=root, split="test_primesense")
 
 
 @pytest.mark.parametrize("solver", ["cpr", "epnp-ransac"])
 def test_predict_round_trip(tiny_run, solver):
     from symnet.infer import gt_box_detections, predict
 
-    out = predict(tiny_run.ckpt, tiny_run.data, gt_boxes=True, out=tiny_run.root / f"res_{solver}.csv",
-                  solver=solver, progress=False)
+    out = predict(tiny_run.ckpt, tiny_run.data, split=tiny_run.split, gt_boxes=True,
+                  out=tiny_run.root / f"res_{solver}.csv", solver=solver, progress=False)
     ests = bop.load_results_csv(out)
-    split = bop.BopDataset(tiny_run.data).find_split("test")
-    dets = gt_box_detections(tiny_run.data, split)
+    dets = gt_box_detections(tiny_run.data, tiny_run.split)
     assert len(ests) == len(dets) > 0
     lines = out.read_text().strip().splitlines()
     assert lines[0] == bop.RESULTS_HEADER
@@ -179,8 +186,8 @@ def test_predict_round_trip(tiny_run, solver):
 def test_predict_bad_inputs(tiny_run, tmp_path):
     from symnet.infer import predict
 
-    split = bop.BopDataset(tiny_run.data).find_split("test")
-    ests = bop.load_results_csv(predict(tiny_run.ckpt, tiny_run.data, gt_boxes=True,
+    split = tiny_run.split
+    ests = bop.load_results_csv(predict(tiny_run.ckpt, tiny_run.data, split=split, gt_boxes=True,
                                         out=tmp_path / "r.csv", progress=False))
     e = ests[0]
     box = np.array([10.0, 10.0, 30.0, 30.0])
@@ -204,3 +211,33 @@ def test_predict_bad_inputs(tiny_run, tmp_path):
                       progress=False)
     (row,) = bop.load_results_csv(out)
     assert row.obj_id == e.obj_id and row.score == pytest.approx(0.7) and row.time_s > 0.25
+
+
+def test_gt_box_detections_follow_targets_and_jitter(bop_fixture_dir):
+    from symnet.infer import gt_box_detections
+
+    data = bop_fixture_dir / "tless"
+    targets = bop.load_test_targets(data / "test_targets_bop19.json")
+    dets = gt_box_detections(data, "test_primesense")
+    assert {(d.scene_id, d.im_id, d.obj_id) for d in dets} <= {(t["scene_id"], t["im_id"], t["obj_id"]) for t in targets}
+    assert len(dets) >= sum(t["inst_count"] for t in targets) * 0.9
+    a = gt_box_detections(data, "test_primesense", box_noise=0.1, seed=3)
+    b = gt_box_detections(data, "test_primesense", box_noise=0.1, seed=3)
+    assert all(np.array_equal(x.bbox_xywh, y.bbox_xywh) for x, y in zip(a, b))
+    for d, j in zip(dets, a):
+        x, y, w, h = d.bbox_xywh
+        cj = j.bbox_xywh[:2] + j.bbox_xywh[2:] / 2
+        assert not np.array_equal(d.bbox_xywh, j.bbox_xywh)
+        assert np.all(np.abs(cj - (x + w / 2, y + h / 2)) <= 0.1 * np.array([w, h]) + 1e-6) or j.bbox_xywh[:2].min() == 0
+        assert np.all(np.abs(j.bbox_xywh[2:] / (w, h) - 1) <= 0.1 + 1e-9)
+
+
+def test_cli_predict_empty_detections_is_one_clear_line(tiny_run, tmp_path, capsys):
+    from symnet.cli import main
+
+    empty = tmp_path / "empty.json"
+    empty.write_text("[]")
+    rc = main(["predict", str(tiny_run.ckpt), "--dataset", str(tiny_run.data), "--split", tiny_run.split,
+               "--detections", str(empty), "--out", str(tmp_path / "r.csv")])
+    err = capsys.readouterr().err
+    assert rc == 2 and "empty" in err and "Traceback" not in err
