@@ -152,14 +152,16 @@ def _min_max_distance(x_est: np.ndarray, pts: np.ndarray, Rs: np.ndarray, ts: np
     the projection by K; x_est (N, 3) camera points or (N, 2) pixels. Vectorised over blocks
     of symmetries ((k, N, 3) float64 at a time, k * N <= 4M)."""
     step = max(1, _CHUNK_ELEMS // max(1, len(pts)))
-    best = math.inf
+    best_sq = math.inf
     for i in range(0, len(Rs), step):
-        x_gt = np.einsum("kij,nj->kni", Rs[i:i + step], pts) + ts[i:i + step, None, :]
+        x_gt = np.matmul(pts[None], Rs[i:i + step].transpose(0, 2, 1))  # (k, N, 3)
+        x_gt += ts[i:i + step, None, :]
         if K is not None:
             x_gt = _project(x_gt, K)
-        d = np.sqrt(((x_est[None] - x_gt) ** 2).sum(-1))  # (k, N)
-        best = min(best, float(d.max(axis=1).min()))
-    return best
+        x_gt -= x_est[None]
+        d_sq = np.einsum("kni,kni->kn", x_gt, x_gt)  # squared: sqrt is monotone, taken once
+        best_sq = min(best_sq, float(d_sq.max(axis=1).min()))
+    return math.sqrt(best_sq)
 
 
 def mssd(R_est: np.ndarray, t_est: np.ndarray, R_gt: np.ndarray, t_gt: np.ndarray,
@@ -829,8 +831,6 @@ def evaluate(results_csv: str | os.PathLike, dataset_dir: str | os.PathLike, spl
         "warnings": data["warnings"],
         "settings": data["settings"],
     }
-    for w in data["warnings"]:
-        print(f"warning: {w}", file=sys.stderr)
     if out is not None:
         with bop.atomic_write(out) as f:
             json.dump(scores, f, indent=2, sort_keys=False)
