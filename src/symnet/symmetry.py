@@ -23,14 +23,15 @@ because its group contains the discrete one.
 Main vertices (all in the model frame, mm):
 
 - none: the vertex itself.
-- discrete / n-fold: orbits are connected components of the graph joining each vertex to the
-  nearest vertex of ``m P`` for every group element ``m`` (partners farther than the threshold
-  are missing and simply give a smaller orbit). The main vertex of an orbit is its member with
-  the largest signed sum ``x + y + z`` (compared on a grid of 1e-6 diameter), ties broken by the
-  largest ``x``, then ``y``, then ``z``. For a rigid group this picks the region
-  ``{P : w.P >= w.(m P) for all m}``, ``w = (1, 1, 1)``: an intersection of half-spaces, hence
-  one connected fundamental region (the paper's ``|x|+|y|+|z|`` is the same for every member of
-  an orbit under a rotation about a coordinate axis and decides nothing).
+- discrete / n-fold: the fundamental region is ``{P : key(P) >= key(m P) for all m}`` with
+  key = signed sum ``x + y + z`` (compared on a grid of 1e-6 diameter), ties broken by the
+  largest ``x``, then ``y``, then ``z``. For a rigid group and ``w = (1, 1, 1)`` the region
+  ``{P : w.P >= w.(m P)}`` is an intersection of half-spaces, hence one connected region (the
+  paper's ``|x|+|y|+|z|`` is the same for every member of an orbit under a rotation about a
+  coordinate axis and decides nothing). A vertex in the region is its own main vertex; any
+  other vertex takes the region vertex nearest to its best image ``m* P`` (nearest-neighbour
+  matching; a partner farther than the threshold is missing and the vertex stays its own main
+  vertex). An orbit is the set of vertices sharing a main vertex.
 - continuous: the flattening ``P~ = o + r e1 + h a`` with ``h = (P - o).a``,
   ``r = |P - o - h a|`` in the frame of the axis ``a`` through the offset ``o`` (``e1`` is the
   model x axis made perpendicular to ``a``, or y when ``a`` is along x); for the z axis through
@@ -83,8 +84,6 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
-from scipy.sparse import coo_matrix
-from scipy.sparse.csgraph import connected_components
 from scipy.spatial import cKDTree
 
 SYM_NONE, SYM_CONTINUOUS, SYM_DISCRETE, SYM_NFOLD = 0, 1, 2, 3
@@ -482,14 +481,22 @@ def flatten_continuous(points: np.ndarray, axis: np.ndarray, offset: np.ndarray)
     return o + r[:, None] * e1 + h[:, None] * a
 
 
-def _max_by_score(cands: np.ndarray, tol: float) -> np.ndarray:
-    """cands (G, N, 3): per point the member with the largest signed sum (lexicographic ties)."""
+def continuous_main(points: np.ndarray, cand: Candidate, tol: float) -> np.ndarray:
+    """Main vertices (N,3) of continuous-class points: flattening (of the best discrete member)."""
+    flat = np.stack([flatten_continuous(m, cand.axis, cand.offset)
+                     for m in _transform(points, cand.group_R, cand.group_t)])
+    best = _argmax_by_score(flat, tol)
+    return flat[best, np.arange(len(points))]
+
+
+def _argmax_by_score(cands: np.ndarray, tol: float) -> np.ndarray:
+    """cands (G, N, 3): per point the index g of the member with the largest signed sum
+    (quantised by ``tol``), ties broken by the largest x, then y, then z; the first wins ties."""
     G, N, _ = cands.shape
-    best = cands[0].copy()
-    best_key = _score_order(best, tol)
+    best = np.zeros(N, dtype=np.int64)
+    best_key = _score_order(cands[0], tol)
     for g in range(1, G):
         key = _score_order(cands[g], tol)
-        # lexicographic "key > best_key" over the 4 columns
         better = np.zeros(N, dtype=bool)
         undecided = np.ones(N, dtype=bool)
         for c in range(4):
@@ -497,47 +504,36 @@ def _max_by_score(cands: np.ndarray, tol: float) -> np.ndarray:
             lt = key[:, c] < best_key[:, c]
             better |= undecided & gt
             undecided &= ~(gt | lt)
-        best[better] = cands[g][better]
+        best[better] = g
         best_key[better] = key[better]
     return best
 
 
-def continuous_main(points: np.ndarray, cand: Candidate, tol: float) -> np.ndarray:
-    """Main vertices (N,3) of continuous-class points: flattening (of the best discrete member)."""
-    flat = np.stack([flatten_continuous(m, cand.axis, cand.offset)
-                     for m in _transform(points, cand.group_R, cand.group_t)])
-    return _max_by_score(flat, tol)
+def discrete_main(points: np.ndarray, cand: Candidate, tie_tol: float, match_tol: float) -> np.ndarray:
+    """Index (N,) into ``points`` of the main vertex of each point of one discrete / n-fold set.
 
-
-def discrete_orbits(points: np.ndarray, cand: Candidate, match_tol: float) -> np.ndarray:
-    """Orbit label (N,) int64 of points of one discrete / n-fold candidate.
-
-    Each point is joined to the nearest point (of the same set) of every ``m P``; joins longer
-    than ``match_tol`` mm are missing partners and dropped. Orbits are connected components.
+    A point whose own signed-sum key is the largest of its images ``m P`` lies in the
+    fundamental region and is its own main vertex. Any other point maps to the region by its
+    best image ``m* P`` and takes the nearest region point as main vertex (its partner); a
+    partner farther than ``match_tol`` mm is missing and the point stays its own main vertex.
+    Orbits are the points sharing a main vertex: no chains, every member within ``match_tol``
+    of an image of its main vertex.
     """
-    n = len(points)
+    p = np.asarray(points, dtype=np.float64)
+    n = len(p)
+    main_idx = np.arange(n)
     if n == 0:
-        return np.zeros(0, dtype=np.int64)
-    tree = cKDTree(points)
-    moved = _transform(points.astype(np.float64), cand.R, cand.t).reshape(-1, 3)
-    d, j = tree.query(moved, workers=-1)
-    src = np.tile(np.arange(n), len(cand.R))
+        return main_idx
+    moved = _transform(p, cand.group_R, cand.group_t)
+    best = _argmax_by_score(moved, tie_tol)
+    region = np.flatnonzero(best == 0)
+    out = np.flatnonzero(best != 0)
+    if len(region) == 0 or len(out) == 0:
+        return main_idx
+    d, j = cKDTree(p[region]).query(moved[best[out], out], workers=-1)
     ok = d <= match_tol
-    g = coo_matrix((np.ones(int(ok.sum())), (src[ok], j[ok])), shape=(n, n))
-    _, labels = connected_components(g, directed=False)
-    return labels.astype(np.int64)
-
-
-def orbit_main(points: np.ndarray, orbit: np.ndarray, tol: float) -> np.ndarray:
-    """Main vertex (N,3) of each point: the member of its orbit with the largest signed sum,
-    ties by largest x, then y, then z."""
-    key = _score_order(points.astype(np.float64), tol)
-    order = np.lexsort((-key[:, 3], -key[:, 2], -key[:, 1], -key[:, 0], orbit))
-    first = np.ones(len(order), dtype=bool)
-    first[1:] = orbit[order][1:] != orbit[order][:-1]
-    main_idx = np.empty(int(orbit.max()) + 1, dtype=np.int64)
-    main_idx[orbit[order][first]] = order[first]
-    return points[main_idx[orbit]]
+    main_idx[out[ok]] = region[j[ok]]
+    return main_idx
 
 
 @dataclass
@@ -630,8 +626,7 @@ def main_vertices(vertices: np.ndarray, sym_class: np.ndarray, cand_of: np.ndarr
         if cand.kind == SYM_CONTINUOUS:
             main[sel] = continuous_main(v[sel], cand, tie_tol)
         else:
-            orbit = discrete_orbits(v[sel], cand, threshold * diameter)
-            main[sel] = orbit_main(v[sel], orbit, tie_tol)
+            main[sel] = v[sel][discrete_main(v[sel], cand, tie_tol, threshold * diameter)]
     q = np.round(main / (MERGE_TOL * diameter)).astype(np.int64)
     _, orbit_id = np.unique(q, axis=0, return_inverse=True)
     return main.astype(np.float32), orbit_id.reshape(-1).astype(np.int64)
