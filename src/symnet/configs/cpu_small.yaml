@@ -1,0 +1,59 @@
+# cpu_small: a SymNet that learns in minutes on 2 CPU cores (the demo's config).
+# ResNet-18 truncated after layer3 (stride 16, 256 channels), 64x64 input, 32x32 output, d = 8
+# bits. Why these: a prototype on this machine ran ~110 samples/s with exactly this shape
+# (channels_last, batch 32, Adam 1e-3) and in 12 minutes learned only the first 3-4 code bits,
+# so more than 8 bits would be dead weight at CPU budgets; 32x32 output keeps the decoder and the
+# CPR cheap (CPR sees 4x4x128 after its three stride-2 convs). Needs SymCode tables with >= 8
+# bits (`symnet encode --bits 8` or more; the first 8 bits are the coarsest ones).
+model:
+  backbone: resnet18
+  backbone_layers: 3
+  dilated: false
+  input_size: 64
+  output_size: 32
+  decoder_channels: 64
+  bits: 8
+  obj_conditioning: channels
+  cpr_channels: 128      # paper: 128
+  cpr_fc: 256
+  cpr_coords: true
+  channels_last: true
+data:
+  scheme: symcode
+  split: train_pbr
+  visib_fract_min: 0.1
+  dzi_scale: 0.25
+  dzi_shift: 0.25
+  dzi_pad: 1.5
+  color_aug: true
+  occlusion_aug: 0.0
+  num_workers: 0
+  label_source: auto
+  pre_render: 2000       # crop once into memory: no GL in the training process, fast epochs
+loss:
+  mask_weight: 1.0
+  code_weight: 1.0
+  code_loss: l1
+  code_mask: amodal
+  rot_weight: 1.0
+  trans_weight: 1.0
+  pm_weight: 1.0
+  pm_points: 256
+  sym_disc_step: 0.1
+optim:
+  optimizer: adam
+  lr: 1.0e-3
+  weight_decay: 0.0
+  warmup_steps: 50
+  schedule: cosine
+  grad_clip: 10.0
+train:
+  batch_size: 32
+  max_steps: 6000        # the demo stops on train.max_minutes; the cosine spans max_steps
+  log_every: 20
+  ckpt_every: 500
+  seed: 0
+  precision: fp32
+  compile: false
+  device: cpu
+  metrics: csv

@@ -1,0 +1,186 @@
+"""Training loop: overfitting, checkpoints, exact kill-and-resume, DDP (torchrun, gloo)."""
+
+from __future__ import annotations
+
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+import torch
+from _synth_crops import sym_rotation_error_deg
+from _train_script import tiny_config, tiny_data
+
+from symnet.config import replace
+from symnet.train import ResumableBatchSampler, fit, load_checkpoint, read_checkpoint, train
+
+HERE = Path(__file__).resolve().parent
+SCRIPT = HERE / "_train_script.py"
+VENV_BIN = Path(sys.executable).parent
+
+
+@pytest.fixture(autouse=True)
+def _one_thread():
+    n = torch.get_num_threads()
+    torch.set_num_threads(1)  # shared machine: avoid oversubscription; also bit-reproducible
+    yield
+    torch.set_num_threads(n)
+
+
+def _env() -> dict:
+    return {**os.environ, "OMP_NUM_THREADS": "1", "PYTHONHASHSEED": "0"}
+
+
+def _weights(path: Path) -> dict:
+    return read_checkpoint(path)["model"]
+
+
+def _assert_same_weights(a: dict, b: dict, atol: float = 1e-6) -> None:
+    assert a.keys() == b.keys()
+    for k in a:
+        assert torch.allclose(a[k].float(), b[k].float(), atol=atol), k
+
+
+def test_tiny_model_overfits_eight_crops_symmetry_aware(tmp_path):
+    cfg = tiny_config(150, batch_size=8, log_every=50, ckpt_every=10_000)
+    cfg = replace(cfg, optim={"lr": 2e-3, "warmup_steps": 10})
+    data = tiny_data(8)
+    t0 = time.monotonic()
+    res = fit(data, cfg, tmp_path / "run")
+    assert time.monotonic() - t0 < 120
+    model = res.model.eval()
+    b = torch.utils.data.default_collate([data.dataset.samples[i] for i in range(8)])
+    with torch.no_grad():
+        out = model(b["image"], b["obj_index"], b["box_center"], b["box_size"], b["K"])
+    err = sym_rotation_error_deg(out["R"].double().numpy(), b["R"].double().numpy())
+    assert err.max() < 5.0, err
+    assert (out["t_mm"] - b["t_mm"]).abs().max() < 10.0
+    # the run folder has everything a run should
+    run = tmp_path / "run"
+    assert (run / "config.yaml").read_text().startswith("model:")
+    rows = (run / "metrics.csv").read_text().splitlines()
+    assert rows[0].startswith("step,epoch,loss") and len(rows) == 1 + 150 // 50
+    assert float(rows[-1].split(",")[2]) < float(rows[1].split(",")[2])
+
+
+def test_checkpoint_round_trip_and_metadata(tmp_path):
+    res = fit(tiny_data(8), tiny_config(4), tmp_path)
+    last = tmp_path / "checkpoints" / "last.pt"
+    assert (tmp_path / "checkpoints" / "step_0000004.pt").is_file()
+    ckpt = torch.load(last, weights_only=True)  # the contract: weights_only loadable
+    assert ckpt["step"] == 4 and ckpt["obj_ids"] == [1] and ckpt["bits"] == 8 and ckpt["scheme"] == "symcode"
+    model, meta = load_checkpoint(last, "cpu")
+    assert meta["cfg"].model.bits == 8 and meta["step"] == 4
+    b = torch.utils.data.default_collate([tiny_data(2).dataset.samples[i] for i in range(2)])
+    res.model.eval()
+    with torch.no_grad():
+        args = (b["image"], b["obj_index"], b["box_center"], b["box_size"], b["K"])
+        assert torch.allclose(model(*args)["R"], res.model(*args)["R"])
+    assert not any(p.name.endswith(".tmp") for p in (tmp_path / "checkpoints").iterdir())
+
+
+def test_corrupt_or_truncated_checkpoint_is_a_clear_error(tmp_path):
+    fit(tiny_data(8), tiny_config(2, ckpt_every=100), tmp_path)
+    good = (tmp_path / "checkpoints" / "last.pt").read_bytes()
+    trunc = tmp_path / "trunc.pt"
+    trunc.write_bytes(good[: len(good) // 2])
+    with pytest.raises(ValueError, match="trunc.pt: cannot read the checkpoint: the file is truncated or corrupt"):
+        load_checkpoint(trunc)
+    junk = tmp_path / "junk.pt"
+    junk.write_bytes(b"\x00garbage" * 100)
+    with pytest.raises(ValueError, match="junk.pt.*truncated or corrupt"):
+        load_checkpoint(junk)
+    other = tmp_path / "other.pt"
+    torch.save({"weights": torch.zeros(3)}, other)
+    with pytest.raises(ValueError, match="other.pt: not a SymNet checkpoint"):
+        load_checkpoint(other)
+    with pytest.raises(FileNotFoundError, match="missing.pt"):
+        load_checkpoint(tmp_path / "missing.pt")
+
+
+def test_batch_order_is_a_function_of_step_and_ranks_are_disjoint():
+    full = ResumableBatchSampler(20, 3, 1, 0, seed=5)
+    it = iter(full)
+    first = [next(it) for _ in range(10)]
+    later = iter(ResumableBatchSampler(20, 3, 1, 0, seed=5, start_step=4))
+    assert [next(later) for _ in range(6)] == first[4:]
+    assert all(k // 20 == s // 6 for s, batch in enumerate(first) for k in batch)  # epoch = step // 6
+    r0 = iter(ResumableBatchSampler(20, 2, 2, 0, seed=5))
+    r1 = iter(ResumableBatchSampler(20, 2, 2, 1, seed=5))
+    a = sum((next(r0) for _ in range(5)), [])
+    b = sum((next(r1) for _ in range(5)), [])
+    assert not set(a) & set(b) and len(set(a) | set(b)) == 20
+    with pytest.raises(ValueError, match="lower train.batch_size"):
+        ResumableBatchSampler(5, 8, 1, 0, seed=0)
+
+
+def test_sigkill_and_resume_reaches_the_uninterrupted_weights(tmp_path):
+    steps = 12
+    ref, killed = tmp_path / "ref", tmp_path / "killed"
+    subprocess.run([sys.executable, str(SCRIPT), str(ref), str(steps)], check=True, env=_env(),
+                   capture_output=True, timeout=300)
+    proc = subprocess.Popen([sys.executable, str(SCRIPT), str(killed), str(steps), "--delay", "0.1"],
+                            env=_env(), stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    marker = killed / "checkpoints" / "step_0000004.pt"
+    deadline = time.monotonic() + 240
+    while not marker.exists() and proc.poll() is None and time.monotonic() < deadline:
+        time.sleep(0.05)
+    time.sleep(0.3)  # well inside step 5 or 6: a mid-run kill
+    proc.send_signal(signal.SIGKILL)
+    proc.wait()
+    assert marker.exists() and not (killed / "checkpoints" / f"step_{steps:07d}.pt").exists()
+    assert read_checkpoint(killed / "checkpoints" / "last.pt")["step"] in (4, 8)
+    subprocess.run([sys.executable, str(SCRIPT), str(killed), str(steps), "--resume"], check=True,
+                   env=_env(), capture_output=True, timeout=300)
+    a = read_checkpoint(ref / "checkpoints" / "last.pt")
+    b = read_checkpoint(killed / "checkpoints" / "last.pt")
+    assert a["step"] == b["step"] == steps
+    _assert_same_weights(a["model"], b["model"])
+    for sa, sb in zip(a["optimizer"]["state"].values(), b["optimizer"]["state"].values()):
+        assert torch.allclose(sa["exp_avg"], sb["exp_avg"], atol=1e-6)
+    # metrics were continued, not duplicated
+    steps_logged = [int(r.split(",")[0]) for r in (killed / "metrics.csv").read_text().splitlines()[1:]]
+    assert steps_logged == sorted(set(steps_logged)) and steps_logged[-1] == steps
+
+
+def test_torchrun_two_processes_keep_identical_weights(tmp_path):
+    torchrun = VENV_BIN / "torchrun"
+    if not torchrun.exists():
+        pytest.skip("torchrun not installed beside the interpreter")
+    r = subprocess.run([str(torchrun), "--standalone", "--nproc_per_node", "2", str(SCRIPT), str(tmp_path), "6",
+                        "--dump-rank-weights"], env=_env(), capture_output=True, text=True, timeout=300)
+    assert r.returncode == 0, r.stderr[-3000:]
+    w0 = torch.load(tmp_path / "rank0.pt", weights_only=True)
+    w1 = torch.load(tmp_path / "rank1.pt", weights_only=True)
+    _assert_same_weights(w0, w1, atol=0.0)
+    start = read_checkpoint(tmp_path / "checkpoints" / "step_0000004.pt")["model"]
+    assert any(not torch.equal(start[k], w0[k]) for k in w0 if w0[k].is_floating_point())  # it trained
+    # only rank 0 writes: one metrics file, rows with the global sample rate
+    assert (tmp_path / "metrics.csv").read_text().count("\n") == 1 + 3
+
+
+def test_max_minutes_stops_on_wall_time(tmp_path):
+    res = fit(tiny_data(8), tiny_config(1000, max_minutes=0.0, ckpt_every=100), tmp_path)
+    assert res.stopped_on_time and res.step == 1
+    assert read_checkpoint(tmp_path / "checkpoints" / "last.pt")["step"] == 1
+
+
+def test_dataset_without_code_tables_says_run_symnet_encode(tmp_path):
+    ds = tmp_path / "ds"
+    (ds / "models").mkdir(parents=True)
+    with pytest.raises(FileNotFoundError, match="symnet encode"):
+        train(ds, config="cpu_small", out_dir=tmp_path / "run", max_steps=1)
+
+
+def test_existing_run_needs_resume(tmp_path):
+    fit(tiny_data(8), tiny_config(1, ckpt_every=100), tmp_path)
+    with pytest.raises(ValueError, match="--resume"):
+        train(tmp_path / "nowhere", config="cpu_small", out_dir=tmp_path, max_steps=1)
+
+
+def test_errors_are_reported_for_tiny_datasets(tmp_path):
+    with pytest.raises(ValueError, match="fewer than one batch"):
+        fit(tiny_data(2), tiny_config(1, batch_size=4), tmp_path)
