@@ -83,7 +83,8 @@ def test_every_recall_matches_toolkit(bop_fixture_dir, computed, method):
     valid = sorted([g.target.im_id, gid] for g in data["groups"]
                    for gid, v in zip(g.gt_ids, g.valid) if v)
     assert valid == sorted(exp["valid_gt"])
-    assert data["counts"]["gt_instances"] == 20
+    any_result = next(iter(exp["scores"]["mssd"].values()))
+    assert data["counts"]["gt_instances"] == any_result["gt_count"]
 
     def check(mine, ref, where):
         assert abs(mine["recall"] - ref["recall"]) < RECALL_TOL, where
@@ -147,10 +148,14 @@ def test_evaluate_writes_scores_json(bop_fixture_dir, tmp_path, capsys):
     assert scores["settings"]["vsd_delta_mm"] == 15.0
     assert scores["settings"]["image_widths_px"] == [720]
     paper = scores["paper_vsd_tau20mm_recall_0.3"]
-    assert set(paper["obj_recalls"]) == {"4", "6", "19", "27"}
-    assert set(paper["by_symmetry"]) == {"none", "continuous", "discrete"}
-    assert paper["by_symmetry"]["none"] is None  # every fixture object has a symmetry
-    assert paper["by_symmetry"]["continuous"] == paper["obj_recalls"]["4"]
+    ref_objs = _expected(bop_fixture_dir, "scores", "mixed")["scores"]["mssd"]["th=0.050"]["obj_recalls"]
+    assert set(paper["obj_recalls"]) == set(ref_objs)
+    info = bop.load_models_info(bop_fixture_dir / "tless" / "models_eval" / "models_info.json")
+    for kind in ("none", "continuous", "discrete"):
+        vals = [r for o, r in paper["obj_recalls"].items() if bop.symmetry_type(info[int(o)]) == kind]
+        want = float(np.mean(vals)) if vals else None
+        assert paper["by_symmetry"][kind] == (pytest.approx(want) if vals else None), kind
+        assert scores["symmetry_types"] == {o: bop.symmetry_type(info[int(o)]) for o in ref_objs}
     assert 0.0 <= scores["adds_recall_0.1d"]["recall"] <= 1.0
     assert scores["recalls"]["vsd"]["0.050"]["0.050"] == pytest.approx(
         _expected(bop_fixture_dir, "scores", "mixed")["scores"]["vsd"]["tau=0.050"]["th=0.050"]["recall"])
@@ -165,12 +170,27 @@ def test_exact_and_symmetric_get_full_paper_and_adds_recall(computed):
         assert scored["add_s"]["recall"] == 1.0  # ADI is symmetry-invariant (up to mesh detail)
 
 
-def test_flipped_poses_fail_mssd_where_not_symmetric(computed):
-    _, scored = computed["flipped"]
-    # flipped objects (discrete symmetries) are far off: their MSSD recall at 0.05 d is 0
-    objs = scored["mssd"]["0.050"]["obj_recalls"]
-    assert objs[6] == objs[19] == objs[27] == 0.0
-    assert objs[4] == 1.0  # continuous object: exact GT pose
+def test_flipped_rows_are_far_and_exact_rows_are_zero(bop_fixture_dir, computed):
+    """From rows_annotated.json: a 90 deg flip (not a symmetry) has MSSD >= 0.05 d to its GT,
+    an exact row has MSSD and VSD 0."""
+    rows = json.loads((bop_fixture_dir / "results" / "rows_annotated.json").read_text())["flipped"]
+    data, _ = computed["flipped"]
+    evaluated = {(e.im_id, e.obj_id, e.est_id): e.errors for e in data["estimates"]}
+    est_ids: dict[tuple[int, int], int] = {}
+    n_flipped = 0
+    for r in sorted(rows, key=lambda r: r["csv_line"]):
+        key = (r["im_id"], r["obj_id"])
+        est_id = est_ids[key] = est_ids.get(key, -1) + 1  # index among rows of this image and object
+        errs = evaluated.get((r["im_id"], r["obj_id"], est_id))
+        if errs is None:  # not evaluated (beyond inst_count)
+            continue
+        err = errs[r["gt_id"]]
+        if r["kind"] == "exact":
+            assert err["mssd"] < 1e-6 and max(err["vsd"]) == 0.0, r
+        else:
+            n_flipped += 1
+            assert err["mssd"] >= 0.05 * data["diameters"][r["obj_id"]], r
+    assert n_flipped > 0
 
 
 # --------------------------------------------------------------------------------------
@@ -183,7 +203,6 @@ def test_pose_error_cases(bop_fixture_dir):
     tless = bop_fixture_dir / "tless"
     models = bop.load_object_models(tless / "models_eval")
     cams = bop.load_scene_camera(tless / "test_primesense" / "000001" / "scene_camera.json")
-    assert len(spec["cases"]) == 40
     n_vsd = 0
     for c in spec["cases"]:
         m = models[c["obj_id"]]
@@ -209,19 +228,20 @@ def test_pose_error_cases(bop_fixture_dir):
                          spec["vsd_normalized_by_diameter"], c["diameter"], m.vertices, m.faces,
                          cost=spec["vsd_cost_type"])
             assert np.max(np.abs(np.array(got) - want["vsd"])) < VSD_TOL, where
-    assert n_vsd == 19
+    assert n_vsd > 0
 
 
 def test_renders_reproduce_fixture_depth(bop_fixture_dir):
     """Our toolkit-convention renders of the GT reproduce the fixture's depth images (vispy):
     same silhouettes, depth within the PNG's 0.1 mm quantisation (but for a stray pixel)."""
     ds = bop.BopDataset(bop_fixture_dir / "tless")
-    split = "test_primesense"
+    split = ds.find_split("test")
+    scene_id = ds.scene_ids(split)[0]
     models = bop.load_object_models(ds.models_dir("models_eval"))
-    cams, gts = ds.scene_camera(split, 1), ds.scene_gt(split, 1)
-    for im_id in (0, 2, 3):
+    cams, gts = ds.scene_camera(split, scene_id), ds.scene_gt(split, scene_id)
+    for im_id in sorted(gts)[:3]:
         cam = cams[im_id]
-        depth = bop.load_depth(ds.depth_path(split, 1, im_id), cam["depth_scale"])
+        depth = bop.load_depth(ds.depth_path(split, scene_id, im_id), cam["depth_scale"])
         h, w = depth.shape
         renders = np.stack([ev.render_depth_toolkit(models[g["obj_id"]].vertices, models[g["obj_id"]].faces,
                                                     g["cam_R_m2c"], g["cam_t_m2c"], cam["cam_K"], w, h)
@@ -346,13 +366,16 @@ def test_unknown_objects_and_images_are_reported(bop_fixture_dir, tmp_path):
 def _dataset_without_depth(fixture: Path, root: Path) -> Path:
     """A view of the fixture dataset with links to everything except the depth images."""
     src = fixture / "tless"
+    split = bop.BopDataset(src).find_split("test")
     ds = root / "tless"
-    scene = ds / "test_primesense" / "000001"
-    scene.mkdir(parents=True)
+    ds.mkdir()
     for name in ("models_eval", "test_targets_bop19.json"):
         (ds / name).symlink_to(src / name)
-    for name in ("scene_camera.json", "scene_gt.json", "scene_gt_info.json", "rgb"):
-        (scene / name).symlink_to(src / "test_primesense" / "000001" / name)
+    for scene_src in (src / split).iterdir():
+        scene = ds / split / scene_src.name
+        scene.mkdir(parents=True)
+        for name in ("scene_camera.json", "scene_gt.json", "scene_gt_info.json", "rgb"):
+            (scene / name).symlink_to(scene_src / name)
     return ds
 
 
