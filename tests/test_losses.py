@@ -1,0 +1,144 @@
+"""SymNet losses: symmetry-aware rotation targets and point matching, masked code losses."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+import torch
+from _synth_crops import SYM_R, BoxObject
+
+from symnet.bop import symmetry_transformations
+from symnet.config import LossConfig
+from symnet.geometry import matrix_to_rot6d, random_rotation
+from symnet.model.losses import SymNetLoss, bit_weights, build_loss
+
+
+class _Cylinder:
+    """Continuous symmetry about z (BOP annotation), points on a cylinder of radius 30, height 40."""
+
+    def __init__(self):
+        a = np.linspace(0, 2 * np.pi, 64, endpoint=False)
+        z = np.linspace(-20, 20, 8)
+        aa, zz = np.meshgrid(a, z)
+        self.vertices = np.stack([30 * np.cos(aa), 30 * np.sin(aa), zz], -1).reshape(-1, 3).astype(np.float32)
+        self.info = {"diameter": 72.0, "symmetries_continuous": [{"axis": [0, 0, 1], "offset": [0, 0, 0]}]}
+
+    def sym_transforms(self, step):
+        return symmetry_transformations(self.info, step)
+
+
+def _loss(cfg=None, objects=None) -> SymNetLoss:
+    return build_loss(cfg or LossConfig(pm_points=256), objects or [BoxObject()], z_scale=1000.0)
+
+
+def _batch_out(R_gt, R_pred, b_size=8, seed=0, obj_index=None):
+    g = torch.Generator().manual_seed(seed)
+    n = len(R_gt)
+    mask = (torch.rand(n, b_size, b_size, generator=g) > 0.5).float()
+    bits = (torch.rand(n, 4, b_size, b_size, generator=g) > 0.5).float() * mask[:, None]
+    site = torch.tensor([[0.01, -0.02, 700.0]]).expand(n, 3)
+    batch = {"obj_index": torch.zeros(n, dtype=torch.long) if obj_index is None else obj_index,
+             "mask_visib": mask, "mask_amodal": mask, "code_bits": bits, "R_allo": R_gt, "site": site}
+    big = 20.0
+    out = {"mask_visib_logits": (mask[:, None] * 2 - 1) * big, "mask_amodal_logits": (mask[:, None] * 2 - 1) * big,
+           "code_logits": (bits * 2 - 1) * big, "r6d": matrix_to_rot6d(R_pred), "R_allo": R_pred,
+           "site": site.clone()}
+    return out, batch
+
+
+def test_perfect_prediction_of_any_symmetric_equivalent_has_zero_loss(rng):
+    R = torch.as_tensor(random_rotation(rng, 4), dtype=torch.float32)
+    loss = _loss()
+    for S in SYM_R:
+        out, batch = _batch_out(R, R @ torch.as_tensor(S, dtype=torch.float32))
+        terms = loss(out, batch)
+        for k in ("mask", "code", "rot", "trans", "pm"):
+            assert terms[k] < 1e-5, (k, terms[k])
+
+
+def test_closest_symmetric_target_and_point_matching_agree_with_brute_force(rng):
+    loss = _loss()
+    R_gt = torch.as_tensor(random_rotation(rng, 6), dtype=torch.float32)
+    R_pred = torch.as_tensor(random_rotation(rng, 6), dtype=torch.float32)
+    obj = torch.zeros(6, dtype=torch.long)
+    k, target = loss.closest_symmetric(R_pred, R_gt, obj)
+    from symnet.geometry import rotation_angle_deg
+
+    angles = np.stack([rotation_angle_deg(R_gt.numpy() @ S, R_pred.numpy()) for S in SYM_R], 1)  # (6, K)
+    assert (k.numpy() == angles.argmin(1)).all()
+    # ADD-S style: min over symmetries of mean point distance, in object extents
+    x = loss.points[0].numpy()
+    ref = []
+    for i in range(6):
+        d = [np.linalg.norm(x @ R_pred[i].numpy().T - x @ (R_gt[i].numpy() @ S).T, axis=1).mean() for S in SYM_R]
+        ref.append(min(d))
+    got = loss.point_matching(R_pred, R_gt, obj).numpy()
+    assert np.allclose(got, ref, atol=1e-5)
+    extent = float((BoxObject().vertices.max(0) - BoxObject().vertices.min(0)).max())
+    assert abs(np.abs(x).max() * 2 - 1.0) < 0.05 and extent == pytest.approx(60.0, abs=5)
+
+
+def test_continuous_symmetry_discretised_at_the_loss_step():
+    step = 0.05
+    loss = _loss(LossConfig(pm_points=256, sym_disc_step=step), [_Cylinder()])
+    assert loss.sym_R.shape[1] == math.ceil(math.pi / step)
+    angle = 1.234  # any rotation about the axis is (almost) the GT
+    c, s = math.cos(angle), math.sin(angle)
+    Rz = torch.tensor([[c, -s, 0], [s, c, 0], [0, 0, 1.0]])
+    R_gt = torch.eye(3)[None]
+    out, batch = _batch_out(R_gt, (R_gt @ Rz))
+    terms = loss(out, batch)
+    # the nearest discretised symmetry is at most half a step (2 pi / n) away
+    half_step = math.pi / math.ceil(math.pi / step)
+    assert terms["pm"] < 0.5 * half_step + 1e-4  # radius 30 / extent 60 = 0.5
+    assert terms["rot"] < half_step / 2
+    tilt = torch.tensor([[1, 0, 0], [0, math.cos(0.3), -math.sin(0.3)], [0, math.sin(0.3), math.cos(0.3)]])
+    out, batch = _batch_out(R_gt, R_gt @ tilt)
+    assert loss(out, batch)["pm"] > 0.05  # a tilt of the axis is a real error
+
+
+def test_code_loss_counts_only_pixels_in_the_chosen_mask():
+    R = torch.eye(3)[None].repeat(2, 1, 1)
+    out, batch = _batch_out(R, R)
+    # wrong codes outside the amodal mask do not count ...
+    out["code_logits"] = torch.where(batch["mask_amodal"][:, None] > 0, out["code_logits"], -out["code_logits"] + 5)
+    loss = _loss()
+    assert loss(out, batch)["code"] < 1e-6
+    # ... but they do with the visible mask when that one is larger
+    batch_v = dict(batch, mask_visib=torch.ones_like(batch["mask_visib"]))
+    loss_v = _loss(LossConfig(pm_points=256, code_mask="visible"))
+    assert loss_v(out, batch_v)["code"] > 0.1
+    # L1 value on a hand example: all probabilities 0.5 -> |0.5 - b| = 0.5 everywhere
+    out["code_logits"] = torch.zeros_like(out["code_logits"])
+    assert loss(out, batch)["code"] == pytest.approx(0.5, abs=1e-6)
+    bce = _loss(LossConfig(pm_points=256, code_loss="bce"))(out, batch)["code"]
+    assert bce == pytest.approx(math.log(2), abs=1e-5)
+
+
+def test_hierarchical_bit_weights():
+    bits = torch.zeros(1, 3, 4, 4)
+    prob = torch.zeros(1, 3, 4, 4)
+    prob[0, 1, :2] = 1.0  # bit 1: half wrong -> H = 0.5; bit 0 right; bit 2 a quarter wrong
+    prob[0, 2, :1] = 1.0
+    w = bit_weights(prob, bits, torch.ones(1, 1, 4, 4), sigma=0.5)
+    assert w.mean() == pytest.approx(1.0)
+    assert w[2] > w[0] and w[2] > w[1] and w[0] == pytest.approx(w[1])
+
+
+def test_gradients_reach_every_prediction(rng):
+    R_gt = torch.as_tensor(random_rotation(rng, 3), dtype=torch.float32)
+    out, batch = _batch_out(R_gt, torch.as_tensor(random_rotation(rng, 3), dtype=torch.float32))
+    for k in ("mask_visib_logits", "mask_amodal_logits", "code_logits", "r6d", "site", "R_allo"):
+        out[k] = (out[k] * 0.01).requires_grad_(True)
+    out["site"] = out["site"] + torch.tensor([0.1, 0.1, 50.0])
+    out["site"].retain_grad()
+    _loss()(out, batch)["loss"].backward()
+    for k in ("mask_visib_logits", "mask_amodal_logits", "code_logits", "r6d", "site", "R_allo"):
+        assert out[k].grad is not None and out[k].grad.abs().sum() > 0, k
+
+
+def test_table_length_mismatch_is_an_error():
+    with pytest.raises(ValueError, match="one entry per object"):
+        SymNetLoss(LossConfig(), [torch.eye(3)[None]], [], [1.0], 1.0)
