@@ -1,0 +1,275 @@
+"""Training data (symnet.data): the sample contract, targets that decode back, labels that
+match the rendered ones, determinism, filters, augmentation, caches, pre-render, workers."""
+
+from __future__ import annotations
+
+import shutil
+from pathlib import Path
+
+import numpy as np
+import pytest
+import roma  # noqa: F401  (before any GL context)
+import torch
+
+from symnet import bop, geometry
+from symnet import labels as lbl
+from symnet.config import Config, replace
+from symnet.data import build_train_data, color_augment, nearest_crop
+
+W, H = 160, 120
+S_IN, S_OUT, BITS = 64, 32, 8
+
+
+@pytest.fixture(scope="module")
+def synth_ds(tmp_path_factory) -> Path:
+    from symnet.encoding import encode_dataset
+    from symnet.synth import make_dataset
+
+    root = tmp_path_factory.mktemp("data") / "synth"
+    make_dataset(root, n_train=4, n_test=0, seed=0, width=W, height=H)
+    encode_dataset(root, bits=BITS, scheme="symcode", min_vertices=4096, verbose=False)
+    return root
+
+
+def _cfg(**data) -> Config:
+    d = {"color_aug": False, "occlusion_aug": 0.0, "label_source": "render"}
+    d.update(data)
+    return replace(Config(), model={"input_size": S_IN, "output_size": S_OUT, "bits": BITS}, data=d)
+
+
+def test_sample_contract(synth_ds):
+    td = build_train_data(synth_ds, _cfg(color_aug=True, occlusion_aug=0.5), progress=False)
+    assert td.obj_ids == sorted(td.tables) and set(td.objects) == set(td.obj_ids)
+    assert td.code_dir == synth_ds / "symcode" and td.bits == BITS
+    ds = td.dataset
+    assert len(ds) > 0
+    shapes = {"image": ((3, S_IN, S_IN), torch.float32), "obj_index": ((), torch.int64),
+              "obj_id": ((), torch.int64), "mask_visib": ((S_OUT, S_OUT), torch.float32),
+              "mask_amodal": ((S_OUT, S_OUT), torch.float32), "code_bits": ((BITS, S_OUT, S_OUT), torch.float32),
+              "R": ((3, 3), torch.float32), "R_allo": ((3, 3), torch.float32), "t_mm": ((3,), torch.float32),
+              "site": ((3,), torch.float32), "box_center": ((2,), torch.float32), "box_size": ((), torch.float32),
+              "K": ((3, 3), torch.float32)}
+    for i in range(min(len(ds), 6)):
+        s = ds[i]
+        assert set(s) == set(shapes)
+        for k, (shape, dtype) in shapes.items():
+            assert tuple(s[k].shape) == shape and s[k].dtype == dtype, k
+        assert 0 <= s["image"].min() and s["image"].max() <= 1
+        for k in ("mask_visib", "mask_amodal", "code_bits"):
+            assert set(torch.unique(s[k]).tolist()) <= {0.0, 1.0}
+        assert torch.all(s["code_bits"] * (1 - s["mask_amodal"]) == 0)  # no code outside the silhouette
+        assert td.obj_ids[int(s["obj_index"])] == int(s["obj_id"])
+        R = s["R"].double()
+        assert torch.allclose(R @ R.T, torch.eye(3, dtype=torch.float64), atol=1e-5)
+        R_ego = geometry.allo_to_ego(s["R_allo"].double(), s["t_mm"].double())
+        assert torch.allclose(R_ego, R, atol=1e-5)
+
+
+def test_site_target_decodes_to_translation(synth_ds):
+    ds = build_train_data(synth_ds, _cfg(), progress=False).dataset
+    for i in range(min(len(ds), 5)):
+        s = ds[i]
+        t = geometry.site_decode(s["site"].double(), s["K"].double(), s["box_center"].double(),
+                                 s["box_size"].double(), S_OUT)
+        assert torch.allclose(t, s["t_mm"].double(), rtol=1e-5, atol=1e-3)
+
+
+def test_code_bits_match_rendered_labels(synth_ds):
+    """The sample's code bits are the bits (docs order: bit k = (c >> (d-1-k)) & 1) of the code
+    map rendered for its DZI box, and their coarse bits agree with the full-resolution map."""
+    from symnet.render import Renderer
+
+    td = build_train_data(synth_ds, _cfg(), progress=False)
+    ds, r = td.dataset, Renderer(W, H)
+    checked = 0
+    for i in range(min(len(ds), 4)):
+        s = ds[i]
+        _, _, insts, _ = ds.index.images[int(ds.index.image[i])]
+        K, gt_id = ds.index.K[i], int(ds.index.gt_id[i])
+        center, side = s["box_center"].double().numpy(), float(s["box_size"])
+        Kc = geometry.crop_camera(K, center, side, S_OUT)
+        crop = lbl.render_labels(r, td.tables, insts, Kc, S_OUT, S_OUT, targets=[gt_id])[0]
+        bits = np.stack([(crop.code_map >> (BITS - 1 - k)) & 1 for k in range(BITS)]) * (crop.code_map >= 0)
+        assert np.mean(bits == s["code_bits"].numpy()) > 0.99
+        assert np.mean(crop.amodal_mask == (s["mask_amodal"].numpy() > 0)) > 0.99
+        full = lbl.render_labels(r, td.tables, insts, K, W, H, targets=[gt_id])[0]
+        ref = nearest_crop(full.code_map, center, side, S_OUT, -1)
+        both = (ref >= 0) & (crop.code_map >= 0)
+        if both.sum() < 20:
+            continue
+        assert np.mean((ref[both] >> (BITS - 1)) == (crop.code_map[both] >> (BITS - 1))) > 0.9
+        checked += 1
+    assert checked >= 2
+
+
+def test_cache_and_render_give_the_same_labels(synth_ds, tmp_path):
+    root = tmp_path / "ds"
+    shutil.copytree(synth_ds, root)
+    lbl.cache_labels(root, "train_pbr", progress=False)
+    cached = build_train_data(root, _cfg(label_source="cache"), progress=False)
+    assert cached.label_cache == root / "labels_symcode" / "train_pbr"
+    rendered = build_train_data(root, _cfg(label_source="render"), progress=False).dataset
+    auto = build_train_data(root, _cfg(label_source="auto"), progress=False)
+    assert auto.label_cache == cached.label_cache
+    for i in range(min(len(rendered), 4)):
+        a, b = cached.dataset[i], rendered[i]
+        assert torch.equal(a["image"], b["image"]) and torch.equal(a["box_center"], b["box_center"])
+        # the cache samples the nearest image pixel centre, rendering the crop's own pixel
+        # centres: fine codes may differ by one image pixel's shift, coarse ones and masks agree
+        per_bit = (a["code_bits"] == b["code_bits"]).float().mean(dim=(1, 2))
+        print("cache vs render, agreement per bit", [round(float(x), 3) for x in per_bit])
+        assert per_bit[0] > 0.95 and per_bit[1] > 0.9
+        assert (a["mask_visib"] == b["mask_visib"]).float().mean() > 0.95
+        assert (a["mask_amodal"] == b["mask_amodal"]).float().mean() > 0.95
+
+
+def test_deterministic_for_a_seed_and_fresh_every_epoch(synth_ds):
+    cfg = _cfg(color_aug=True, occlusion_aug=0.5)
+    a = build_train_data(synth_ds, cfg, progress=False).dataset
+    b = build_train_data(synth_ds, cfg, progress=False).dataset
+    for i in range(3):
+        x, y = a[i], b[i]
+        assert all(torch.equal(x[k], y[k]) for k in x)
+    n = len(a)
+    assert not torch.equal(a[0]["box_center"], a[n]["box_center"])  # index n = sample 0 of epoch 1
+    a.set_epoch(1)
+    assert torch.equal(a[0]["image"], b[n]["image"])
+    other = build_train_data(synth_ds, replace(cfg, train={"seed": 1}), progress=False).dataset
+    assert not torch.equal(other[0]["image"], b[0]["image"])
+
+
+def test_visible_fraction_filter(synth_ds):
+    infos = {}
+    for p in sorted((synth_ds / "train_pbr").glob("*/scene_gt_info.json")):
+        for im_id, lst in bop.load_scene_gt_info(p).items():
+            infos[(int(p.parent.name), im_id)] = lst
+    fr = np.array([x["visib_fract"] for lst in infos.values() for x in lst])
+    for thr in (0.0, 0.5, 0.9):
+        idx = build_train_data(synth_ds, _cfg(visib_fract_min=thr), progress=False).dataset.index
+        assert np.all(idx.visib_fract >= thr)
+        assert len(idx) == int(np.sum((fr >= thr) & (fr > 0)))
+
+
+def test_missing_code_tables_say_run_encode(synth_ds, tmp_path):
+    root = tmp_path / "ds"
+    shutil.copytree(synth_ds, root, ignore=shutil.ignore_patterns("symcode"))
+    with pytest.raises(FileNotFoundError, match="symnet encode"):
+        build_train_data(root, _cfg(), progress=False)
+    with pytest.raises(FileNotFoundError, match="symnet encode .*--scheme zebrapose"):
+        build_train_data(root, replace(_cfg(), data={"scheme": "zebrapose"}), progress=False)
+    with pytest.raises(FileNotFoundError, match="symnet labels"):
+        build_train_data(synth_ds, _cfg(label_source="cache"), progress=False)
+
+
+def test_fewer_model_bits_take_the_coarse_prefix(synth_ds):
+    full = build_train_data(synth_ds, _cfg(), progress=False).dataset
+    cfg4 = replace(_cfg(), model={"bits": 4})
+    coarse = build_train_data(synth_ds, cfg4, progress=False).dataset
+    assert torch.equal(coarse[0]["code_bits"], full[0]["code_bits"][:4])
+    with pytest.raises(ValueError, match="bits"):
+        build_train_data(synth_ds, replace(_cfg(), model={"bits": 12}), progress=False)
+
+
+def test_occlusion_only_removes_visible_pixels(synth_ds):
+    plain = build_train_data(synth_ds, _cfg(), progress=False).dataset
+    occ = build_train_data(synth_ds, _cfg(occlusion_aug=1.0), progress=False).dataset
+    removed = 0
+    for i in range(min(len(plain), 8)):
+        a, b = plain[i], occ[i]
+        assert torch.equal(a["box_center"], b["box_center"])  # the same DZI draw
+        assert torch.all(b["mask_visib"] <= a["mask_visib"])
+        assert torch.equal(a["mask_amodal"], b["mask_amodal"]) and torch.equal(a["code_bits"], b["code_bits"])
+        removed += int((a["mask_visib"] - b["mask_visib"]).sum())
+        assert not torch.equal(a["image"], b["image"])
+    assert removed > 0
+
+
+def test_background_replacement_keeps_the_object(synth_ds):
+    plain = build_train_data(synth_ds, _cfg(), progress=False).dataset
+    bg = build_train_data(synth_ds, _cfg(background_aug=True), progress=False).dataset
+    a, b = plain[0], bg[0]
+    import cv2
+
+    vis_in = cv2.resize(a["mask_visib"].numpy(), (S_IN, S_IN), interpolation=cv2.INTER_NEAREST) > 0
+    inner = cv2.erode(vis_in.astype(np.uint8), np.ones((5, 5), np.uint8)) > 0
+    outer = cv2.dilate(vis_in.astype(np.uint8), np.ones((5, 5), np.uint8)) == 0
+    diff = (a["image"] - b["image"]).abs().sum(0).numpy()
+    if inner.any():
+        assert diff[inner].mean() < 0.05
+    assert diff[outer].mean() > 0.05
+
+
+def test_color_augment_is_vectorised_and_bounded():
+    rng = np.random.default_rng(0)
+    img = rng.random((S_IN, S_IN, 3)).astype(np.float32)
+    out = [color_augment(img.copy(), np.random.default_rng(k)) for k in range(8)]
+    assert all(o.shape == img.shape and o.dtype == np.float32 and o.min() >= 0 and o.max() <= 1 for o in out)
+    assert sum(not np.allclose(o, img) for o in out) >= 6
+
+
+def test_sym_aware_labels_map_to_the_canonical_equivalent(synth_ds):
+    """ZebraPoseSAT: R is a symmetric equivalent of the GT and its allocentric rotation is the
+    one closest to identity among the equivalents."""
+    td = build_train_data(synth_ds, _cfg(sym_aware_labels=True), progress=False)
+    ds = td.dataset
+    seen_sym = 0
+    for i in range(len(ds)):
+        obj = td.objects[int(ds.index.obj_id[i])]
+        if obj.symmetry_type == "none":
+            continue
+        s = ds[i]
+        R_gt, t_gt = ds.index.R[i], ds.index.t_mm[i]
+        SR, St = obj.sym_transforms(0.01)
+        cand_R = R_gt @ SR
+        k = int(np.argmin(np.linalg.norm(cand_R - s["R"].double().numpy(), axis=(1, 2))))
+        assert np.linalg.norm(cand_R[k] - s["R"].numpy()) < 0.02  # an equivalent (up to the 0.01 rad grid)
+        assert np.allclose(s["t_mm"].numpy(), R_gt @ St[k] + t_gt, atol=0.5)
+        allo = np.stack([geometry.ego_to_allo_np(Rc, t_gt) for Rc in cand_R])
+        best = np.min(np.linalg.norm(allo - np.eye(3), axis=(1, 2)))
+        assert np.linalg.norm(s["R_allo"].double().numpy() - np.eye(3)) <= best + 0.02
+        seen_sym += 1
+        if seen_sym >= 4:
+            break
+    assert seen_sym > 0
+
+
+def test_pre_render_keeps_dzi_and_matches_rendered_labels(synth_ds):
+    cfg = _cfg(pre_render=10)
+    td = build_train_data(synth_ds, cfg, progress=False)
+    ds = td.dataset
+    assert len(ds) == 10
+    fresh = build_train_data(synth_ds, _cfg(), progress=False).dataset
+    centers = set()
+    for i in range(len(ds)):
+        s = ds[i]
+        centers.add(tuple(s["box_center"].tolist()))
+        row = int(ds._mem_rows[i])
+        # the labels resampled from the base crop agree with labels rendered for this very box
+        lab = fresh._render_labels(row, s["box_center"].numpy().astype(np.float64), float(s["box_size"]), S_OUT,
+                                   ds.index.R[row], ds.index.t_mm[row])
+        assert np.mean((lab.code >= 0) == (s["mask_amodal"].numpy() > 0)) > 0.9
+    ds.set_epoch(1)
+    assert not torch.equal(ds[0]["box_center"], build_train_data(synth_ds, cfg, progress=False).dataset[0]["box_center"])
+
+
+def test_zebrapose_codes_train_the_same_network_inputs(synth_ds, tmp_path):
+    from symnet.encoding import encode_dataset
+
+    root = tmp_path / "ds"
+    shutil.copytree(synth_ds, root)
+    encode_dataset(root, bits=BITS, scheme="zebrapose", min_vertices=4096, verbose=False)
+    zp = build_train_data(root, replace(_cfg(), data={"scheme": "zebrapose"}), progress=False)
+    sc = build_train_data(root, _cfg(), progress=False)
+    a, b = zp.dataset[0], sc.dataset[0]
+    assert zp.code_dir == root / "zebrapose"
+    assert {k: v.shape for k, v in a.items()} == {k: v.shape for k, v in b.items()}
+
+
+def test_dataloader_with_two_spawn_workers(synth_ds):
+    ds = build_train_data(synth_ds, _cfg(occlusion_aug=0.5, color_aug=True), progress=False).dataset
+    dl = torch.utils.data.DataLoader(ds, batch_size=4, num_workers=2, multiprocessing_context="spawn")
+    batches = list(dl)
+    assert sum(len(b["image"]) for b in batches) == len(ds)
+    ref = [ds[i] for i in range(4)]
+    for k in ("image", "code_bits", "mask_visib", "site"):
+        assert torch.equal(batches[0][k], torch.stack([r[k] for r in ref]))
