@@ -180,3 +180,21 @@ def test_vertex_colours_and_bad_input():
         r.render([(7, np.eye(3), np.array([0.0, 0.0, 300.0]))], K, modes=("normals",))
     with pytest.raises(ValueError, match="face indices"):
         r.add_model(9, box.vertices, box.faces + 100)
+
+
+def test_gpu_resolve_matches_float64_reference(tless, renderer):
+    """The resolve shader (float32) agrees with the numpy float64 reference of it."""
+    from symnet.render import intersect_faces, pixel_rays, snap_to_faces
+
+    rng = np.random.default_rng(5)
+    for obj_id, m in tless.items():
+        R, t = _pose(rng)
+        out = renderer.render([(obj_id, R, t)], K, modes=("xyz", "tri", "mask"))
+        v, u = np.nonzero(out.inst_index == 0)
+        corners = m.vertices.astype(np.float64)[m.faces[out.tri_id[v, u]]]
+        b = intersect_faces(corners, -R.T @ t, pixel_rays(u, v, K) @ R)
+        miss = ~np.all(b >= 0, axis=1)
+        b[miss] = snap_to_faces(corners[miss] @ R.T + t, np.stack([u, v], 1)[miss].astype(np.float64), K)
+        xyz = np.einsum("pk,pkd->pd", b, corners)
+        err = np.linalg.norm(xyz - out.xyz[v, u], axis=1)
+        assert np.median(err) < 1e-3 and err.max() < 0.05, f"object {obj_id}: {err.max():.4f} mm"

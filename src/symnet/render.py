@@ -13,14 +13,20 @@ How it renders (why it is exact and fast on a CPU rasteriser):
 - The projection maps OpenCV pixel ``(u, v)`` to GL window ``(u + 0.5, v + 0.5)``, without a
   y-flip, so the framebuffer read back row by row is the image as is. That mirror turns the
   winding around; back faces are culled with ``front_face='cw'`` (optional).
-- The GPU only rasterises visibility: a scene pass draws every instance with the depth test
-  and writes ``(face id + 1, instance + 1)`` per pixel (``gl_PrimitiveID``); for more than
-  one instance, each instance is also drawn alone (amodal mask). Everything else is resolved
-  per covered pixel in float64 numpy: the ray through the pixel centre is intersected with
-  the face found there (Moller-Trumbore), which gives the barycentrics, the model point
-  (``xyz`` = barycentric-weighted corners, so it re-projects onto its pixel centre), camera
-  depth, and the Lambert shading. A heavy fragment shader would run once per tiny triangle
-  on llvmpipe; this keeps the GL part at the cost of plain rasterisation.
+- Pass 1 rasterises visibility only: every instance is drawn with the depth test and writes
+  ``(face id + 1, instance + 1)`` per pixel (``gl_PrimitiveID``), a trivial fragment shader.
+- Pass 2 (a full-screen triangle, scissored to the instances' screen box) resolves each
+  covered pixel: the ray through the pixel centre is intersected with the face found there
+  (Moller-Trumbore on the face corners, fetched from a texture by face id), which gives the
+  barycentrics, the model point (``xyz`` = barycentric-weighted corners, so it re-projects
+  onto its pixel centre), the camera depth and the Lambert shading. Where a ray misses its
+  face by a hair (GL snaps vertices to 1/256 px, so slivers cover centres just outside
+  them), the face point whose projection is nearest to the pixel centre is taken. A heavy
+  fragment shader in pass 1 would run once per tiny triangle on llvmpipe; this way the
+  per-pixel work runs once per pixel. :func:`intersect_faces` and :func:`snap_to_faces`
+  are the float64 numpy reference of that shader (used by the tests).
+- For more than one instance, each instance is also drawn and resolved alone (depth only):
+  amodal masks and per-instance depth.
 - Only the outputs of the requested ``modes`` are computed. Framebuffers are kept per size.
 
 IMPORTANT: ``roma`` (it pulls in triton/LLVM) must be imported before a GL context exists;
@@ -68,6 +74,8 @@ def get_context():
     return _CTX
 
 
+_TEX_W = 4096  # data textures are (rows, 4096) texels; texel i at (i % 4096, i / 4096)
+
 _VERTEX_SHADER = """
 #version 330
 uniform mat4 u_mvp;        // clip = P [R|t] x
@@ -80,6 +88,106 @@ _FRAGMENT_SHADER = """
 uniform float u_inst;      // instance index + 1
 out vec2 out_tri_inst;     // (face index + 1, instance index + 1), exact integers in float32
 void main() { out_tri_inst = vec2(float(gl_PrimitiveID + 1), u_inst); }
+"""
+
+_FULLSCREEN_VERTEX_SHADER = """
+#version 330
+void main() {  // one triangle covering the viewport
+    vec2 p = vec2((gl_VertexID << 1) & 2, gl_VertexID & 2);
+    gl_Position = vec4(p * 2.0 - 1.0, 0.0, 1.0);
+}
+"""
+
+# Per pixel: the ray through the pixel centre intersected with the face that pass 1 found
+# there (Moller-Trumbore); where the ray misses that face by a hair (vertex snapping, slivers),
+# the face point whose projection is nearest to the pixel centre. Then Lambert shading.
+_RESOLVE_SHADER = """
+#version 330
+uniform sampler2D u_vis;       // RG32F (face + 1, instance + 1) from pass 1
+uniform sampler2D u_corners;   // RGBA32F face corners of every model, model frame (mm)
+uniform sampler2D u_cnormals;  // RGBA32F vertex normal at each face corner
+uniform sampler2D u_ccolors;   // RGBA32F vertex colour at each face corner
+uniform sampler2D u_inst;      // RGBA32F, 5 texels per instance row: [R|t] rows, colour, face offset
+uniform mat3 u_K;
+uniform mat3 u_Kinv;
+uniform float u_ambient;
+uniform float u_cos_crease;
+uniform int u_n_lights;
+uniform vec3 u_lights[8];
+layout(location = 0) out vec4 out_depth_xyz;
+layout(location = 1) out vec4 out_bary_tri;
+layout(location = 2) out vec4 out_rgb;
+
+vec4 fetch(sampler2D s, int i) { return texelFetch(s, ivec2(i & 4095, i >> 12), 0); }
+
+// nearest point of segment p->q to x: (parameter, squared distance)
+vec2 seg(vec2 p, vec2 q, vec2 x) {
+    vec2 d = q - p;
+    float s = clamp(dot(x - p, d) / max(dot(d, d), 1e-30), 0.0, 1.0);
+    vec2 e = p + s * d - x;
+    return vec2(s, dot(e, e));
+}
+
+void main() {
+    ivec2 pix = ivec2(gl_FragCoord.xy);
+    vec2 vis = texelFetch(u_vis, pix, 0).xy;
+    if (vis.y < 0.5) discard;
+    int tri = int(vis.x) - 1;
+    int inst = int(vis.y) - 1;
+    vec4 r0 = texelFetch(u_inst, ivec2(0, inst), 0);
+    vec4 r1 = texelFetch(u_inst, ivec2(1, inst), 0);
+    vec4 r2 = texelFetch(u_inst, ivec2(2, inst), 0);
+    vec4 col = texelFetch(u_inst, ivec2(3, inst), 0);
+    int face = int(texelFetch(u_inst, ivec2(4, inst), 0).x) + tri;
+    mat3 R = transpose(mat3(r0.xyz, r1.xyz, r2.xyz));  // rows r0, r1, r2
+    vec3 t = vec3(r0.w, r1.w, r2.w);
+    vec3 a = fetch(u_corners, 3 * face).xyz;
+    vec3 b = fetch(u_corners, 3 * face + 1).xyz;
+    vec3 c = fetch(u_corners, 3 * face + 2).xyz;
+    vec2 uv = gl_FragCoord.xy - 0.5;  // OpenCV pixel: GL window (u + 0.5, v + 0.5)
+    mat3 Rt = transpose(R);
+    vec3 dir = Rt * (u_Kinv * vec3(uv, 1.0));
+    vec3 o = -(Rt * t);
+    vec3 e1 = b - a, e2 = c - a;
+    vec3 p = cross(dir, e2);
+    float inv_det = 1.0 / dot(e1, p);
+    vec3 s = o - a;
+    float bu = dot(s, p) * inv_det;
+    float bv = dot(dir, cross(s, e1)) * inv_det;
+    vec3 bary = vec3(1.0 - bu - bv, bu, bv);
+    if (!(min(bary.x, min(bary.y, bary.z)) >= 0.0)) {  // missed (or NaN): nearest edge point
+        vec3 ca = R * a + t, cb = R * b + t, cc = R * c + t;
+        vec3 pa = u_K * ca, pb = u_K * cb, pc = u_K * cc;
+        vec2 A = pa.xy / pa.z, B = pb.xy / pb.z, C = pc.xy / pc.z;
+        vec2 sab = seg(A, B, uv), sbc = seg(B, C, uv), sca = seg(C, A, uv);
+        vec3 lam = vec3(1.0 - sab.x, sab.x, 0.0);
+        float best = sab.y;
+        if (sbc.y < best) { lam = vec3(0.0, 1.0 - sbc.x, sbc.x); best = sbc.y; }
+        if (sca.y < best) { lam = vec3(sca.x, 0.0, 1.0 - sca.x); }
+        vec3 bq = lam / vec3(ca.z, cb.z, cc.z);  // screen-space -> perspective-correct
+        bary = bq / (bq.x + bq.y + bq.z);
+    }
+    vec3 x = bary.x * a + bary.y * b + bary.z * c;
+    vec3 x_cam = R * x + t;
+    out_depth_xyz = vec4(x_cam.z, x);
+    out_bary_tri = vec4(bary, float(tri + 1));
+#ifdef DEPTH_ONLY
+    out_rgb = vec4(0.0);
+#else
+    vec3 nf = normalize(cross(e1, e2));
+    vec3 nv = bary.x * fetch(u_cnormals, 3 * face).xyz + bary.y * fetch(u_cnormals, 3 * face + 1).xyz
+            + bary.z * fetch(u_cnormals, 3 * face + 2).xyz;
+    nv = normalize(nv);
+    vec3 n = R * (dot(nv, nf) >= u_cos_crease ? nv : nf);
+    if (dot(n, x_cam) > 0.0) n = -n;  // two-sided: the normal faces the camera
+    float diffuse = 0.0;
+    for (int i = 0; i < u_n_lights; ++i) diffuse += max(dot(n, u_lights[i]), 0.0);
+    diffuse /= float(max(u_n_lights, 1));
+    vec3 base = col.w > 0.5 ? (bary.x * fetch(u_ccolors, 3 * face).xyz + bary.y * fetch(u_ccolors, 3 * face + 1).xyz
+                               + bary.z * fetch(u_ccolors, 3 * face + 2).xyz) : col.xyz;
+    out_rgb = vec4(clamp(base * (u_ambient + (1.0 - u_ambient) * diffuse), 0.0, 1.0), 1.0);
+#endif
+}
 """
 
 
@@ -226,8 +334,6 @@ class _Model:
     faces: np.ndarray  # (M, 3) int64
     colors: np.ndarray | None  # (N, 3) uint8
     radius: float  # max |x| over vertices (mm): bounding sphere about the origin
-    corners: np.ndarray  # (M, 3, 3) float64 face corners (mm)
-    normals: np.ndarray | None = None  # (N, 3) float64 vertex normals, made on first RGB render
     gen: int = -1  # context generation the GL objects below belong to
     vao: object = None
     vbo: object = None
@@ -252,6 +358,8 @@ class Renderer:
         self._models: dict[int, _Model] = {}
         self._gen = -1
         self._prog = None
+        self._tables_gen = -1
+        self._tables: dict = {}
         self._fbos: OrderedDict[tuple[int, int], dict] = OrderedDict()
 
     # ---- models ------------------------------------------------------------------------
@@ -276,9 +384,9 @@ class Renderer:
                 raise ValueError(f"model {key}: colors must be (N, 3) for N={len(v)}, got {colors.shape}")
         if key in self._models:
             self._release(self._models[key])
-        v64 = v.astype(np.float64)
-        radius = float(np.linalg.norm(v64, axis=1).max())
-        self._models[key] = _Model(v, f, colors, radius, corners=v64[f])
+        radius = float(np.linalg.norm(v.astype(np.float64), axis=1).max())
+        self._models[key] = _Model(v, f, colors, radius)
+        self._tables_gen = -1  # the corner tables must be rebuilt
 
     def has_model(self, key: int) -> bool:
         return key in self._models
@@ -301,25 +409,72 @@ class Renderer:
         ctx = get_context()
         if self._gen != _CTX_GEN:  # new process or first use: program and buffers anew
             self._prog = ctx.program(vertex_shader=_VERTEX_SHADER, fragment_shader=_FRAGMENT_SHADER)
+            depth_src = _RESOLVE_SHADER.replace("#version 330\n", "#version 330\n#define DEPTH_ONLY\n", 1)
+            self._resolve_progs = {}
+            for depth_only, src in ((False, _RESOLVE_SHADER), (True, depth_src)):
+                prog = ctx.program(vertex_shader=_FULLSCREEN_VERTEX_SHADER, fragment_shader=src)
+                for name, unit in (("u_vis", 0), ("u_corners", 1), ("u_cnormals", 2), ("u_ccolors", 3), ("u_inst", 4)):
+                    if name in prog:
+                        prog[name].value = unit
+                self._resolve_progs[depth_only] = (prog, ctx.vertex_array(prog, []))
             self._fbos.clear()
+            self._tables_gen = -1
             self._gen = _CTX_GEN
         return ctx
 
-    def _framebuffer(self, ctx, width: int, height: int):
+    def _ensure_tables(self, ctx) -> None:
+        """Corner, corner-normal and corner-colour textures of all models (one face after the
+        other, in key order), and each model's first face in them."""
+        if self._tables_gen == _CTX_GEN:
+            return
+        for tex in self._tables.get("tex", []):
+            tex.release()
+        keys = sorted(self._models)
+        offsets, corners, normals, colors, n = {}, [], [], [], 0
+        for k in keys:
+            m = self._models[k]
+            offsets[k] = n
+            n += len(m.faces)
+            idx = m.faces.reshape(-1)
+            corners.append(m.vertices[idx])
+            normals.append(vertex_normals(m.vertices, m.faces)[idx])
+            colors.append(np.full((len(idx), 3), 0.7, np.float32) if m.colors is None
+                          else m.colors[idx].astype(np.float32) / 255.0)
+        if 3 * n > _TEX_W * 16384:
+            raise ValueError(f"too many faces in one renderer ({n}); at most {_TEX_W * 16384 // 3}")
+        texs = []
+        for arr in (corners, normals, colors):
+            a = np.vstack(arr) if arr else np.zeros((1, 3), np.float32)
+            rows = max(1, -(-len(a) // _TEX_W))
+            data = np.zeros((rows * _TEX_W, 4), np.float32)  # RGBA: RGB32F is a slow path
+            data[: len(a), :3] = a
+            tex = ctx.texture((_TEX_W, rows), 4, data.tobytes(), dtype="f4")
+            tex.filter = (ctx.NEAREST, ctx.NEAREST)
+            texs.append(tex)
+        self._tables = {"offsets": offsets, "tex": texs}
+        self._tables_gen = _CTX_GEN
+
+    def _framebuffer(self, ctx, width: int, height: int) -> dict:
         key = (width, height)
         if key in self._fbos:
             self._fbos.move_to_end(key)
-            return self._fbos[key]["fbo"]
+            return self._fbos[key]
         size = (width, height)
-        res = [ctx.renderbuffer(size, 2, dtype="f4"), ctx.depth_renderbuffer(size)]
-        fbo = ctx.framebuffer(color_attachments=[res[0]], depth_attachment=res[1])
-        self._fbos[key] = {"fbo": fbo, "res": res}
+        vis = ctx.texture(size, 2, dtype="f4")
+        vis.filter = (ctx.NEAREST, ctx.NEAREST)
+        depth = ctx.depth_renderbuffer(size)
+        att = [ctx.renderbuffer(size, 4, dtype="f4"), ctx.renderbuffer(size, 4, dtype="f4"),
+               ctx.renderbuffer(size, 4, dtype="f1")]
+        fb = {"vis_tex": vis, "vis": ctx.framebuffer(color_attachments=[vis], depth_attachment=depth),
+              "out": ctx.framebuffer(color_attachments=att), "res": [vis, depth, *att]}
+        self._fbos[key] = fb
         while len(self._fbos) > self.max_fbos:
             _, old = self._fbos.popitem(last=False)
-            old["fbo"].release()
+            old["vis"].release()
+            old["out"].release()
             for r in old["res"]:
                 r.release()
-        return fbo
+        return fb
 
     # ---- rendering ---------------------------------------------------------------------
 
@@ -363,9 +518,98 @@ class Renderer:
         for key, _, _ in poses:
             if self._models[key].gen != _CTX_GEN:
                 self._upload(ctx, self._models[key])
-        fbo = self._framebuffer(ctx, width, height)
+        self._ensure_tables(ctx)
+        fb = self._framebuffer(ctx, width, height)
         near, far = _near_far([(t, self._models[k].radius) for k, _, t in poses])
         P = projection_matrix(K, width, height, near, far)
+        inst_tex = self._instance_texture(ctx, poses, obj_colors)
+        for prog, _ in self._resolve_progs.values():
+            prog["u_K"].write(K.T.astype("f4").tobytes())
+            prog["u_Kinv"].write(np.linalg.inv(K).T.astype("f4").tobytes())
+        rp = self._resolve_progs[False][0]
+        lights = np.array([[0.0, 0.0, -1.0]]) if light_dirs is None else np.asarray(light_dirs, np.float64).reshape(-1, 3)
+        if not 1 <= len(lights) <= 8:
+            raise ValueError(f"light_dirs: 1 to 8 directions, got {len(lights)}")
+        lights = lights / np.maximum(np.linalg.norm(lights, axis=1, keepdims=True), 1e-12)
+        rp["u_lights"].write(np.vstack([lights, np.zeros((8 - len(lights), 3))]).astype("f4").tobytes())
+        rp["u_n_lights"].value = len(lights)
+        rp["u_ambient"].value = float(ambient)
+        rp["u_cos_crease"].value = float(np.cos(np.deg2rad(crease_deg)))
+
+        # pass 1 (visible face and instance) and pass 2 (resolve) for the whole scene
+        boxes = [_screen_box(K, t, self._models[k].radius, width, height) for k, _, t in poses]
+        self._draw(fb["vis"], poses, range(n), P)
+        self._resolve(ctx, fb, inst_tex, "rgb" not in modes, _union_box(boxes))
+        out = RenderOutput()
+        out_fbo = fb["out"]
+        if "mask" in modes or "tri" in modes:
+            ti = _read(fb["vis"], 0, 2, "f4", width, height)
+            inst_index = ti[..., 1].astype(np.int32) - 1
+        if "depth" in modes or "xyz" in modes or (n == 1 and "mask" in modes):
+            a = _read(out_fbo, 0, 4 if "xyz" in modes else 1, "f4", width, height)
+            depth = np.ascontiguousarray(a[..., 0])
+            if "depth" in modes:
+                out.depth_mm = depth
+            if "xyz" in modes:
+                out.xyz = np.ascontiguousarray(a[..., 1:4])
+        if "tri" in modes:
+            a = _read(out_fbo, 1, 4, "f4", width, height)
+            out.bary = np.ascontiguousarray(a[..., :3])
+            out.tri_id = np.where(inst_index >= 0, ti[..., 0].astype(np.int32) - 1, -1).astype(np.int32)
+        if "rgb" in modes:
+            out.rgb = _read(out_fbo, 2, 3, "f1", width, height)
+        if "mask" in modes:
+            out.inst_index = inst_index.astype(np.int16)
+            out.visib_masks = out.inst_index[None] == np.arange(n, dtype=np.int16)[:, None, None]
+            if n == 1:
+                out.inst_depth_mm = depth[None]
+            else:
+                out.inst_depth_mm = np.empty((n, height, width), np.float32)
+                for i in range(n):  # each instance alone: depth only
+                    self._draw(fb["vis"], poses, [i], P)
+                    self._resolve(ctx, fb, inst_tex, True, boxes[i])
+                    out_fbo.read_into(out.inst_depth_mm[i], components=1, attachment=0, dtype="f4")
+            out.amodal_masks = out.inst_depth_mm > 0
+        inst_tex.release()
+        return out
+
+    def _instance_texture(self, ctx, poses, obj_colors):
+        """(n, 5) RGBA32F texels per instance: [R | t] rows, (colour, use vertex colours), first face."""
+        data = np.zeros((len(poses), 5, 4), np.float32)
+        offsets = self._tables["offsets"]
+        for i, (key, R, t) in enumerate(poses):
+            data[i, :3, :3] = R
+            data[i, :3, 3] = t
+            col = None if obj_colors is None else obj_colors[i]
+            if col is None and self._models[key].colors is not None:
+                data[i, 3, 3] = 1.0
+            else:
+                data[i, 3, :3] = np.full(3, 0.7) if col is None else np.asarray(col, np.float64).reshape(3)
+            data[i, 4, 0] = offsets[key]
+        tex = ctx.texture((5, max(len(poses), 1)), 4, data.tobytes(), dtype="f4")
+        tex.filter = (ctx.NEAREST, ctx.NEAREST)
+        return tex
+
+    def _resolve(self, ctx, fb, inst_tex, depth_only: bool, box: tuple[int, int, int, int] | None) -> None:
+        """Pass 2: the resolve shader over the pixels of ``box`` (x, y, w, h; None = all)."""
+        ctx.disable(ctx.DEPTH_TEST)
+        ctx.disable(ctx.CULL_FACE)
+        fb["out"].use()
+        fb["out"].clear(0.0, 0.0, 0.0, 0.0)
+        if box is not None and (box[2] <= 0 or box[3] <= 0):
+            return
+        fb["vis_tex"].use(0)
+        for unit, tex in enumerate(self._tables["tex"], start=1):
+            tex.use(unit)
+        inst_tex.use(4)
+        prog, vao = self._resolve_progs[depth_only]
+        ctx.scissor = box  # only where the instances can be: most of a frame is background
+        vao.render(mode=ctx.TRIANGLES, vertices=3)
+        ctx.scissor = None
+
+    def _draw(self, fbo, poses, which, P: np.ndarray) -> None:
+        """Pass 1: the instances ``which`` with the depth test into the (face, instance) target."""
+        ctx = get_context()
         ctx.enable(ctx.DEPTH_TEST)
         if self.cull_back_faces:
             ctx.enable(ctx.CULL_FACE)
@@ -374,49 +618,6 @@ class Renderer:
         else:
             ctx.disable(ctx.CULL_FACE)
         fbo.use()
-
-        # scene pass: visible face and instance per pixel
-        self._draw(fbo, poses, range(n), P)
-        ti = np.empty((height, width, 2), np.float32)
-        fbo.read_into(ti, components=2, attachment=0, dtype="f4")
-        tri_scene = ti[..., 0].astype(np.int32) - 1
-        inst_index = ti[..., 1].astype(np.int32) - 1
-
-        out = RenderOutput()
-        surf = modes & {"depth", "xyz", "tri", "rgb"}
-        fg_v, fg_u = np.nonzero(inst_index >= 0)
-        fg_inst = inst_index[fg_v, fg_u]
-        if surf or (n == 1 and "mask" in modes):
-            bary, xyz, z = self._resolve(poses, fg_inst, tri_scene[fg_v, fg_u], fg_u, fg_v, K)
-            if "depth" in modes or (n == 1 and "mask" in modes):
-                depth = np.zeros((height, width), np.float32)
-                depth[fg_v, fg_u] = z
-                if "depth" in modes:
-                    out.depth_mm = depth
-            if "xyz" in modes:
-                out.xyz = np.zeros((height, width, 3), np.float32)
-                out.xyz[fg_v, fg_u] = xyz
-            if "tri" in modes:
-                out.tri_id = tri_scene
-                out.bary = np.zeros((height, width, 3), np.float32)
-                out.bary[fg_v, fg_u] = bary
-            if "rgb" in modes:
-                lights = np.array([[0.0, 0.0, -1.0]]) if light_dirs is None else np.asarray(light_dirs, np.float64).reshape(-1, 3)
-                lights = lights / np.maximum(np.linalg.norm(lights, axis=1, keepdims=True), 1e-12)
-                out.rgb = np.zeros((height, width, 3), np.uint8)
-                out.rgb[fg_v, fg_u] = self._shade(poses, fg_inst, tri_scene[fg_v, fg_u], bary, xyz, lights,
-                                                  obj_colors, ambient, crease_deg)
-        if "mask" in modes:
-            out.inst_index = inst_index.astype(np.int16)
-            out.visib_masks = out.inst_index[None] == np.arange(n, dtype=np.int16)[:, None, None]
-            if n == 1:
-                out.inst_depth_mm = depth[None]
-            else:
-                out.inst_depth_mm = self._render_alone(fbo, poses, K, P, width, height)
-            out.amodal_masks = out.inst_depth_mm > 0
-        return out
-
-    def _draw(self, fbo, poses, which, P: np.ndarray) -> None:
         fbo.clear(0.0, 0.0, 0.0, 0.0, depth=1.0)
         for i in which:
             key, R, t = poses[i]
@@ -427,70 +628,37 @@ class Renderer:
             self._prog["u_inst"].value = float(i + 1)
             self._models[key].vao.render()
 
-    def _resolve(self, poses, inst: np.ndarray, tri: np.ndarray, u: np.ndarray, v: np.ndarray,
-                 K: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """Per covered pixel (P,) of instance ``inst`` and face ``tri``: barycentrics (P, 3),
-        model point xyz (P, 3) mm and camera depth z (P,) mm, all float64."""
-        bary = np.empty((len(inst), 3))
-        xyz = np.empty((len(inst), 3))
-        z = np.empty(len(inst))
-        rays = pixel_rays(u, v, K)
-        for i in np.unique(inst):
-            key, R, t = poses[i]
-            sel = inst == i
-            corners = self._models[key].corners[tri[sel]]
-            b = intersect_faces(corners, -R.T @ t, rays[sel] @ R)  # model frame
-            miss = ~np.all(b >= 0.0, axis=1)  # NaN too
-            if miss.any():
-                uv = np.stack([u[sel][miss], v[sel][miss]], axis=1).astype(np.float64)
-                b[miss] = snap_to_faces(corners[miss] @ R.T + t, uv, K)
-            x = np.einsum("pk,pkd->pd", b, corners)
-            bary[sel], xyz[sel], z[sel] = b, x, x @ R[2] + t[2]
-        return bary, xyz, z
 
-    def _shade(self, poses, inst, tri, bary, xyz, lights, obj_colors, ambient, crease_deg) -> np.ndarray:
-        """(P, 3) uint8 Lambert + ambient colour of covered pixels."""
-        rgb = np.empty((len(inst), 3))
-        cos_crease = np.cos(np.deg2rad(crease_deg))
-        for i in np.unique(inst):
-            key, R, t = poses[i]
-            m = self._models[key]
-            if m.normals is None:
-                m.normals = vertex_normals(m.vertices, m.faces).astype(np.float64)
-            sel = inst == i
-            f = m.faces[tri[sel]]
-            b = bary[sel]
-            c = m.corners[tri[sel]]
-            nf = _cross(c[:, 1] - c[:, 0], c[:, 2] - c[:, 0])
-            nf /= np.maximum(np.linalg.norm(nf, axis=1, keepdims=True), 1e-12)
-            nv = np.einsum("pk,pkd->pd", b, m.normals[f])
-            nv /= np.maximum(np.linalg.norm(nv, axis=1, keepdims=True), 1e-12)
-            smooth = np.einsum("pd,pd->p", nv, nf) >= cos_crease
-            n_cam = np.where(smooth[:, None], nv, nf) @ R.T
-            x_cam = xyz[sel] @ R.T + t
-            n_cam *= np.where(np.einsum("pd,pd->p", n_cam, x_cam) > 0, -1.0, 1.0)[:, None]  # face the camera
-            diffuse = np.clip(n_cam @ lights.T, 0.0, None).mean(axis=1)
-            col = None if obj_colors is None else obj_colors[i]
-            if col is not None:
-                base = np.broadcast_to(np.asarray(col, np.float64).reshape(1, 3), (len(b), 3))
-            elif m.colors is not None:
-                base = np.einsum("pk,pkd->pd", b, m.colors[f].astype(np.float64) / 255.0)
-            else:
-                base = np.full((len(b), 3), 0.7)
-            rgb[sel] = base * (ambient + (1.0 - ambient) * diffuse)[:, None]
-        return np.clip(np.round(rgb * 255.0), 0, 255).astype(np.uint8)
+def _read(fbo, attachment: int, comps: int, dtype: str, width: int, height: int) -> np.ndarray:
+    buf = np.empty((height, width, comps), np.float32 if dtype == "f4" else np.uint8)
+    fbo.read_into(buf, components=comps, attachment=attachment, dtype=dtype)
+    return buf
 
-    def _render_alone(self, fbo, poses, K, P, width, height) -> np.ndarray:
-        """(n, H, W) float32 camera depth (mm) of each instance drawn alone (0 outside)."""
-        out = np.zeros((len(poses), height, width), np.float32)
-        tri = np.empty((height, width), np.float32)
-        for i in range(len(poses)):
-            self._draw(fbo, poses, [i], P)
-            fbo.read_into(tri, components=1, attachment=0, dtype="f4")
-            v, u = np.nonzero(tri > 0)
-            _, _, z = self._resolve(poses, np.full(len(u), i), tri[v, u].astype(np.int64) - 1, u, v, K)
-            out[i, v, u] = z
-        return out
+
+def _screen_box(K: np.ndarray, t: np.ndarray, radius: float, width: int, height: int) -> tuple[int, int, int, int] | None:
+    """Pixel box (x, y, w, h) holding the projection of the sphere (t, radius) (camera frame,
+    mm): the projected corners of its bounding cube, one pixel of margin; None when the sphere
+    reaches behind the camera (then the whole image)."""
+    corners = t + radius * np.array([[sx, sy, sz] for sx in (-1, 1) for sy in (-1, 1) for sz in (-1, 1)], np.float64)
+    if corners[:, 2].min() <= 1e-6:
+        return None
+    uv = corners @ K.T
+    uv = uv[:, :2] / uv[:, 2:]
+    x0 = int(np.clip(np.floor(uv[:, 0].min()) - 1, 0, width))
+    y0 = int(np.clip(np.floor(uv[:, 1].min()) - 1, 0, height))
+    x1 = int(np.clip(np.ceil(uv[:, 0].max()) + 2, 0, width))
+    y1 = int(np.clip(np.ceil(uv[:, 1].max()) + 2, 0, height))
+    return x0, y0, x1 - x0, y1 - y0
+
+
+def _union_box(boxes: list) -> tuple[int, int, int, int] | None:
+    if not boxes or any(b is None for b in boxes):
+        return None
+    x0 = min(b[0] for b in boxes)
+    y0 = min(b[1] for b in boxes)
+    x1 = max(b[0] + b[2] for b in boxes)
+    y1 = max(b[1] + b[3] for b in boxes)
+    return x0, y0, x1 - x0, y1 - y0
 
 
 def _near_far(spheres: list[tuple[np.ndarray, float]]) -> tuple[float, float]:

@@ -1,0 +1,70 @@
+"""Renderer and synthetic-data throughput (prints figures; not a test).
+
+    .venv/bin/python benchmarks/render.py [--repeats N] [--synth-images N]
+
+1. renders/s of a 100k-triangle model (a torus, 250 x 200 segments) at 640x480, random
+   rotations, t_z = 500 mm: all modes (depth, xyz, tri, mask, rgb) and depth only;
+2. renders/s of 128x128 crops of the same model (crop intrinsics around its projection):
+   all modes and the label modes (tri + mask);
+3. synthetic images/s of ``make_dataset`` (built-in objects, 720x540, PNG files written).
+"""
+
+from __future__ import annotations
+
+import argparse
+import platform
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+import roma  # noqa: F401  (before any GL context)
+import trimesh
+
+from symnet.geometry import crop_camera, random_rotation
+from symnet.render import ALL_MODES, Renderer, get_context
+from symnet.synth import make_dataset
+
+
+def _rate(fn, n: int) -> float:
+    fn(0)  # warm-up (upload, framebuffers)
+    t0 = time.perf_counter()
+    for i in range(n):
+        fn(i)
+    return n / (time.perf_counter() - t0)
+
+
+def main() -> None:
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("--repeats", type=int, default=60)
+    p.add_argument("--synth-images", type=int, default=20)
+    a = p.parse_args()
+
+    torus = trimesh.creation.torus(major_radius=50, minor_radius=20, major_sections=250, minor_sections=200)
+    rng = np.random.default_rng(0)
+    Rs = random_rotation(rng, a.repeats + 1)
+    t = np.array([0.0, 0.0, 500.0])
+    K = np.array([[1075.0, 0.0, 319.5], [0.0, 1075.0, 239.5], [0.0, 0.0, 1.0]])
+    r = Renderer(640, 480)
+    r.add_model(0, torus.vertices, torus.faces)
+    ctx = get_context()
+    print(f"machine: {platform.processor() or platform.machine()}, GL: {ctx.info['GL_RENDERER']}")
+    print(f"model: {len(torus.faces)} triangles, {len(torus.vertices)} vertices")
+    for label, modes in (("640x480 all modes", ALL_MODES), ("640x480 depth only", ("depth",))):
+        fps = _rate(lambda i, m=modes: r.render([(0, Rs[i % len(Rs)], t)], K, modes=m), a.repeats)
+        cov = (r.render([(0, Rs[0], t)], K, modes=("depth",)).depth_mm > 0).mean()
+        print(f"{label:28s} {fps:7.1f} renders/s  (object covers {100 * cov:.0f}% of the image)")
+    Kc = crop_camera(K, np.array([319.5, 239.5]), 330.0, 128)
+    for label, modes in (("128x128 crop all modes", ALL_MODES), ("128x128 crop tri+mask", ("tri", "mask"))):
+        fps = _rate(lambda i, m=modes: r.render([(0, Rs[i % len(Rs)], t)], Kc, width=128, height=128, modes=m), 2 * a.repeats)
+        print(f"{label:28s} {fps:7.1f} renders/s")
+    with tempfile.TemporaryDirectory() as d:
+        n_test = max(1, a.synth_images // 5)
+        t0 = time.perf_counter()
+        make_dataset(Path(d) / "ds", n_train=a.synth_images - n_test, n_test=n_test, seed=0)
+        dt = time.perf_counter() - t0
+    print(f"{'make_dataset 720x540':28s} {a.synth_images / dt:7.2f} images/s  ({a.synth_images} images, files included)")
+
+
+if __name__ == "__main__":
+    main()
