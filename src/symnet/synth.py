@@ -256,8 +256,9 @@ def write_builtin_models(models_dir: str | os.PathLike, obj_ids: Sequence[int] |
     for i in ids:
         v, f, sym = objs[i]
         v32 = np.round(v, 6).astype(np.float32)
-        bop.save_ply(models_dir / f"obj_{i:06d}.ply", v32, f, normals=vertex_normals(v32, f))
-        infos[i] = model_info(v32, sym)
+        path = models_dir / f"obj_{i:06d}.ply"
+        bop.save_ply(path, v32, f, normals=vertex_normals(v32, f))
+        infos[i] = model_info(bop.load_ply(path)[0], sym)  # of the vertices as written
     bop.save_models_info(models_dir / "models_info.json", infos)
     return infos
 
@@ -387,8 +388,8 @@ def gt_info_and_masks(renderer: Renderer, instances: list[tuple[int, np.ndarray,
         dist_gt = inst_depth_mm[i] * ray_len
         visib[i] = amodal[i] & ((dist_gt - dist_im <= VISIB_DELTA_MM) | (dist_im == 0))
         m = amodal[i]
-        touches = m[0].any() or m[-1].any() or m[:, 0].any() or m[:, -1].any()
-        if touches:
+        leaves = m[0].any() or m[-1].any() or m[:, 0].any() or m[:, -1].any() or not m.any()
+        if leaves:  # (partly) outside the image: count the whole silhouette
             px_all, bbox_obj = _full_silhouette(renderer, key, R, t, K, vertices[key], width, height)
         else:
             ys, xs = np.nonzero(m)
