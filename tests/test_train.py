@@ -184,3 +184,13 @@ def test_existing_run_needs_resume(tmp_path):
 def test_errors_are_reported_for_tiny_datasets(tmp_path):
     with pytest.raises(ValueError, match="fewer than one batch"):
         fit(tiny_data(2), tiny_config(1, batch_size=4), tmp_path)
+
+
+def test_cli_takes_overrides_after_options(tmp_path, capsys):
+    from symnet.cli import main
+
+    (tmp_path / "ds").mkdir()
+    rc = main(["train", str(tmp_path / "ds"), "--out", str(tmp_path / "run"), "--max-steps", "1", "optim.nope=1"])
+    assert rc == 2 and "unknown key optim.nope" in capsys.readouterr().err
+    rc = main(["train", str(tmp_path / "ds"), "--out", str(tmp_path / "run"), "optim.lr=1e-3"])
+    assert rc == 2 and "symnet encode" in capsys.readouterr().err

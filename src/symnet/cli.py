@@ -204,7 +204,15 @@ def build_parser() -> argparse.ArgumentParser:
 def main(argv: list[str] | None = None) -> int:
     from symnet.bop import BopFormatError
 
-    args = build_parser().parse_args(argv)
+    parser = build_parser()
+    # argparse cannot take positionals after options (`train DS --out R optim.lr=1e-3`):
+    # collect trailing key=value words into the command's overrides
+    args, extra = parser.parse_known_args(argv)
+    if extra:
+        kv = [x for x in extra if "=" in x and not x.startswith("-")]
+        if len(kv) != len(extra) or not hasattr(args, "overrides"):
+            parser.error(f"unrecognized arguments: {' '.join(x for x in extra if x not in kv or not hasattr(args, 'overrides'))}")
+        args.overrides = list(args.overrides or []) + kv
     try:
         args.func(args)
     except (BopFormatError, ValueError, FileNotFoundError, KeyError) as e:
