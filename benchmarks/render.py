@@ -7,11 +7,15 @@
 2. renders/s of 128x128 crops of the same model (crop intrinsics around its projection):
    all modes and the label modes (tri + mask);
 3. synthetic images/s of ``make_dataset`` (built-in objects, 720x540, PNG files written).
+
+Each figure is given per wall-clock second and per CPU second of this process (llvmpipe's
+threads included): on a shared machine the second is the steadier one.
 """
 
 from __future__ import annotations
 
 import argparse
+import os
 import platform
 import tempfile
 import time
@@ -26,12 +30,13 @@ from symnet.render import ALL_MODES, Renderer, get_context
 from symnet.synth import make_dataset
 
 
-def _rate(fn, n: int) -> float:
+def _rate(fn, n: int) -> tuple[float, float]:
+    """(calls per wall-clock second, calls per CPU second of this process, all threads)."""
     fn(0)  # warm-up (upload, framebuffers)
-    t0 = time.perf_counter()
+    t0, c0 = time.perf_counter(), time.process_time()
     for i in range(n):
         fn(i)
-    return n / (time.perf_counter() - t0)
+    return n / (time.perf_counter() - t0), n / max(time.process_time() - c0, 1e-9)
 
 
 def main() -> None:
@@ -48,22 +53,26 @@ def main() -> None:
     r = Renderer(640, 480)
     r.add_model(0, torus.vertices, torus.faces)
     ctx = get_context()
-    print(f"machine: {platform.processor() or platform.machine()}, GL: {ctx.info['GL_RENDERER']}")
+    print(f"machine: {platform.machine()}, {os.cpu_count()} CPUs, load average {os.getloadavg()[0]:.1f}, "
+          f"GL: {ctx.info['GL_RENDERER']}")
     print(f"model: {len(torus.faces)} triangles, {len(torus.vertices)} vertices")
     for label, modes in (("640x480 all modes", ALL_MODES), ("640x480 depth only", ("depth",))):
-        fps = _rate(lambda i, m=modes: r.render([(0, Rs[i % len(Rs)], t)], K, modes=m), a.repeats)
+        fps, cps = _rate(lambda i, m=modes: r.render([(0, Rs[i % len(Rs)], t)], K, modes=m), a.repeats)
         cov = (r.render([(0, Rs[0], t)], K, modes=("depth",)).depth_mm > 0).mean()
-        print(f"{label:28s} {fps:7.1f} renders/s  (object covers {100 * cov:.0f}% of the image)")
+        print(f"{label:28s} {fps:7.1f} renders/s  {cps:7.1f} per CPU-s  (object covers {100 * cov:.0f}% of the image)")
     Kc = crop_camera(K, np.array([319.5, 239.5]), 330.0, 128)
     for label, modes in (("128x128 crop all modes", ALL_MODES), ("128x128 crop tri+mask", ("tri", "mask"))):
-        fps = _rate(lambda i, m=modes: r.render([(0, Rs[i % len(Rs)], t)], Kc, width=128, height=128, modes=m), 2 * a.repeats)
-        print(f"{label:28s} {fps:7.1f} renders/s")
+        fps, cps = _rate(lambda i, m=modes: r.render([(0, Rs[i % len(Rs)], t)], Kc, width=128, height=128, modes=m),
+                         2 * a.repeats)
+        print(f"{label:28s} {fps:7.1f} renders/s  {cps:7.1f} per CPU-s")
     with tempfile.TemporaryDirectory() as d:
         n_test = max(1, a.synth_images // 5)
-        t0 = time.perf_counter()
+        t0, c0 = time.perf_counter(), time.process_time()
         make_dataset(Path(d) / "ds", n_train=a.synth_images - n_test, n_test=n_test, seed=0)
-        dt = time.perf_counter() - t0
-    print(f"{'make_dataset 720x540':28s} {a.synth_images / dt:7.2f} images/s  ({a.synth_images} images, files included)")
+        dt, dc = time.perf_counter() - t0, time.process_time() - c0
+    print(f"{'make_dataset 720x540':28s} {a.synth_images / dt:7.2f} images/s  {a.synth_images / dc:7.2f} per CPU-s"
+          f"  ({a.synth_images} images, files included)")
+    print(f"load average at the end: {os.getloadavg()[0]:.1f}")
 
 
 if __name__ == "__main__":

@@ -174,6 +174,8 @@ def test_vertex_colours_and_bad_input():
     r.add_model(7, box.vertices, box.faces, colors)
     out = r.render([(7, np.eye(3), np.array([0.0, 0.0, 300.0]))], K, modes=("rgb", "mask"), ambient=1.0)
     assert np.all(out.rgb[out.visib_masks[0]] == (0, 255, 0))
+    empty = r.render([], K)
+    assert empty.visib_masks.shape == (0, H, W) and not empty.depth_mm.any() and np.all(empty.tri_id == -1)
     with pytest.raises(KeyError, match="model key 8"):
         r.render([(8, np.eye(3), np.zeros(3))], K)
     with pytest.raises(ValueError, match="unknown render modes"):

@@ -575,7 +575,7 @@ class Renderer:
 
     def _instance_texture(self, ctx, poses, obj_colors):
         """(n, 5) RGBA32F texels per instance: [R | t] rows, (colour, use vertex colours), first face."""
-        data = np.zeros((len(poses), 5, 4), np.float32)
+        data = np.zeros((max(len(poses), 1), 5, 4), np.float32)
         offsets = self._tables["offsets"]
         for i, (key, R, t) in enumerate(poses):
             data[i, :3, :3] = R
@@ -586,7 +586,7 @@ class Renderer:
             else:
                 data[i, 3, :3] = np.full(3, 0.7) if col is None else np.asarray(col, np.float64).reshape(3)
             data[i, 4, 0] = offsets[key]
-        tex = ctx.texture((5, max(len(poses), 1)), 4, data.tobytes(), dtype="f4")
+        tex = ctx.texture((5, len(data)), 4, data.tobytes(), dtype="f4")
         tex.filter = (ctx.NEAREST, ctx.NEAREST)
         return tex
 
