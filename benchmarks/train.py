@@ -14,7 +14,8 @@ loader alone (``symnet.data.build_train_data`` + DataLoader, ``data.num_workers`
 outrun the full step. On CUDA it reports peak GPU memory too.
 
 usage: python benchmarks/train.py [--smoke] [--device cpu|cuda] [--dataset DIR] [--batch N]
-       [--steps N] [--configs cpu_small,paper] [--precision fp32|bf16]
+       [--steps N] [--configs cpu_small,paper] [--precision fp32|bf16] [--threads N]
+       [--set model.cpr_channels=64 ...]
 """
 
 from __future__ import annotations
@@ -37,7 +38,16 @@ PAPER = {"model": {"backbone": "resnet34", "backbone_layers": 4, "input_size": 2
                    "bits": 16, "decoder_channels": 128}}
 
 
+OVERRIDES: list[str] = []
+
+
 def _config(name: str, smoke: bool = False):
+    from symnet.config import apply_overrides
+
+    return apply_overrides(_base_config(name, smoke), OVERRIDES) if OVERRIDES else _base_config(name, smoke)
+
+
+def _base_config(name: str, smoke: bool = False):
     if name == "paper":
         cfg = load_config("tless_pbr")
         d = cfg.to_dict()
@@ -161,7 +171,14 @@ def main() -> None:
     ap.add_argument("--steps", type=int, default=None)
     ap.add_argument("--configs", default="cpu_small,paper")
     ap.add_argument("--precision", default="fp32", choices=["fp32", "bf16", "fp16"])
+    ap.add_argument("--threads", type=int, default=None, help="torch CPU threads (default: torch's)")
+    ap.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
+                    help="config override for every config, e.g. model.cpr_channels=64")
     a = ap.parse_args()
+    if a.threads:
+        torch.set_num_threads(a.threads)
+    global OVERRIDES
+    OVERRIDES = list(a.set)
     device = torch.device(a.device)
     print(f"device {device} ({torch.cuda.get_device_name(device) if device.type == 'cuda' else 'CPU'}), "
           f"torch threads {torch.get_num_threads()}, precision {a.precision}")

@@ -99,6 +99,13 @@ def test_object_channels_select_each_samples_object():
     with torch.no_grad():
         b = model(img, torch.tensor([1]), c, s, K)
     assert torch.allclose(a["code_logits"][1], b["code_logits"][0], atol=1e-5)
+    # the per-sample 1x1 conv equals the full multi-object conv followed by a gather
+    with torch.no_grad():
+        x = (img2 - model.mean) / model.std
+        full = model.head[1](model.head[0](model.decoder(model.encoder(x))))
+        full = full.view(2, 2, 2 + BITS, *full.shape[-2:])
+        gathered = torch.stack([full[0, 0], full[1, 1]])
+        assert torch.allclose(model.dense(img2, torch.tensor([0, 1])), gathered, atol=1e-5)
 
 
 def test_missing_pretrained_file_is_a_clear_error(tmp_path):

@@ -287,12 +287,14 @@ class SymNet(nn.Module):
         if self.cfg.obj_conditioning == "embedding":
             gamma, beta = self.film(obj_index).chunk(2, dim=1)
             y = y * (1.0 + gamma[:, :, None, None]) + beta[:, :, None, None]
-        y = self.head[1](y)
+        conv = self.head[1]
         if self.cfg.obj_conditioning == "channels" and self.n_objects > 1:
-            b, _, h, w = y.shape
-            y = y.view(b, self.n_objects, self.out_per_obj, h, w)
-            y = y[torch.arange(b, device=y.device), obj_index]
-        return y
+            # the 1x1 conv of each sample's object only: same result as the full conv followed by
+            # a gather, without computing (and storing) n_objects * (2 + d) maps
+            w = conv.weight.view(self.n_objects, self.out_per_obj, -1)[obj_index]  # (B, 2+d, C)
+            bias = conv.bias.view(self.n_objects, self.out_per_obj)[obj_index]
+            return torch.einsum("bchw,boc->bohw", y, w.to(y.dtype)) + bias[:, :, None, None].to(y.dtype)
+        return conv(y)
 
     def cpr_input(self, dense_logits: torch.Tensor) -> torch.Tensor:
         """CPR input: sigmoid of the 2 mask + d code logits (+ crop pixel coordinates in [-1, 1])."""
