@@ -379,9 +379,7 @@ def gt_info_and_masks(renderer: Renderer, instances: list[tuple[int, np.ndarray,
     """BOP toolkit ground truth of one image (module doc): ``(gt_info list, amodal masks (n,H,W)
     bool, visible masks (n,H,W) bool)``. ``inst_depth_mm`` (n, H, W): each instance's depth
     alone; ``depth_image_mm`` (H, W): the depth image as written (quantised)."""
-    vv, uu = np.mgrid[0:height, 0:width]
-    rays = np.stack([uu, vv, np.ones_like(uu)], axis=-1) @ np.linalg.inv(K).T
-    ray_len = np.linalg.norm(rays, axis=-1).astype(np.float32)
+    ray_len = _ray_lengths(K, width, height)
     dist_im = depth_image_mm.astype(np.float32) * ray_len
     infos, amodal, visib = [], inst_depth_mm > 0, np.zeros(inst_depth_mm.shape, bool)
     for i, (key, R, t) in enumerate(instances):
@@ -431,9 +429,28 @@ def render_image(renderer: Renderer, rng: np.random.Generator, obj_ids: Sequence
     img = background(rng, height, width)
     fg = out.inst_index >= 0
     img[fg] = out.rgb[fg]
-    noisy = img.astype(np.float32) + rng.normal(0.0, 2.0, size=img.shape).astype(np.float32)
+    noisy = img.astype(np.float32) + 2.0 * rng.standard_normal(size=img.shape, dtype=np.float32)
     rgb = np.clip(np.round(noisy), 0, 255).astype(np.uint8)
     return {"instances": instances, "rgb": rgb, "depth_mm": out.depth_mm, "inst_depth_mm": out.inst_depth_mm}
+
+
+def _save_rgb_png(path: Path, rgb: np.ndarray) -> None:
+    """RGB PNG via OpenCV, zlib level 1 with run-length strategy: noisy synthetic images barely
+    compress, and this is about 4x faster than PIL's default and smaller (deterministic)."""
+    import cv2
+
+    ok, buf = cv2.imencode(".png", np.ascontiguousarray(rgb[..., ::-1]),
+                           [cv2.IMWRITE_PNG_COMPRESSION, 1, cv2.IMWRITE_PNG_STRATEGY, cv2.IMWRITE_PNG_STRATEGY_RLE])
+    if not ok:
+        raise ValueError(f"{path}: PNG encoding failed")
+    bop.atomic_write_bytes(path, buf.tobytes())
+
+
+def _ray_lengths(K: np.ndarray, width: int, height: int) -> np.ndarray:
+    """(H, W) float32 |K^-1 (u, v, 1)|: camera depth -> distance along the pixel's ray."""
+    vv, uu = np.mgrid[0:height, 0:width]
+    rays = np.stack([uu, vv, np.ones_like(uu)], axis=-1) @ np.linalg.inv(K).T
+    return np.linalg.norm(rays, axis=-1).astype(np.float32)
 
 
 def _write_split(root: Path, split: str, split_index: int, n_images: int, renderer: Renderer,
@@ -454,7 +471,7 @@ def _write_split(root: Path, split: str, split_index: int, n_images: int, render
             depth_written = (depth_q * DEPTH_SCALE).astype(np.float32)
             info, amodal, visib = gt_info_and_masks(renderer, im["instances"], K, width, height,
                                                     im["inst_depth_mm"], depth_written, verts)
-            bop.save_image(d / "rgb" / f"{im_id:06d}.png", im["rgb"])
+            _save_rgb_png(d / "rgb" / f"{im_id:06d}.png", im["rgb"])
             bop.save_depth(d / "depth" / f"{im_id:06d}.png", im["depth_mm"], DEPTH_SCALE)
             for gt_id in range(len(im["instances"])):
                 bop.save_mask(d / "mask" / f"{im_id:06d}_{gt_id:06d}.png", amodal[gt_id])
