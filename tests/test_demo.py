@@ -50,7 +50,8 @@ def test_demo_end_to_end(tmp_path):
     report = run_demo(tmp_path / "demo", minutes=0.2, seed=0, n_train=3, n_test=2, width=200, height=150,
                       overrides=["model.input_size=64", "model.output_size=16", "model.backbone=resnet18",
                                  "model.backbone_layers=2", "model.bits=8", "train.batch_size=4",
-                                 "train.log_every=1", "data.pre_render=0"], max_overlays=1)
+                                 "train.log_every=1", "data.pre_render=0"], max_overlays=1,
+                      encode_min_vertices=3000)
     html = report.read_text()
     for section in ("Scores", "trivial baseline", "SymNet (CPR)", "Loss curves", "Code maps",
                     "Estimated poses"):

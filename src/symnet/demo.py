@@ -264,12 +264,13 @@ def run_demo(out_dir: str | Path = "demo_out", minutes: float | None = None, see
              n_train: int = 300, n_test: int = 12, width: int = 640, height: int = 480,
              config: str = "cpu_small", overrides: list[str] | None = None,
              total_minutes: float = DEMO_TOTAL_MINUTES, epnp: bool = True,
-             max_overlays: int = 6) -> Path:
+             max_overlays: int = 6, encode_min_vertices: int | None = None) -> Path:
     """Run the demo into ``out_dir``; returns the path of ``report.html``.
 
     ``minutes``: training budget (default: whatever keeps the whole demo within
     ``total_minutes``). ``n_train``/``n_test`` images and ``width``x``height`` size the synthetic
-    dataset; ``config``/``overrides`` the training (``section.key=value``).
+    dataset; ``config``/``overrides`` the training (``section.key=value``);
+    ``encode_min_vertices`` the mesh densification of ``symnet encode`` (default: its own).
     """
     from symnet.data import build_train_data
     from symnet.encoding import encode_dataset
@@ -293,7 +294,10 @@ def run_demo(out_dir: str | Path = "demo_out", minutes: float | None = None, see
 
     cfg = load_config(config, overrides)
     _log(f"SymCode tables ({cfg.model.bits} bits)", t0)
-    encode_dataset(data_dir, bits=cfg.model.bits, scheme="symcode", seed=seed)
+    parts = data_dir / "parts.json"  # the built-in mixture object's annotation (synth writes it)
+    encode_dataset(data_dir, bits=cfg.model.bits, scheme="symcode", seed=seed,
+                   parts_path=parts if parts.is_file() else None, verbose=False,
+                   **({} if encode_min_vertices is None else {"min_vertices": int(encode_min_vertices)}))
 
     # train() = build_train_data (pre-renders crops) + fit; called in two steps here so that the
     # budget given to fit's train.max_minutes accounts for the pre-rendering actually measured
