@@ -422,37 +422,32 @@ class Renderer:
             self._gen = _CTX_GEN
         return ctx
 
-    def _ensure_tables(self, ctx) -> None:
-        """Corner, corner-normal and corner-colour textures of all models (one face after the
-        other, in key order), and each model's first face in them."""
-        if self._tables_gen == _CTX_GEN:
-            return
-        for tex in self._tables.get("tex", []):
-            tex.release()
-        keys = sorted(self._models)
-        offsets, corners, normals, colors, n = {}, [], [], [], 0
-        for k in keys:
-            m = self._models[k]
-            offsets[k] = n
-            n += len(m.faces)
-            idx = m.faces.reshape(-1)
-            corners.append(m.vertices[idx])
-            normals.append(vertex_normals(m.vertices, m.faces)[idx])
-            colors.append(np.full((len(idx), 3), 0.7, np.float32) if m.colors is None
-                          else m.colors[idx].astype(np.float32) / 255.0)
-        if 3 * n > _TEX_W * 16384:
-            raise ValueError(f"too many faces in one renderer ({n}); at most {_TEX_W * 16384 // 3}")
-        texs = []
-        for arr in (corners, normals, colors):
-            a = np.vstack(arr) if arr else np.zeros((1, 3), np.float32)
-            rows = max(1, -(-len(a) // _TEX_W))
-            data = np.zeros((rows * _TEX_W, 4), np.float32)  # RGBA: RGB32F is a slow path
-            data[: len(a), :3] = a
-            tex = ctx.texture((_TEX_W, rows), 4, data.tobytes(), dtype="f4")
-            tex.filter = (ctx.NEAREST, ctx.NEAREST)
-            texs.append(tex)
-        self._tables = {"offsets": offsets, "tex": texs}
-        self._tables_gen = _CTX_GEN
+    def _ensure_tables(self, ctx, shading: bool) -> None:
+        """Face-corner textures of all models (one face after the other, in key order) and each
+        model's first face in them; the corner-normal and corner-colour textures only once a
+        shaded (RGB) render needs them."""
+        if self._tables_gen != _CTX_GEN:
+            for tex in self._tables.get("tex", []):
+                if tex is not None:
+                    tex.release()
+            offsets, n = {}, 0
+            for k in sorted(self._models):
+                offsets[k] = n
+                n += len(self._models[k].faces)
+            if 3 * n > _TEX_W * 16384:
+                raise ValueError(f"too many faces in one renderer ({n}); at most {_TEX_W * 16384 // 3}")
+            corners = [self._models[k].vertices[self._models[k].faces.reshape(-1)] for k in sorted(self._models)]
+            self._tables = {"offsets": offsets, "tex": [_data_texture(ctx, corners), None, None]}
+            self._tables_gen = _CTX_GEN
+        if shading and self._tables["tex"][1] is None:
+            normals, colors = [], []
+            for k in sorted(self._models):
+                m = self._models[k]
+                idx = m.faces.reshape(-1)
+                normals.append(vertex_normals(m.vertices, m.faces)[idx])
+                colors.append(np.full((len(idx), 3), 0.7, np.float32) if m.colors is None
+                              else m.colors[idx].astype(np.float32) / 255.0)
+            self._tables["tex"][1:] = [_data_texture(ctx, normals), _data_texture(ctx, colors)]
 
     def _framebuffer(self, ctx, width: int, height: int) -> dict:
         key = (width, height)
@@ -518,7 +513,7 @@ class Renderer:
         for key, _, _ in poses:
             if self._models[key].gen != _CTX_GEN:
                 self._upload(ctx, self._models[key])
-        self._ensure_tables(ctx)
+        self._ensure_tables(ctx, shading="rgb" in modes)
         fb = self._framebuffer(ctx, width, height)
         near, far = _near_far([(t, self._models[k].radius) for k, _, t in poses])
         P = projection_matrix(K, width, height, near, far)
@@ -600,7 +595,8 @@ class Renderer:
             return
         fb["vis_tex"].use(0)
         for unit, tex in enumerate(self._tables["tex"], start=1):
-            tex.use(unit)
+            if tex is not None:
+                tex.use(unit)
         inst_tex.use(4)
         prog, vao = self._resolve_progs[depth_only]
         ctx.scissor = box  # only where the instances can be: most of a frame is background
@@ -627,6 +623,17 @@ class Renderer:
             self._prog["u_mvp"].write((P @ mv).T.astype("f4").tobytes())  # GL is column-major
             self._prog["u_inst"].value = float(i + 1)
             self._models[key].vao.render()
+
+
+def _data_texture(ctx, arrays: list[np.ndarray]):
+    """RGBA32F texture of the rows of ``arrays`` (each (k, 3)), texel i at (i % 4096, i // 4096)."""
+    a = np.vstack(arrays) if arrays else np.zeros((1, 3), np.float32)
+    rows = max(1, -(-len(a) // _TEX_W))
+    data = np.zeros((rows * _TEX_W, 4), np.float32)  # RGBA: RGB32F is a slow path in llvmpipe
+    data[: len(a), :3] = a
+    tex = ctx.texture((_TEX_W, rows), 4, data.tobytes(), dtype="f4")
+    tex.filter = (ctx.NEAREST, ctx.NEAREST)
+    return tex
 
 
 def _read(fbo, attachment: int, comps: int, dtype: str, width: int, height: int) -> np.ndarray:
