@@ -309,6 +309,7 @@ class TrainDataset(torch.utils.data.Dataset):
             from symnet.render import Renderer
 
             self._renderer = Renderer(self.s_out, self.s_out, max_fbos=8)
+            lbl.add_meshes(self._renderer, self.tables)
         return self._renderer
 
     def _marker(self, scene_id: int, im_id: int) -> dict | None:
@@ -377,6 +378,7 @@ class TrainDataset(torch.utils.data.Dataset):
         occ = {}
         if not use_ds_mask and any(o not in self.tables for o, _, _ in instances):
             occ = self._occluder_meshes()
+            lbl.add_meshes(self._renderer_get(), {}, occ)
         w = lbl.render_windows(self._renderer_get(), self.tables, instances, K_crop, size, size,
                                targets=[gt_id], visib=not use_ds_mask, occluder_meshes=occ, full=True)[0]
         if use_ds_mask:
@@ -639,7 +641,8 @@ def build_train_data(dataset_dir: str | os.PathLike, cfg: Config, *, progress: b
                                     f"--scheme {d.scheme}` (or set data.label_source=auto)")
     dataset = TrainDataset(root, d.split, index, tables, objects, obj_ids, cfg, cache_dir, table_bits)
     if d.pre_render > 0:
-        dataset.pre_render(int(d.pre_render), workers=max(1, int(d.num_workers)), progress=progress)
+        workers = int(d.num_workers) if d.num_workers > 0 else min(2, os.cpu_count() or 1)
+        dataset.pre_render(int(d.pre_render), workers=workers, progress=progress)
     return TrainData(dataset=dataset, obj_ids=obj_ids, objects=objects, code_dir=code_dir, tables=tables,
                      scheme=d.scheme, bits=table_bits, label_cache=cache_dir)
 

@@ -133,6 +133,16 @@ def _mesh_key(renderer, table) -> int:
     return key
 
 
+def add_meshes(renderer, tables: dict, occluder_meshes: dict | None = None) -> None:
+    """Add every code-table mesh (and occluder mesh) to ``renderer`` at once: the renderer
+    rebuilds its face tables whenever a model is added, so adding them all up front does it
+    once instead of once per newly seen object."""
+    for table in tables.values():
+        _mesh_key(renderer, table)
+    for obj_id, mesh in (occluder_meshes or {}).items():
+        _occluder_key(renderer, obj_id, mesh)
+
+
 def _occluder_key(renderer, obj_id: int, mesh) -> int:
     """Renderer key of a plain mesh ``(vertices, faces)`` used only to occlude."""
     key = _LABEL_KEY_BASE - 1 - int(obj_id)
@@ -155,6 +165,30 @@ def codes_from_tri(table, tri_id: np.ndarray, bary: np.ndarray) -> np.ndarray:
     vertex = np.asarray(table.faces)[tri, corner]
     out[covered] = np.asarray(table.codes)[vertex].astype(np.int64)
     return out
+
+
+_HULLS: dict[int, tuple[object, np.ndarray]] = {}  # id(vertex array) -> (array, hull vertices (h, 3))
+
+
+def _convex_hull_vertices(vertices: np.ndarray) -> np.ndarray:
+    hit = _HULLS.get(id(vertices))
+    if hit is None or hit[0] is not vertices:
+        from scipy.spatial import ConvexHull
+
+        v = np.asarray(vertices, np.float64)
+        try:
+            pts = v[ConvexHull(v).vertices]
+        except Exception:  # flat or degenerate mesh: keep every vertex
+            pts = v
+        hit = (vertices, pts)
+        _HULLS[id(vertices)] = hit
+    return hit[1]
+
+
+def hull_points(table) -> np.ndarray:
+    """(h, 3) float64 convex-hull vertices of a table's mesh (cached): a perspective projection
+    of a convex set in front of the camera is convex, so they give the mesh's exact image box."""
+    return _convex_hull_vertices(table.vertices)
 
 
 def project_window(vertices: np.ndarray, R: np.ndarray, t_mm: np.ndarray, K: np.ndarray,
@@ -213,33 +247,47 @@ def render_windows(renderer, tables: dict, instances: Sequence[tuple[int, np.nda
     for i in targets:
         if instances[i][0] not in tables:
             raise ValueError(f"instance {i}: object {instances[i][0]} has no code table")
+    given = {} if windows is None else dict(zip(targets, windows))
+
+    def window_of(i: int) -> tuple[int, int, int, int]:
+        if i in given:
+            return tuple(int(x) for x in given[i])
+        if full:
+            return 0, 0, int(width), int(height)
+        obj_id, R, t = instances[i]
+        pts = hull_points(tables[obj_id]) if obj_id in tables else _convex_hull_vertices(occluder_meshes[obj_id][0])
+        return project_window(pts, R, t, K, width, height)
+
+    # every instance alone in its own window: the code map of the targets, the depth of all
+    # (its silhouette lies inside its window, so the scene depth is the minimum over windows)
+    others = [i for i in range(len(instances)) if i not in set(targets)] if visib and len(instances) > 1 else []
+    renders = {}
+    for i in list(targets) + others:
+        obj_id, R, t = instances[i]
+        x0, y0, w, h = window_of(i)
+        modes = ("tri", "depth") if i in set(targets) else ("depth",)
+        renders[i] = ((x0, y0, w, h),
+                      renderer.render([(key_of(obj_id), R, t)], _shift_K(K, x0, y0), width=w, height=h, modes=modes))
     scene_depth = None
     if visib and len(instances) > 1:
-        scene = [(key_of(o), R, t) for o, R, t in instances]
-        scene_depth = renderer.render(scene, K, width=width, height=height, modes=("depth",)).depth_mm
+        scene_depth = np.full((int(height), int(width)), np.inf, np.float32)
+        for (x0, y0, w, h), r in renders.values():
+            d = np.where(r.depth_mm > 0, r.depth_mm, np.inf)
+            np.minimum(scene_depth[y0:y0 + h, x0:x0 + w], d, out=scene_depth[y0:y0 + h, x0:x0 + w])
     out = []
-    for j, i in enumerate(targets):
-        obj_id, R, t = instances[i]
-        table = tables[obj_id]
-        if windows is not None:
-            x0, y0, w, h = windows[j]
-        elif full:
-            x0, y0, w, h = 0, 0, int(width), int(height)
-        else:
-            x0, y0, w, h = project_window(table.vertices, R, t, K, width, height)
-        r = renderer.render([(key_of(obj_id), R, t)], _shift_K(K, x0, y0), width=w, height=h,
-                            modes=("tri", "depth"))
-        code = codes_from_tri(table, r.tri_id, r.bary)
+    for i in targets:
+        (x0, y0, w, h), r = renders[i]
+        code = codes_from_tri(tables[instances[i][0]], r.tri_id, r.bary)
         amodal = code >= 0
         vis = None
         if visib:
             if scene_depth is None:
                 vis = amodal.copy()
             else:
-                # visible where this instance's own surface is the nearest one (same z up to
-                # float noise of the two passes' different near/far planes)
+                # visible where no other instance is nearer (its own depth is in the minimum;
+                # the tolerance only settles coincident surfaces of two objects)
                 d_scene = scene_depth[y0:y0 + h, x0:x0 + w]
-                vis = amodal & (r.depth_mm <= d_scene * (1.0 + 1e-4) + 1e-3)
+                vis = amodal & (r.depth_mm <= d_scene * (1.0 + 1e-5) + 1e-4)
         out.append({"window": (x0, y0, w, h), "code": code, "amodal": amodal, "visib": vis})
     return out
 
@@ -410,6 +458,7 @@ class _LabelJob:
         width, height = _image_size(self.ds, self.split, scene_id, im_id)
         if self.renderer is None:
             self.renderer = Renderer(width, height, max_fbos=16)
+            add_meshes(self.renderer, self.tables)
         gt = gts[im_id]
         instances = [(g["obj_id"], g["cam_R_m2c"], g["cam_t_m2c"]) for g in gt]
         targets = [i for i, g in enumerate(gt) if g["obj_id"] in self.tables]
@@ -431,11 +480,12 @@ class _LabelJob:
                 ys, xs = np.nonzero(m)
                 if len(xs):
                     box = (xs.min(), ys.min(), xs.max() + 1, ys.max() + 1)
-            windows.append(project_window(self.tables[obj_id].vertices, R, t, K, width, height, box))
+            windows.append(project_window(hull_points(self.tables[obj_id]), R, t, K, width, height, box))
         need_render_visib = any(i not in ds_masks for i in targets)
         occ = {}
         if need_render_visib and any(g["obj_id"] not in self.tables for g in gt):
             occ = self.occluder_meshes()
+            add_meshes(self.renderer, {}, occ)
         wins = render_windows(self.renderer, self.tables, instances, K, width, height,
                               targets=targets, visib=need_render_visib, occluder_meshes=occ,
                               windows=windows)
@@ -467,6 +517,7 @@ class _LabelJob:
 
 
 _WORKER_JOB: _LabelJob | None = None
+_BLAS_ENV = ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS")
 
 
 def _worker_init(args: tuple) -> None:
@@ -514,16 +565,29 @@ def cache_labels(dataset_dir: str | os.PathLike, split: str = "train_pbr", schem
     else:
         ctx = mp.get_context(start_method)
         args = (str(dataset_dir), split, scheme, str(code_dir), str(out_dir))
-        with ctx.Pool(int(workers), initializer=_worker_init, initargs=(args,)) as pool:
-            for n in pool.imap_unordered(_worker_run, todo, chunksize=4):
-                n_inst += n
-                bar.update(1)
-                bar.set_postfix(instances=n_inst)
+        # one BLAS thread per worker process (they are the parallelism); restored afterwards
+        saved = {k: os.environ.get(k) for k in _BLAS_ENV}
+        os.environ.update({k: "1" for k in _BLAS_ENV})
+        try:
+            with ctx.Pool(int(workers), initializer=_worker_init, initargs=(args,)) as pool:
+                os.environ.update({k: v for k, v in saved.items() if v is not None})
+                for k in [k for k, v in saved.items() if v is None]:
+                    os.environ.pop(k, None)
+                for n in pool.imap_unordered(_worker_run, todo, chunksize=2):
+                    n_inst += n
+                    bar.update(1)
+                    bar.set_postfix(instances=n_inst)
+        finally:
+            for k, v in saved.items():
+                if v is None:
+                    os.environ.pop(k, None)
+                else:
+                    os.environ[k] = v
     bar.close()
     return out_dir
 
 
-__all__ = ["InstanceLabels", "render_labels", "render_windows", "codes_from_tri", "cache_labels",
+__all__ = ["InstanceLabels", "render_labels", "add_meshes", "render_windows", "codes_from_tri", "cache_labels",
            "load_code_tables", "tables_fingerprint", "labels_dir", "read_cached_instance",
            "read_marker", "read_labels_info", "list_images", "shard_images", "project_window",
            "default_code_dir", "NO_CODE_PNG", "MASK_BIT_AMODAL", "MASK_BIT_VISIB", "MASK_BIT_CODE"]
