@@ -506,9 +506,10 @@ class TrainDataset(torch.utils.data.Dataset):
     def _sample(self, row, img, labels: _Labels, visib, R, t, center, side) -> dict:
         code = labels.code
         has = code >= 0
-        prefix = np.where(has, code, 0) >> (self.table_bits - self.bits)
-        shifts = np.arange(self.bits - 1, -1, -1, dtype=np.int64)
-        bits = ((prefix[None] >> shifts[:, None, None]) & 1) * has[None]
+        # codes have at most 20 bits: int32 arithmetic is exact and half the memory traffic
+        prefix = (np.where(has, code, 0) >> (self.table_bits - self.bits)).astype(np.int32)
+        shifts = np.arange(self.bits - 1, -1, -1, dtype=np.int32)
+        bits = (prefix[None] >> shifts[:, None, None]) & 1  # 0 where there is no code (prefix 0)
         K = torch.as_tensor(self.index.K[row], dtype=torch.float32)
         t_t = torch.as_tensor(t, dtype=torch.float32)
         R_t = torch.as_tensor(R, dtype=torch.float32)
