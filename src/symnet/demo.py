@@ -261,7 +261,7 @@ def _prepare_out_dir(out_dir: Path) -> None:
 
 
 def run_demo(out_dir: str | Path = "demo_out", minutes: float | None = None, seed: int = 0, *,
-             n_train: int = 300, n_test: int = 12, width: int = 640, height: int = 480,
+             n_train: int = 200, n_test: int = 12, width: int = 640, height: int = 480,
              config: str = "cpu_small", overrides: list[str] | None = None,
              total_minutes: float = DEMO_TOTAL_MINUTES, epnp: bool = True,
              max_overlays: int = 6, encode_min_vertices: int | None = None) -> Path:
@@ -320,9 +320,12 @@ def run_demo(out_dir: str | Path = "demo_out", minutes: float | None = None, see
     solvers = [("SymNet (CPR)", "cpr", "results_cpr.csv")]
     if epnp:
         solvers.append(("SymNet codes + EPnP-RANSAC", "epnp-ransac", "results_epnp.csv"))
+    pred_stats: dict[str, dict] = {}
     for name, solver, fname in solvers:
         _log(f"predict with GT boxes ({solver})", t0)
-        predict(ckpt, data_dir, gt_boxes=True, out=out_dir / fname, solver=solver, progress=False)
+        pred_stats[solver] = {}
+        predict(ckpt, data_dir, gt_boxes=True, out=out_dir / fname, solver=solver, progress=False,
+                stats=pred_stats[solver])
         _log(f"evaluate {fname}", t0)
         named_scores.append((name, evaluate(out_dir / fname, data_dir, out=out_dir / fname.replace(
             "results", "scores").replace(".csv", ".json"), progress=False)))
@@ -353,6 +356,11 @@ def run_demo(out_dir: str | Path = "demo_out", minutes: float | None = None, see
         "checkpoint": str(ckpt),
         "AR (CPR) vs trivial baseline": f"{_f(named_scores[0][1]['bop19_average_recall'])} vs "
                                         f"{_f(named_scores[-1][1]['bop19_average_recall'])}",
+        "pose time per image (CPR)": f"{pred_stats['cpr']['pose_s'] / max(pred_stats['cpr']['images'], 1):.3f} s "
+                                     f"({pred_stats['cpr']['crops']} crops in {pred_stats['cpr']['images']} images)",
+        **({"EPnP-RANSAC failures (CPR pose kept, score x 1e-3)":
+            f"{pred_stats['epnp-ransac']['fallbacks']} of {pred_stats['epnp-ransac']['crops']} crops"}
+           if "epnp-ransac" in pred_stats else {}),
         "total time": f"{(time.perf_counter() - t0) / 60:.1f} min",
     }
     with bop.atomic_write(out_dir / "summary.json") as f:

@@ -292,7 +292,7 @@ def predict(checkpoint: str | Path, dataset_dir: str | Path, split: str | None =
             detections: str | Path | None = None, gt_boxes: bool = False, box_noise: float = 0.0,
             out: str | Path = "results.csv", solver: str = "cpr", batch: int = 32,
             device: str = "cpu", members: bool = False, box_seed: int = 0,
-            progress: bool = True) -> Path:
+            progress: bool = True, stats: dict | None = None) -> Path:
     """Pose estimates for detections (or GT boxes) of a BOP split -> BOP results CSV ``out``.
 
     ``detections``: BOP default-detections JSON; or ``gt_boxes=True`` (see
@@ -300,7 +300,8 @@ def predict(checkpoint: str | Path, dataset_dir: str | Path, split: str | None =
     the dataset's test split. Detections of objects the checkpoint does not know are dropped
     with one warning; none left raises. ``solver``: ``cpr`` | ``epnp-ransac`` (``members``:
     use every member of each code's correspondence set instead of its main vertex).
-    Returns the path of the CSV written.
+    Returns the path of the CSV written; ``stats`` (a dict, if given) receives ``images``,
+    ``crops``, ``fallbacks`` (EPnP failures given the CPR pose), ``pose_s`` (summed pose time).
     """
     from symnet.train import load_checkpoint
 
@@ -366,6 +367,7 @@ def predict(checkpoint: str | Path, dataset_dir: str | Path, split: str | None =
     estimates: list[bop.PoseEstimate] = []
     n_fallback = 0
     n_crops = 0
+    pose_s_total = 0.0
     from tqdm import tqdm
 
     bar = tqdm(groups.items(), total=len(groups), unit="img", desc=f"predict ({solver})",
@@ -407,6 +409,7 @@ def predict(checkpoint: str | Path, dataset_dir: str | Path, split: str | None =
             if dev.type == "cuda":
                 torch.cuda.synchronize(dev)
             pose_time = time.perf_counter() - t0
+            pose_s_total += pose_time
             im_time = max(d.time_s for d in im_dets) + pose_time
             n_crops += len(im_dets)
             for d, (R, t, score) in zip(im_dets, poses):
@@ -415,7 +418,9 @@ def predict(checkpoint: str | Path, dataset_dir: str | Path, split: str | None =
     out = Path(out)
     out.parent.mkdir(parents=True, exist_ok=True)
     bop.save_results_csv(out, estimates)
-    if solver == "epnp-ransac" and progress:
+    if stats is not None:
+        stats.update(images=len(groups), crops=n_crops, fallbacks=n_fallback, pose_s=pose_s_total)
+    if solver == "epnp-ransac":
         print(f"epnp-ransac: {n_fallback} of {n_crops} crops fell back to the CPR pose "
               f"(score x {FALLBACK_SCORE_FACTOR:g})", file=sys.stderr)
     return out
