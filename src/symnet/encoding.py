@@ -61,7 +61,6 @@ from symnet.bop import (
 )
 from symnet.symmetry import (
     DEFAULT_CONTINUOUS_STEPS,
-    DEFAULT_MIN_VERTICES,
     DEFAULT_THRESHOLD,
     MERGE_TOL,
     TYPE_CODES,
@@ -108,8 +107,13 @@ def _principal_axes(x: np.ndarray, groups: np.ndarray, n_groups: int, counts: np
     return axis, np.sqrt(np.maximum(w[:, -1], 0))
 
 
+def _side(x: np.ndarray, groups: np.ndarray, c0: np.ndarray, c1: np.ndarray) -> np.ndarray:
+    """(n,) bool: point nearer to its group's centroid c1 than to c0."""
+    return np.einsum("ij,ij->i", x - 0.5 * (c0 + c1)[groups], (c1 - c0)[groups]) > 0
+
+
 def hierarchical_codes(points: np.ndarray, bits: int, balanced: bool = True, seed: int = 0,
-                       lloyd_iters: int = 8) -> np.ndarray:
+                       lloyd_iters: int = 6) -> np.ndarray:
     """Codes (n,) uint32 of ``points`` (n, 3) by ``bits`` rounds of 2-means (module doc)."""
     bits = check_bits(bits)
     x = np.asarray(points, dtype=np.float64)
@@ -127,14 +131,15 @@ def hierarchical_codes(points: np.ndarray, bits: int, balanced: bool = True, see
         axis, sd = _principal_axes(x, codes, G, counts, mean)
         c0 = mean - sd[:, None] * axis
         c1 = mean + sd[:, None] * axis
+        total = mean * safe
         for _ in range(lloyd_iters):
-            d0 = ((x - c0[codes]) ** 2).sum(axis=1)
-            d1 = ((x - c1[codes]) ** 2).sum(axis=1)
-            a = d1 < d0
-            n1 = np.bincount(codes[a], minlength=G).astype(np.float64)
+            # nearer to c1 than to c0  <=>  (x - (c0 + c1) / 2) . (c1 - c0) > 0
+            side = _side(x, codes, c0, c1)
+            w = side.astype(np.float64)
+            n1 = np.bincount(codes, weights=w, minlength=G)
             n0 = counts - n1
-            s1 = _group_sums(x[a], codes[a], G)
-            s0 = _group_sums(x, codes, G) - s1
+            s1 = _group_sums(x * w[:, None], codes, G)
+            s0 = total - s1
             # an emptied cluster keeps its previous centroid
             c0 = np.where(n0[:, None] > 0, s0 / np.maximum(n0, 1)[:, None], c0)
             c1 = np.where(n1[:, None] > 0, s1 / np.maximum(n1, 1)[:, None], c1)
@@ -142,7 +147,7 @@ def hierarchical_codes(points: np.ndarray, bits: int, balanced: bool = True, see
             direction = c1 - c0
             degenerate = np.linalg.norm(direction, axis=1) < 1e-12
             direction[degenerate] = axis[degenerate]
-            proj = ((x - mean[codes]) * direction[codes]).sum(axis=1)
+            proj = np.einsum("ij,ij->i", x - mean[codes], direction[codes])
             order = np.lexsort((tie, proj, codes))
             start = np.concatenate([[0], np.cumsum(counts).astype(np.int64)[:-1]])
             rank = np.empty(n, dtype=np.int64)
@@ -150,9 +155,7 @@ def hierarchical_codes(points: np.ndarray, bits: int, balanced: bool = True, see
             n_g = counts.astype(np.int64)[codes]
             bit = rank >= (n_g + 1) // 2
         else:
-            d0 = ((x - c0[codes]) ** 2).sum(axis=1)
-            d1 = ((x - c1[codes]) ** 2).sum(axis=1)
-            bit = d1 < d0
+            bit = _side(x, codes, c0, c1)
         codes = (codes << 1) + bit
     return codes.astype(np.uint32)
 
@@ -233,7 +236,7 @@ def nn_hamming(table: CodeTable) -> float:
 
 def encode_object(model: ObjectModel, bits: int = 16, scheme: str = "symcode",
                   parts: dict | None = None, seed: int = 0, balanced: bool = True,
-                  min_vertices: int = DEFAULT_MIN_VERTICES, threshold: float = DEFAULT_THRESHOLD,
+                  min_vertices: int | None = None, threshold: float = DEFAULT_THRESHOLD,
                   continuous_steps: int = DEFAULT_CONTINUOUS_STEPS) -> CodeTable:
     """Code table of one object.
 
@@ -272,7 +275,7 @@ def encode_object(model: ObjectModel, bits: int = 16, scheme: str = "symcode",
         "num_correspondence_sets": int(len(uniq_first)), "codes_used": int(len(table.code_values)),
         "codes_possible": int(min(2**bits, len(uniq_first))),
         "threshold_rel_diameter": float(threshold), "threshold_mm": float(threshold * res.diameter),
-        "diameter_mm": res.diameter, "min_vertices": int(min_vertices),
+        "diameter_mm": res.diameter, "min_vertices": res.min_vertices,
         "continuous_steps": int(continuous_steps),
         "candidates": [c.describe() for c in res.candidates],
         "time_s": {**{k: round(v, 4) for k, v in res.timings.items()},
@@ -332,7 +335,7 @@ def code_of_points(table: CodeTable, points: np.ndarray) -> np.ndarray:
 def encode_dataset(dataset_dir: str | os.PathLike, models_dir_name: str | None = None,
                    obj_ids: list[int] | None = None, bits: int = 16, scheme: str = "symcode",
                    parts_path: str | os.PathLike | None = None, out_dir: str | os.PathLike | None = None,
-                   seed: int = 0, balanced: bool = True, min_vertices: int = DEFAULT_MIN_VERTICES,
+                   seed: int = 0, balanced: bool = True, min_vertices: int | None = None,
                    threshold: float = DEFAULT_THRESHOLD, verbose: bool = True) -> Path:
     """``symnet encode``: write ``obj_XXXXXX.npz`` + ``.json`` per object and ``summary.json``.
 

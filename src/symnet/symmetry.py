@@ -94,11 +94,16 @@ TYPE_NAMES = {v: k for k, v in TYPE_CODES.items()}
 # 2**16 codes need more than 2**16 main vertices; the margin covers vertices merged by
 # symmetry being fewer than the raw count for one-to-one objects.
 DEFAULT_MIN_VERTICES = 2**16 + 2**13
+# Continuous parts flatten onto a 1-D profile, so a code boundary on it is crossed far more
+# often by the nearest-vertex jitter of a rotated point than a boundary on a surface; objects
+# with a continuous candidate get this many times the vertices (measured on T-LESS 2 and 3:
+# first-4-bit agreement of rotated points 0.934 / 0.943 at 1x, 0.960 / 0.951 at 2x).
+CONTINUOUS_DENSITY_FACTOR = 2
 # Mean error per transform, relative to the diameter. Measured on the 30 T-LESS models
 # densified to DEFAULT_MIN_VERTICES: symmetric vertices stay well under it (see tests).
 DEFAULT_THRESHOLD = 0.01
 # Rotations tested for continuous symmetry (2 pi i / K, i = 1..K-1).
-DEFAULT_CONTINUOUS_STEPS = 12
+DEFAULT_CONTINUOUS_STEPS = 6
 # Main vertices closer than this (relative to the diameter) are one correspondence set.
 MERGE_TOL = 1e-5
 
@@ -558,6 +563,7 @@ class SymmetryResult:
     diameter: float
     threshold: float
     timings: dict = field(default_factory=dict)
+    min_vertices: int = DEFAULT_MIN_VERTICES
 
     def counts(self) -> dict[str, int]:
         return {name: int((self.sym_class == code).sum()) for name, code in TYPE_CODES.items()}
@@ -627,31 +633,38 @@ def main_vertices(vertices: np.ndarray, sym_class: np.ndarray, cand_of: np.ndarr
             main[sel] = continuous_main(v[sel], cand, tie_tol)
         else:
             main[sel] = v[sel][discrete_main(v[sel], cand, tie_tol, threshold * diameter)]
-    q = np.round(main / (MERGE_TOL * diameter)).astype(np.int64)
+    # quantise the stored (float32) values, so equal stored main vertices share an id
+    main32 = main.astype(np.float32)
+    q = np.round(main32.astype(np.float64) / (MERGE_TOL * diameter)).astype(np.int64)
     _, orbit_id = np.unique(q, axis=0, return_inverse=True)
-    return main.astype(np.float32), orbit_id.reshape(-1).astype(np.int64)
+    return main32, orbit_id.reshape(-1).astype(np.int64)
 
 
 def analyse_model(vertices: np.ndarray, faces: np.ndarray, info: dict, parts: dict | None = None,
-                  min_vertices: int = DEFAULT_MIN_VERTICES, threshold: float = DEFAULT_THRESHOLD,
+                  min_vertices: int | None = None, threshold: float = DEFAULT_THRESHOLD,
                   continuous_steps: int = DEFAULT_CONTINUOUS_STEPS, use_symmetry: bool = True,
                   where: str = "model") -> SymmetryResult:
     """Densify, classify and compute main vertices of one model.
 
     vertices (N0,3) mm, faces (M0,3), info: its models_info entry, parts: this object's
     parts-file entry (validated by :func:`validate_parts`). ``use_symmetry=False`` skips the
-    classification (every vertex none: the one-to-one ZebraPose setting).
+    classification (every vertex none: the one-to-one ZebraPose setting). ``min_vertices``
+    defaults to DEFAULT_MIN_VERTICES, times CONTINUOUS_DENSITY_FACTOR when the object has a
+    continuous candidate.
     """
     import time
 
     t0 = time.perf_counter()
     if threshold <= 0:
         raise ValueError(f"threshold must be positive, got {threshold}")
+    parts = parts or {}
+    cands = candidates_from_info(info, parts.get("symmetries"), continuous_steps) if use_symmetry else []
+    if min_vertices is None:
+        has_cont = any(c.kind == SYM_CONTINUOUS for c in cands)
+        min_vertices = DEFAULT_MIN_VERTICES * (CONTINUOUS_DENSITY_FACTOR if has_cont else 1)
     dv, df = densify(vertices, faces, min_vertices)
     t1 = time.perf_counter()
     diameter = float(info["diameter"])
-    parts = parts or {}
-    cands = candidates_from_info(info, parts.get("symmetries"), continuous_steps) if use_symmetry else []
     regions = None
     specs = parts.get("regions", []) if use_symmetry else []
     if specs:
@@ -661,7 +674,8 @@ def analyse_model(vertices: np.ndarray, faces: np.ndarray, info: dict, parts: di
     main, orbit_id = main_vertices(dv, sym_class, cand_of, cands, diameter, threshold)
     t3 = time.perf_counter()
     return SymmetryResult(dv, df, sym_class, cand_of, main, orbit_id, cands, errors, diameter,
-                          threshold, {"densify_s": t1 - t0, "classify_s": t2 - t1, "main_s": t3 - t2})
+                          threshold, {"densify_s": t1 - t0, "classify_s": t2 - t1, "main_s": t3 - t2},
+                          int(min_vertices))
 
 
 # --------------------------------------------------------------------------------------
