@@ -46,13 +46,15 @@ class Budget:
     config: str
     device: str
     extra: tuple[str, ...] = ()
+    min_vertices: int | None = None  # densification target of encode (None: the default 2**16 + margin)
 
 
 BUDGETS = {
     # a few images and steps: checks that every stage still runs (CI)
     "smoke": Budget(train_images=4, test_images=2, width=320, height=240, steps=2, bits=8,
                     config="cpu_small", device="cpu",
-                    extra=("train.batch_size=4", "train.log_every=1", "data.pre_render=0")),
+                    extra=("train.batch_size=4", "train.log_every=1", "data.pre_render=0"),
+                    min_vertices=6000),
     # 2-core CPU: three trainings of ~14 min each plus data, predictions and evaluation
     "small": Budget(train_images=240, test_images=20, width=720, height=540, steps=2500, bits=8,
                     config="cpu_small", device="cpu"),
@@ -94,7 +96,8 @@ def run_ablation(out: Path, budget: Budget, models_dir: Path, obj_ids: list[int]
     _log(f"dataset ready: {dataset}", t0)
     for scheme in ("symcode", "zebrapose"):
         t = time.perf_counter()
-        encode_dataset(dataset, bits=budget.bits, scheme=scheme, seed=seed)
+        encode_dataset(dataset, bits=budget.bits, scheme=scheme, seed=seed,
+                       min_vertices=budget.min_vertices, verbose=False)
         timings[f"encode_{scheme}_s"] = time.perf_counter() - t
     _log("code tables ready", t0)
 

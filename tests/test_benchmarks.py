@@ -1,0 +1,36 @@
+"""The benchmarks still execute (their --smoke pass); their figures live in BENCHMARKS.md."""
+
+from __future__ import annotations
+
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def _run(args: list[str], timeout: int = 300) -> str:
+    proc = subprocess.run([sys.executable, *args], cwd=ROOT, capture_output=True, text=True, timeout=timeout)
+    assert proc.returncode == 0, proc.stdout[-3000:] + proc.stderr[-3000:]
+    return proc.stdout
+
+
+def test_speed_smoke():
+    out = _run(["benchmarks/speed.py", "--smoke"])
+    last = out.strip().splitlines()[-1]
+    assert last.startswith("CPR vs EPnP-RANSAC: ") and last.endswith("x")
+    assert float(last.split(": ")[1][:-1]) > 0
+
+
+def test_ablation_smoke(tless_models_dir, tmp_path):
+    if not (tless_models_dir / "obj_000018.ply").is_file():
+        pytest.skip("T-LESS models incomplete")
+    out = _run(["benchmarks/ablation.py", "--smoke", "--out", str(tmp_path / "abl"),
+                "--models", str(tless_models_dir)], timeout=600)
+    table = out.strip().splitlines()[-8:]
+    assert table[0].startswith("| codes | solver | AR |")
+    rows = [r for r in table[2:] if r.startswith("| ")]
+    assert {r.split("|")[1].strip() for r in rows} == {"SymCode", "ZebraPose", "ZebraPoseSAT"}
+    assert (tmp_path / "abl" / "ablation.json").is_file()
