@@ -200,3 +200,41 @@ def test_gpu_resolve_matches_float64_reference(tless, renderer):
         xyz = np.einsum("pk,pkd->pd", b, corners)
         err = np.linalg.norm(xyz - out.xyz[v, u], axis=1)
         assert np.median(err) < 1e-3 and err.max() < 0.05, f"object {obj_id}: {err.max():.4f} mm"
+
+
+_FORK_SCRIPT = """
+import os, sys
+import numpy as np, trimesh
+from symnet.render import Renderer
+r = Renderer(64, 48)
+box = trimesh.creation.box(extents=(40, 40, 40))
+r.add_model(1, box.vertices, box.faces)
+K = np.array([[100.0, 0, 32], [0, 100.0, 24], [0, 0, 1]])
+inst = [(1, np.eye(3), np.array([0, 0, 200.0]))]
+if sys.argv[1] == "after_render":
+    r.render(inst, K)
+pid = os.fork()
+if pid == 0:
+    try:
+        d = r.render(inst, K).depth_mm
+        os._exit(0 if abs(d.max() - 180.0) < 1e-3 else 1)
+    except RuntimeError as e:
+        os._exit(3 if "spawn" in str(e) else 4)
+_, status = os.waitpid(pid, 0)
+sys.exit(os.waitstatus_to_exitcode(status))
+"""
+
+
+@pytest.mark.parametrize("case, expected", [("before_render", 0), ("after_render", 3)])
+def test_forked_workers(case, expected):
+    """A renderer made (not used) in the parent renders in a forked child; after the parent
+    rendered, the child gets a clear error instead of hanging in llvmpipe."""
+    import subprocess
+    import sys
+
+    from symnet.render import get_context
+
+    if expected == 3 and "llvmpipe" not in get_context().info["GL_RENDERER"]:
+        pytest.skip("the fork restriction is Mesa llvmpipe's")
+    rc = subprocess.run([sys.executable, "-c", _FORK_SCRIPT, case], timeout=120).returncode
+    assert rc == expected

@@ -7,8 +7,10 @@ Every output array is indexed ``[row v, column u]`` and samples the pixel centre
 
 How it renders (why it is exact and fast on a CPU rasteriser):
 
-- One EGL context per process, created lazily and re-created after ``fork`` (the pid is
-  checked on every use); a :class:`Renderer` re-uploads its models into a new context.
+- One EGL context per process, created lazily; the pid is checked on every use, so a
+  :class:`Renderer` made (not yet used) in a parent works in forked workers, re-uploading its
+  models into the worker's context. After the parent has rendered, a forked child gets a
+  clear error on Mesa llvmpipe (it would hang): use ``spawn`` workers then.
 - Each model is uploaded once (:meth:`Renderer.add_model`) as indexed vertex/face buffers.
 - The projection maps OpenCV pixel ``(u, v)`` to GL window ``(u + 0.5, v + 0.5)``, without a
   y-flip, so the framebuffer read back row by row is the image as is. That mirror turns the
@@ -54,12 +56,25 @@ _MAX_FACES = 1 << 24  # face ids travel as exact integers in float32
 _CTX = None
 _CTX_PID: int | None = None
 _CTX_GEN = 0  # bumped whenever a new context is made; renderers compare it to re-upload
+_CTX_RENDERER = ""
 
 
 def get_context():
-    """The process's moderngl EGL context (created on first use, again after a fork)."""
-    global _CTX, _CTX_PID, _CTX_GEN
+    """The process's moderngl EGL context (created on first use, again after a fork).
+
+    Mesa llvmpipe cannot render in a process forked after its parent created a context (its
+    rasteriser threads do not survive ``fork``; rendering would hang): that case raises a
+    RuntimeError saying so. Renderers in DataLoader workers are safe with the ``spawn`` start
+    method, or with ``fork`` when the parent never rendered.
+    """
+    global _CTX, _CTX_PID, _CTX_GEN, _CTX_RENDERER
     if _CTX is None or _CTX_PID != os.getpid():
+        if _CTX is not None and "llvmpipe" in _CTX_RENDERER.lower():
+            raise RuntimeError(
+                f"process {os.getpid()} was forked from {_CTX_PID} after that process created an "
+                "OpenGL context; Mesa llvmpipe cannot render in a forked child (it would hang). "
+                "Use the 'spawn' start method (e.g. DataLoader(multiprocessing_context='spawn')) "
+                "or create renderers only in the child processes")
         import moderngl
 
         try:
@@ -70,6 +85,7 @@ def get_context():
                 f"({e}); install libegl1 and libgl1-mesa-dri (Mesa) or an NVIDIA driver"
             ) from None
         _CTX_PID = os.getpid()
+        _CTX_RENDERER = str(_CTX.info.get("GL_RENDERER", ""))
         _CTX_GEN += 1
     return _CTX
 
