@@ -39,7 +39,11 @@ def sklearn_recursive(points: np.ndarray, bits: int, levels: int) -> tuple[float
     """Recursive 2-means with sklearn for ``levels`` levels; (seconds, per-level seconds,
     per-level number of KMeans calls)."""
     from sklearn.cluster import KMeans
+    from threadpoolctl import threadpool_limits
 
+    # one BLAS/OpenMP thread: on the shared 2-core machine sklearn's default thread pool
+    # spins (measured ~250-1000 ms per tiny KMeans call instead of ~2 ms)
+    limiter = threadpool_limits(1)
     groups = [np.arange(len(points))]
     per_level, calls = [], []
     t0 = time.perf_counter()
@@ -56,6 +60,7 @@ def sklearn_recursive(points: np.ndarray, bits: int, levels: int) -> tuple[float
         groups = nxt
         per_level.append(time.perf_counter() - tl)
         calls.append(n_calls)
+    limiter.unregister()
     return time.perf_counter() - t0, per_level, calls
 
 
