@@ -241,3 +241,37 @@ def test_cli_predict_empty_detections_is_one_clear_line(tiny_run, tmp_path, caps
                "--detections", str(empty), "--out", str(tmp_path / "r.csv")])
     err = capsys.readouterr().err
     assert rc == 2 and "empty" in err and "Traceback" not in err
+
+
+def test_epnp_ransac_with_symcode_of_the_asymmetric_builtin_object(rng):
+    """SymCode of the notched L-block (no symmetry: a one-to-one code) -> GT code map at a crop
+    -> code_main_points correspondences -> EPnP-RANSAC: the GT pose within 1.5 deg / 3 mm
+    (measured here: 0.4 deg, 0.1 mm)."""
+    from scipy.spatial.distance import pdist
+
+    from symnet.encoding import encode_object
+    from symnet.render import Renderer
+    from symnet.synth import builtin_objects
+    from symnet.viz import vertex_of_pixels
+
+    v, f, sym = builtin_objects()[5]
+    info = {"diameter": float(pdist(v).max()), **sym}
+    table = encode_object(bop.ObjectModel(5, v.astype(np.float32), f, info), bits=10, min_vertices=8000)
+    lk = code_lookup(table)
+    r = Renderer(96, 96)
+    r.add_model(5, table.vertices, table.faces)
+    S = 96
+    for trial in range(2):
+        R = random_rotation(rng)
+        t = np.array([rng.uniform(-50, 50), rng.uniform(-40, 40), rng.uniform(450, 650)])
+        uv = project_points(table.vertices, K_FULL, R, t)
+        lo, hi = uv.min(0), uv.max(0)
+        centre, side = dzi_box(np.array([lo[0], lo[1], *(hi - lo)]), None)
+        out = r.render([(5, R, t)], crop_camera(K_FULL, centre, side, S), width=S, height=S, modes=("tri", "mask"))
+        vidx = vertex_of_pixels(table.faces, out.tri_id, out.bary)
+        codes = np.where(vidx >= 0, np.asarray(table.codes, np.int64)[np.maximum(vidx, 0)], -1)
+        p2, p3 = correspondences_from_maps(vidx >= 0, codes, lk, centre, side)
+        ok, R_est, t_est, _ = solve_epnp_ransac(p2, p3, K_FULL)
+        assert ok
+        err_deg, err_mm = rotation_angle_deg(R_est, R), np.linalg.norm(t_est - t)
+        assert err_deg < 1.5 and err_mm < 3.0, (trial, err_deg, err_mm)
