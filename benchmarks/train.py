@@ -25,6 +25,7 @@ import sys
 import time
 from pathlib import Path
 
+import numpy as np
 import torch
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "src"))
@@ -91,19 +92,6 @@ def _loss_tables(cfg, n_obj: int):
     return sym, pts, [100.0] * n_obj
 
 
-def _time(fn, steps: int, device: torch.device, warmup: int = 2) -> float:
-    for _ in range(warmup):
-        fn()
-    if device.type == "cuda":
-        torch.cuda.synchronize()
-    t0 = time.perf_counter()
-    for _ in range(steps):
-        fn()
-    if device.type == "cuda":
-        torch.cuda.synchronize()
-    return (time.perf_counter() - t0) / steps
-
-
 def bench_steps(name: str, b: int, steps: int, device: torch.device, precision: str, n_obj: int = 3,
                 warmup: int = 2, smoke: bool = False) -> dict:
     cfg = _config(name, smoke)
@@ -134,14 +122,28 @@ def bench_steps(name: str, b: int, steps: int, device: torch.device, precision: 
         torch.nn.utils.clip_grad_norm_(model.parameters(), 10.0)
         opt.step()
 
+    # interleave the two (bare, full, bare, full, ...) and take medians: on a shared machine the
+    # load drifts, and timing one after the other would charge the drift to one of them
+    for _ in range(warmup):
+        bare()
+        full()
+    times: dict[str, list[float]] = {"bare": [], "full": []}
     res = {}
-    for key, fn in (("bare", bare), ("full", full)):
-        if device.type == "cuda":
-            torch.cuda.reset_peak_memory_stats()
-        dt = _time(fn, steps, device, warmup)
-        res[key] = b / dt
-        if device.type == "cuda":
-            res[key + "_mem_gib"] = torch.cuda.max_memory_allocated() / 2**30
+    if device.type == "cuda":
+        torch.cuda.reset_peak_memory_stats()
+    for _ in range(steps):
+        for key, fn in (("bare", bare), ("full", full)):
+            if device.type == "cuda":
+                torch.cuda.synchronize()
+            t0 = time.perf_counter()
+            fn()
+            if device.type == "cuda":
+                torch.cuda.synchronize()
+            times[key].append(time.perf_counter() - t0)
+    for key in times:
+        res[key] = b / float(np.median(times[key]))
+    if device.type == "cuda":
+        res["peak_mem_gib"] = torch.cuda.max_memory_allocated() / 2**30
     return res
 
 
@@ -186,7 +188,7 @@ def main() -> None:
         b = a.batch or (1 if a.smoke else (4 if name == "paper" and device.type == "cpu" else 32))
         steps = a.steps or (1 if a.smoke else (3 if name == "paper" and device.type == "cpu" else 10))
         r = bench_steps(name, b, steps, device, a.precision, warmup=1 if a.smoke else 2, smoke=a.smoke)
-        mem = f", peak GPU memory bare {r['bare_mem_gib']:.2f} / full {r['full_mem_gib']:.2f} GiB" if "full_mem_gib" in r else ""
+        mem = f", peak GPU memory {r['peak_mem_gib']:.2f} GiB" if "peak_mem_gib" in r else ""
         print(f"{name:10s} batch {b:3d}: bare encoder+decoder {r['bare']:8.1f} samples/s, full step "
               f"{r['full']:8.1f} samples/s, full/bare cost {r['bare'] / r['full']:.2f}x{mem}")
         if a.dataset is not None:

@@ -14,7 +14,7 @@ model:
   decoder_channels: 64
   bits: 8
   obj_conditioning: channels
-  cpr_channels: 128      # paper: 128
+  cpr_channels: 64       # paper: 128; 64 keeps the CPU step within 20% of the bare network (benchmarks/train.py)
   cpr_fc: 256
   cpr_coords: true
   channels_last: true
