@@ -309,15 +309,15 @@ def _agreement(tables, models, obj_id, first_bits, renderer, rng, n=4) -> tuple[
     return counts[0] / counts[1], counts[2] / counts[3]
 
 
-@pytest.mark.parametrize("obj_id,first_bits", [(5, 8), (1, 4)])
+@pytest.mark.parametrize("obj_id,first_bits,min_same", [(5, 8, 0.95), (1, 4, 0.98)])
 def test_code_maps_at_symmetric_poses_agree_for_symcode_not_zebrapose(tless_tables, tless_models_dir, obj_id,
-                                                                       first_bits):
+                                                                       first_bits, min_same):
     """Issue 3's label property on T-LESS obj 5 (discrete, first 8 bits) and obj 1 (continuous,
-    first 4 bits). Measured with the default code tables (73k vertices, 16 bits): SymCode about
-    0.90 / 0.89 of all pixels covered in both and 0.95 / 0.96 where the mesh has the symmetry;
-    ZebraPose 0.001 / 0.35. The remaining SymCode disagreement lies on code-region borders
-    (nearest-vertex discretisation, shrinking with denser tables: 0.97 at 300k vertices) and on
-    the meshes' asymmetric details; the issue's 0.98 is not reached with the default tables."""
+    first 4 bits). Measured with the default code tables (16 bits): SymCode 0.92 / 0.93 of all
+    pixels covered in both, 0.96 / 0.99 where the mesh has the symmetry; ZebraPose 0.001 / 0.22.
+    The remaining SymCode disagreement lies on code-region borders (nearest-vertex
+    discretisation: 0.97 for obj 5 with 300k vertices) and on the meshes' asymmetric details, so
+    the issue's 0.98 holds on the symmetric surface of obj 1, not yet of obj 5."""
     from symnet.render import Renderer
 
     models = bop.load_object_models(tless_models_dir, [obj_id])
@@ -326,7 +326,7 @@ def test_code_maps_at_symmetric_poses_agree_for_symcode_not_zebrapose(tless_tabl
     zeb_all, zeb_same = _agreement(tless_tables["zebrapose"], models, obj_id, first_bits, r, np.random.default_rng(0))
     print(f"obj {obj_id}, first {first_bits} bits agree at symmetric poses: SymCode {sym_all:.4f} "
           f"(same surface {sym_same:.4f}), ZebraPose {zeb_all:.4f} (same surface {zeb_same:.4f})")
-    assert sym_same >= 0.94 and sym_all >= 0.85
+    assert sym_same >= min_same and sym_all >= 0.88
     assert zeb_all < 0.5 and zeb_same < 0.5  # one-to-one codes differ between poses that look alike
     assert sym_same - zeb_same > 0.5
 
