@@ -24,7 +24,7 @@ is a function of the seed, the epoch and its index -- any worker count, any resu
    labels, so it serves only samples the mapping leaves unchanged).
 4. Background replacement (``background_aug``, for real images): pixels outside the visible mask
    (soft alpha) are replaced by a procedural background (smooth colour field plus noise) or by a
-   random crop of another image of the split.
+   random crop of another image of the split (procedural only in pre-render mode).
 5. Occlusion (``occlusion_aug`` = probability): another instance's visible pixels, cut out with
    its visible mask, are pasted over the crop at a random place and scale; the visible mask
    target loses the covered pixels (amodal mask and codes stay: they are amodal targets).
