@@ -21,6 +21,7 @@ Targets: (1) <= 3 s on the 2-core machine; (3) <= 2 minutes.
 from __future__ import annotations
 
 import argparse
+import os
 import tempfile
 import time
 from pathlib import Path
@@ -70,11 +71,11 @@ def bench_100k(n_vertices: int, bits: int, baseline_levels: int) -> None:
     model = ObjectModel(obj_id=5, vertices=v, faces=f, info=m.info)
     print(f"model: T-LESS obj 5 densified to {len(v)} vertices, {len(f)} faces; d = {bits}")
     encode_object(model, bits, min_vertices=len(v))  # warm-up (imports, caches)
-    t0 = time.perf_counter()
+    t0, c0 = time.perf_counter(), time.process_time()
     table = encode_object(model, bits, min_vertices=len(v))
-    t_all = time.perf_counter() - t0
+    t_all, c_all = time.perf_counter() - t0, time.process_time() - c0
     s = table.summary["time_s"]
-    print(f"SymCode encode_object: {t_all:.2f} s (classify {s['classify_s']:.2f}, main "
+    print(f"SymCode encode_object: {t_all:.2f} s wall, {c_all:.2f} s CPU (classify {s['classify_s']:.2f}, main "
           f"{s['main_s']:.2f}, codes {s['codes_s']:.2f}); {table.summary['num_correspondence_sets']} "
           f"correspondence sets, {len(table.code_values)} codes  [target <= 3 s]")
     # the same hierarchy, generation alone, on the unique main vertices and on raw vertices
@@ -108,11 +109,13 @@ def bench_100k(n_vertices: int, bits: int, baseline_levels: int) -> None:
 
 def bench_dataset(obj_ids: list[int]) -> None:
     with tempfile.TemporaryDirectory() as tmp:
-        t0 = time.perf_counter()
+        t0, c0 = time.perf_counter(), time.process_time()
         encode_dataset(TLESS, obj_ids=obj_ids, out_dir=Path(tmp) / "symcode", verbose=True)
-        total = time.perf_counter() - t0
-    print(f"encode_dataset, {len(obj_ids)} T-LESS models: {total:.1f} s "
-          f"({total / len(obj_ids):.2f} s per object)  [target for 30: <= 120 s]")
+        total, cpu = time.perf_counter() - t0, time.process_time() - c0
+    load = os.getloadavg()[0]
+    print(f"encode_dataset, {len(obj_ids)} T-LESS models: {total:.1f} s wall, {cpu:.1f} s CPU "
+          f"({total / len(obj_ids):.2f} s per object; load average {load:.1f} on "
+          f"{os.cpu_count()} cores)  [target for 30: <= 120 s]")
 
 
 def main() -> None:
