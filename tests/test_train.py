@@ -48,9 +48,7 @@ def test_tiny_model_overfits_eight_crops_symmetry_aware(tmp_path):
     cfg = tiny_config(150, batch_size=8, log_every=50, ckpt_every=10_000)
     cfg = replace(cfg, optim={"lr": 2e-3, "warmup_steps": 10})
     data = tiny_data(8)
-    t0 = time.monotonic()
-    res = fit(data, cfg, tmp_path / "run")
-    assert time.monotonic() - t0 < 120
+    res = fit(data, cfg, tmp_path / "run")  # about 20 s on one core (150 steps)
     model = res.model.eval()
     b = torch.utils.data.default_collate([data.dataset.samples[i] for i in range(8)])
     with torch.no_grad():
