@@ -14,6 +14,7 @@ Makes a synthetic BOP dataset (``symnet.synth.make_dataset``) at 720x540, encode
 from __future__ import annotations
 
 import argparse
+import os
 import shutil
 import time
 from pathlib import Path
@@ -23,7 +24,8 @@ import roma  # noqa: F401  (before any GL context)
 import torch  # noqa: F401
 
 
-def _loader_rate(dataset_dir: Path, s_in: int, s_out: int, source: str, n: int, pre_render: int = 0) -> float:
+def _loader_rate(dataset_dir: Path, s_in: int, s_out: int, source: str, n: int,
+                 pre_render: int = 0) -> tuple[float, float]:
     from symnet.config import Config, replace
     from symnet.data import build_train_data
 
@@ -32,10 +34,10 @@ def _loader_rate(dataset_dir: Path, s_in: int, s_out: int, source: str, n: int, 
     ds = build_train_data(dataset_dir, cfg, progress=False).dataset
     for i in range(5):  # warm-up: GL context, image cache
         ds[i]
-    t0 = time.perf_counter()
+    t0, c0 = time.perf_counter(), time.process_time()
     for i in range(n):
         ds[i + 5]
-    return n / (time.perf_counter() - t0)
+    return n / (time.perf_counter() - t0), n / (time.process_time() - c0)
 
 
 def main() -> None:
@@ -62,10 +64,11 @@ def main() -> None:
     print(f"dataset: {root} ({a.images} images 720x540, {n_inst} instances)")
     for workers in (1, 2):
         shutil.rmtree(root / "labels_symcode", ignore_errors=True)
-        t0 = time.perf_counter()
+        t0, c0 = time.perf_counter(), time.process_time()
         lbl.cache_labels(root, "train_pbr", workers=workers, progress=False)
-        dt = time.perf_counter() - t0
-        print(f"cache_labels workers={workers}: {n_inst / dt:.1f} instance labels/s ({dt:.2f} s, incl. start-up)")
+        dt, dc = time.perf_counter() - t0, time.process_time() - c0
+        cpu = f", {n_inst / dc:.1f} per CPU-second of this process" if workers == 1 else ""
+        print(f"cache_labels workers={workers}: {n_inst / dt:.1f} instance labels/s ({dt:.2f} s, incl. start-up{cpu})")
 
     tables = lbl.load_code_tables(root / "symcode")
     r = Renderer(720, 540)
@@ -79,18 +82,19 @@ def main() -> None:
         gts, cams = scene_cache[sid]
         calls.append(([(g["obj_id"], g["cam_R_m2c"], g["cam_t_m2c"]) for g in gts[iid]], cams[iid]["cam_K"]))
     lbl.render_labels(r, tables, *calls[0], 720, 540)  # warm-up
-    t0 = time.perf_counter()
+    t0, c0 = time.perf_counter(), time.process_time()
     count = sum(len(lbl.render_labels(r, tables, inst, K, 720, 540)) for inst, K in calls)
-    dt = time.perf_counter() - t0
-    print(f"render_labels full 720x540 (visib pass included): {count / dt:.1f} instance labels/s")
+    dt, dc = time.perf_counter() - t0, time.process_time() - c0
+    print(f"render_labels full 720x540 (visibility included): {count / dt:.1f} instance labels/s "
+          f"({count / dc:.1f} per CPU-second)")
 
     for s_in, s_out in ((64, 32), (256, 128)):
         for source in ("cache", "render"):
-            rate = _loader_rate(root, s_in, s_out, source, a.samples)
-            print(f"loader {s_in}->{s_out} labels={source}: {rate:.1f} samples/s (1 process)")
-        rate = _loader_rate(root, s_in, s_out, "cache", a.samples, pre_render=100)
-        print(f"loader {s_in}->{s_out} pre_render=100: {rate:.1f} samples/s (1 process)")
-    print(f"numpy {np.__version__}")
+            rate, cpu = _loader_rate(root, s_in, s_out, source, a.samples)
+            print(f"loader {s_in}->{s_out} labels={source}: {rate:.1f} samples/s (1 process; {cpu:.1f} per CPU-second)")
+        rate, cpu = _loader_rate(root, s_in, s_out, "cache", a.samples, pre_render=100)
+        print(f"loader {s_in}->{s_out} pre_render=100: {rate:.1f} samples/s (1 process; {cpu:.1f} per CPU-second)")
+    print(f"load average at the end: {os.getloadavg()[0]:.1f} on {os.cpu_count()} cores; numpy {np.__version__}")
 
 
 if __name__ == "__main__":
