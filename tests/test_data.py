@@ -263,6 +263,20 @@ def test_zebrapose_codes_train_the_same_network_inputs(synth_ds, tmp_path):
     a, b = zp.dataset[0], sc.dataset[0]
     assert zp.code_dir == root / "zebrapose"
     assert {k: v.shape for k, v in a.items()} == {k: v.shape for k, v in b.items()}
+    # ZebraPoseSAT: where the mapping moves the pose, the one-to-one code map is re-rendered at
+    # the mapped pose (it changes), while the silhouette stays the same
+    sat = build_train_data(root, replace(_cfg(sym_aware_labels=True), data={"scheme": "zebrapose"}),
+                           progress=False).dataset
+    moved = 0
+    for i in range(len(sat)):
+        if not sat._pose(i)[2]:
+            continue
+        x, y = sat[i], zp.dataset[i]
+        assert (x["mask_amodal"] == y["mask_amodal"]).float().mean() > 0.97
+        if x["mask_amodal"].sum() > 30:
+            assert (x["code_bits"] != y["code_bits"]).float().mean() > 0.02
+            moved += 1
+    assert moved > 0
 
 
 def test_dataloader_with_two_spawn_workers(synth_ds):
