@@ -3,7 +3,9 @@
 objects, locality, the code table file format, bad input, and rendered code maps.
 
 All 30 objects are encoded once per session at the default density (2**16 + margin vertices,
-d = 16, about 1.5 s each); the ZebraPose tables only for a symmetric subset."""
+twice that for continuous objects; d = 16; 2-9 s each on the loaded 2-core machine); the
+ZebraPose tables only for a symmetric subset. Whole file: 225 s wall (about 2 min CPU) at load
+average 7; set SYMNET_TEST_OBJECTS for a subset."""
 
 from __future__ import annotations
 
@@ -34,9 +36,12 @@ from symnet.symmetry import (
     rotation_about_axis,
 )
 
-ALL_IDS = list(range(1, 31))
-DISCRETE_IDS = [5, 6, 7, 8, 9, 10, 11, 12, 19, 20, 23, 25, 26, 27, 28, 29]
-CONTINUOUS_IDS = [1, 2, 3, 4, 13, 14, 15, 16, 17, 24, 30]
+# SYMNET_TEST_OBJECTS="1,5,14,18,19,24,27,30" restricts the per-object tests to a
+# representative subset (about a third of the runtime); the default is all 30 objects.
+_ENV_IDS = os.environ.get("SYMNET_TEST_OBJECTS")
+ALL_IDS = [int(x) for x in _ENV_IDS.split(",")] if _ENV_IDS else list(range(1, 31))
+DISCRETE_IDS = [i for i in (5, 6, 7, 8, 9, 10, 11, 12, 19, 20, 23, 25, 26, 27, 28, 29) if i in ALL_IDS]
+CONTINUOUS_IDS = [i for i in (1, 2, 3, 4, 13, 14, 15, 16, 17, 24, 30) if i in ALL_IDS]
 ZEBRA_IDS = [1, 5, 19, 27]
 BITS = 16
 
