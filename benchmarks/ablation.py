@@ -159,7 +159,8 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--smoke", action="store_true", help="same as --budget smoke")
     p.add_argument("--out", type=Path, default=None)
     p.add_argument("--models", type=Path, default=DEFAULT_MODELS)
-    p.add_argument("--objects", default="1,4,5,11,27,18")
+    p.add_argument("--objects", default=None,
+                   help="T-LESS object ids (default 1,4,5,11,27,18; smoke: 1,5,18, one per symmetry type)")
     p.add_argument("--seed", type=int, default=0)
     a = p.parse_args(argv)
     budget_name = "smoke" if a.smoke else a.budget
@@ -167,7 +168,8 @@ def main(argv: list[str] | None = None) -> int:
     if not (a.models / "models_info.json").is_file():
         print(f"ablation: no BOP models folder at {a.models} (pass --models DIR)", file=sys.stderr)
         return 2
-    obj_ids = [int(x) for x in a.objects.split(",") if x]
+    objects = a.objects or ("1,5,18" if budget_name == "smoke" else "1,4,5,11,27,18")
+    obj_ids = [int(x) for x in objects.split(",") if x]
     out = a.out or ROOT / "out" / f"ablation_{budget_name}"
     res = run_ablation(out, budget, a.models, obj_ids, a.seed)
     table = format_table(res["results"])
