@@ -20,6 +20,7 @@ from symnet.bop import load_object_models
 from symnet.encoding import (
     code_bits,
     code_of_points,
+    codes_of_points,
     encode_dataset,
     encode_object,
     hamming,
@@ -190,6 +191,74 @@ def test_continuous_invariance_fails_for_zebrapose(tless_models_dir, obj_id):
     assert rot_agree < 0.94
 
 
+# --------------------------------------------------------------------------------------
+# Canonical-point codes
+
+
+def _group_images(table, gid: int, p: np.ndarray, rng) -> list[np.ndarray]:
+    """Images of points p (n, 3) under every transform of group ``gid`` except the identity;
+    a continuous group also gets a random rotation about its axis composed with each of its
+    discrete transforms (identity included)."""
+    R, t = table.group_transforms_Rt(gid)
+    if table.group_kind[gid] != SYM_CONTINUOUS:
+        return [p @ Rk.T + tk for Rk, tk in zip(R[1:], t[1:])]
+    a, o = table.group_axis[gid], table.group_offset[gid]
+    out = []
+    for Rk, tk in zip(R, t):
+        Rc = rotation_about_axis([rng.uniform(0.3, 2 * np.pi - 0.3)], a)[0]
+        out.append((p @ Rk.T + tk - o) @ Rc.T + o)
+    return out
+
+
+@pytest.mark.parametrize("obj_id", [1, 2, 5, 14, 19, 27])
+def test_codes_of_points_invariant_under_every_group_transform(tless_models_dir, obj_id):
+    """codes_of_points(m x) == codes_of_points(x) for random surface points x of each symmetric
+    group and every transform m of the group, wherever the mesh has the symmetry (m x on the
+    surface, the nearest vertices of x and m x both in the group): the canonical point does not
+    depend on the triangulation. The nearest-vertex code does not have this property."""
+    table = _table(tless_models_dir, obj_id)
+    rng = np.random.default_rng(obj_id)
+    tree, step = table.tree(), _spacing(table)
+    groups = [g for g in range(len(table.group_kind)) if table.group_kind[g] != 0 and np.any(table.group_id == g)]
+    assert groups
+    for gid in groups:
+        face_mask = np.all(table.group_id[table.faces] == gid, axis=1)
+        p, _ = _sample_surface(table.vertices, table.faces, 3000, rng, face_mask)
+        c_p = codes_of_points(table, p)
+        assert np.isin(c_p, table.codes).all()
+        for q in _group_images(table, gid, p, rng):
+            d, j = tree.query(q)
+            keep = (d <= step) & (table.group_id[j] == gid) & (table.group_id[tree.query(p)[1]] == gid)
+            assert keep.sum() >= 500
+            c_q = codes_of_points(table, q[keep])
+            equal = float(np.mean(c_q == c_p[keep]))
+            nearest = float(np.mean(code_of_points(table, q[keep]) == code_of_points(table, p[keep])))
+            print(f"obj {obj_id} group {gid} (kind {table.group_kind[gid]}): {keep.sum()} points, "
+                  f"canonical codes equal {equal:.5f}, nearest-vertex codes equal {nearest:.4f}")
+            # exact up to rounding ties of the canonical point on the fundamental region's border
+            assert equal >= 0.999
+            assert nearest < equal
+
+
+def test_codes_of_points_zebrapose_and_old_tables(tless_models_dir, tmp_path):
+    """ZebraPose: the nearest vertex's code. A table without the group fields (written before
+    them) loads; codes_of_points then asks to re-run `symnet encode`."""
+    from symnet.encoding import _GROUP_FIELDS
+
+    z = _table(tless_models_dir, 5, "zebrapose")
+    p = z.vertices[::97].astype(np.float64) + 0.05
+    np.testing.assert_array_equal(codes_of_points(z, p), code_of_points(z, p))
+    t = _table(tless_models_dir, 5)
+    save_code_table(tmp_path / "t.npz", t)
+    with np.load(tmp_path / "t.npz") as f:
+        d = {k: f[k] for k in f.files if k not in _GROUP_FIELDS}
+    np.savez(tmp_path / "old.npz", **d)
+    old = load_code_table(tmp_path / "old.npz")
+    assert not old.has_groups()
+    with pytest.raises(ValueError, match="re-run `symnet encode`"):
+        codes_of_points(old, p)
+
+
 @pytest.mark.parametrize("obj_id", [18, 21, 22])
 def test_asymmetric_codes_are_one_to_one(tless_models_dir, obj_id):
     table = _table(tless_models_dir, obj_id)
@@ -341,8 +410,14 @@ def test_code_table_round_trip_and_missing_field(tless_models_dir, tmp_path):
     save_code_table(tmp_path / "t.npz", t)
     u = load_code_table(tmp_path / "t.npz")
     for k in ("vertices", "faces", "codes", "sym_class", "main_vertices", "code_values",
-              "code_point_offsets", "code_point_values", "code_main_points"):
+              "code_point_offsets", "code_point_values", "code_main_points", "group_id", "group_kind",
+              "group_transform_offsets", "group_transforms", "group_axis", "group_offset", "original_faces"):
         np.testing.assert_array_equal(getattr(u, k), getattr(t, k))
+    model = _models(tless_models_dir)[27]
+    v0, f0 = u.original_mesh()
+    np.testing.assert_array_equal(v0, model.vertices)  # densification keeps the originals first
+    np.testing.assert_array_equal(f0, model.faces)
+    assert u.group_id.dtype == np.int16 and u.group_transforms.shape[1:] == (4, 4)
     assert (u.bits, u.obj_id, u.scheme) == (t.bits, t.obj_id, t.scheme)
     with np.load(tmp_path / "t.npz") as z:
         d = {k: z[k] for k in z.files if k != "code_values"}
@@ -365,13 +440,15 @@ def test_encode_dataset_errors(tmp_path):
 
 
 def _code_map(renderer, key, table, R, t, K, w, h):
-    out = renderer.render([(key, R, t)], K, width=w, height=h, modes=("tri",))
-    tri = out.tri_id
-    valid = tri >= 0
-    corner = np.argmax(out.bary, axis=-1)
-    vid = table.faces[np.clip(tri, 0, None), corner]
-    return (np.where(valid, table.codes[vid].astype(np.int64), -1),
-            np.where(valid, table.sym_class[vid], -1))
+    """Canonical-point code map (H, W) int64 (-1 = none) of the rendered surface points and
+    the symmetry class (H, W) of each pixel's nearest vertex."""
+    out = renderer.render([(key, R, t)], K, width=w, height=h, modes=("xyz", "depth"))
+    valid = out.depth_mm > 0
+    code = np.full(valid.shape, -1, np.int64)
+    cls = np.full(valid.shape, -1, np.int64)
+    code[valid] = codes_of_points(table, out.xyz[valid])
+    cls[valid] = table.sym_class[table.tree().query(out.xyz[valid])[1]]
+    return code, cls
 
 
 @pytest.mark.parametrize("obj_id, first_bits", [(5, 8), (27, 8), (1, 4), (14, 4)])
@@ -385,7 +462,7 @@ def test_rendered_code_maps_agree_at_symmetric_pose(tless_models_dir, obj_id, fi
     w, h = 320, 240
     K = np.array([[400.0, 0, 160], [0, 400.0, 120], [0, 0, 1]])
     renderer = Renderer(w, h)
-    renderer.add_model(0, sym.vertices, sym.faces)
+    renderer.add_model(0, *sym.original_mesh())  # same surface as the densified mesh
     rng = np.random.default_rng(obj_id)
     t = np.array([0, 0, 3.5 * model.diameter])
     results = []
@@ -409,19 +486,18 @@ def test_rendered_code_maps_agree_at_symmetric_pose(tless_models_dir, obj_id, fi
             assert both.sum() > 2000
             same = hamming(a[both], b[both], BITS, first_bits) == 0
             agree[name] = float(np.mean(same))
-            # pixels whose code vertex is in the symmetric class at both poses
+            # pixels whose nearest vertex is in the symmetric class at both poses
             symm = (sa[both] != 0) & (sb[both] != 0)
             agree[name + "_sym"] = float(np.mean(same[symm]))
         results.append(agree)
         print(f"obj {obj_id}: pixels agreeing on the first {first_bits} bits at T.m vs T: "
               f"SymCode {agree['symcode']:.4f} (symmetric-class pixels {agree['symcode_sym']:.4f}), "
               f"ZebraPose {agree['zebrapose']:.4f} ({agree['zebrapose_sym']:.4f})")
-    # Measured here (320x240, 2 poses): SymCode 0.88-0.99 of all covered pixels (0.94-0.99 on
-    # symmetric-class pixels), ZebraPose 0.00-0.63. The issue's target of >= 0.98 is NOT met on
-    # every view: the pixel's code vertex (largest barycentric weight) at T.m is a neighbour of
-    # the partner of the one at T (triangulations are not exactly symmetric), and an 8-bit cell
-    # boundary is crossed that often at this density. The assertions keep the measured gap.
+    # Canonical-point codes (labels' default): the issue's >= 98% holds on the symmetric-class
+    # pixels (measured: see the printed figures). With the old per-vertex rule (largest
+    # barycentric weight) it was 0.94-0.99 there, 0.88-0.99 overall: triangulations are not
+    # exactly symmetric. ZebraPose (one-to-one) fails.
     for r in results:
-        assert r["symcode"] >= 0.85 and r["symcode_sym"] >= 0.92
+        assert r["symcode_sym"] >= 0.98 and r["symcode"] >= 0.9
         assert r["zebrapose"] <= 0.7
         assert r["symcode"] >= r["zebrapose"] + 0.25

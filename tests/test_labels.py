@@ -48,11 +48,12 @@ def _tree_bytes(d: Path) -> dict[str, bytes]:
 
 
 def test_code_map_takes_face_vertex_codes(synth_ds, renderer):
-    """Every code of a map is the code of one vertex of the covering face (never interpolated):
-    the one with the largest barycentric weight at the pixel's surface point."""
+    """label_mode='vertex': every code of a map is the code of one vertex of the covering face
+    (never interpolated): the one with the largest barycentric weight at the pixel's surface
+    point."""
     tables = lbl.load_code_tables(synth_ds / "symcode")
     _, _, instances, K = _image(synth_ds)
-    labels = lbl.render_labels(renderer, tables, instances, K, W, H)
+    labels = lbl.render_labels(renderer, tables, instances, K, W, H, label_mode="vertex")
     assert len(labels) == len(instances)
     for (obj_id, R, t), lab in zip(instances, labels):
         table = tables[obj_id]
@@ -79,6 +80,50 @@ def test_code_map_takes_face_vertex_codes(synth_ds, renderer):
         expect = face_codes[np.arange(len(w)), np.argmax(w, axis=1)]
         assert clear.sum() > 0.8 * len(w)
         assert np.mean(expect[clear] == lab.code_map[cov][clear]) > 0.995
+
+
+def test_canonical_code_map_is_codes_of_surface_points(synth_ds, renderer):
+    """label_mode='canonical' (default): each covered pixel takes codes_of_points of its surface
+    point; the original mesh it renders covers the same pixels as the densified one (same
+    surface), and every code is a code of the table."""
+    from symnet.encoding import codes_of_points
+
+    tables = lbl.load_code_tables(synth_ds / "symcode")
+    for k in range(2):
+        _, _, instances, K = _image(synth_ds, k)
+        labels = lbl.render_labels(renderer, tables, instances, K, W, H)
+        for (obj_id, R, t), lab in zip(instances, labels):
+            table = tables[obj_id]
+            assert len(table.original_faces) <= len(table.faces)
+            codes = lab.code_map[lab.amodal_mask]
+            assert np.all(codes >= 0) and np.all(lab.code_map[~lab.amodal_mask] == -1)
+            assert np.isin(codes, table.codes).all()
+            r = renderer.render([(lbl._mesh_key(renderer, table), R, t)], K, modes=("xyz", "depth"))
+            cov = r.depth_mm > 0
+            if cov.sum() < 20:
+                continue
+            assert (cov ^ lab.amodal_mask).sum() <= max(3, 0.01 * cov.sum())
+            both = cov & lab.amodal_mask
+            assert np.mean(codes_of_points(table, r.xyz[both]) == lab.code_map[both]) > 0.97
+    with pytest.raises(ValueError, match="label_mode"):
+        lbl.render_labels(renderer, tables, instances, K, W, H, label_mode="nearest")
+
+
+def test_canonical_mode_needs_new_tables(synth_ds, renderer, tmp_path):
+    """A code table written before the group fields existed loads, but canonical labels ask to
+    re-run `symnet encode`; the vertex mode still works with it."""
+    from symnet.encoding import _GROUP_FIELDS
+
+    code_dir = tmp_path / "old"
+    code_dir.mkdir()
+    for p in sorted((synth_ds / "symcode").glob("obj_*.npz")):
+        z = {k: v for k, v in np.load(p, allow_pickle=False).items() if k not in _GROUP_FIELDS}
+        np.savez(code_dir / p.name, **z)
+    tables = lbl.load_code_tables(code_dir)
+    _, _, instances, K = _image(synth_ds)
+    with pytest.raises(ValueError, match="re-run `symnet encode`"):
+        lbl.render_labels(renderer, tables, instances, K, W, H)
+    assert lbl.render_labels(renderer, tables, instances, K, W, H, label_mode="vertex")[0].amodal_mask.any()
 
 
 def test_masks_nest_and_agree_with_dataset(synth_ds, renderer):
@@ -128,7 +173,7 @@ def test_cache_contents_and_reader(synth_ds, tmp_path):
     out = lbl.cache_labels(root, "train_pbr", progress=False)
     assert out == root / "labels_symcode" / "train_pbr"
     info = lbl.read_labels_info(out)
-    assert info["bits"] == 8 and info["scheme"] == "symcode"
+    assert info["bits"] == 8 and info["scheme"] == "symcode" and info["label_mode"] == "canonical"
     tables = lbl.load_code_tables(root / "symcode")
     from symnet.render import Renderer
 
@@ -309,15 +354,14 @@ def _agreement(tables, models, obj_id, first_bits, renderer, rng, n=4) -> tuple[
     return counts[0] / counts[1], counts[2] / counts[3]
 
 
-@pytest.mark.parametrize("obj_id,first_bits,min_same", [(5, 8, 0.95), (1, 4, 0.98)])
+@pytest.mark.parametrize("obj_id,first_bits", [(5, 8), (1, 4)])
 def test_code_maps_at_symmetric_poses_agree_for_symcode_not_zebrapose(tless_tables, tless_models_dir, obj_id,
-                                                                       first_bits, min_same):
+                                                                       first_bits):
     """Issue 3's label property on T-LESS obj 5 (discrete, first 8 bits) and obj 1 (continuous,
-    first 4 bits). Measured with the default code tables (16 bits): SymCode 0.92 / 0.93 of all
-    pixels covered in both, 0.96 / 0.99 where the mesh has the symmetry; ZebraPose 0.001 / 0.22.
-    The remaining SymCode disagreement lies on code-region borders (nearest-vertex
-    discretisation: 0.97 for obj 5 with 300k vertices) and on the meshes' asymmetric details, so
-    the issue's 0.98 holds on the symmetric surface of obj 1, not yet of obj 5."""
+    first 4 bits), canonical labels (the default), 16-bit tables: >= 98% of the pixels covered
+    at both poses where the mesh has the symmetry agree; ZebraPose fails. Measured: see the
+    printed figures (SymCode 1.000 / 1.000 on the symmetric surface; with label_mode='vertex'
+    0.96 / 0.99, the triangulation not being exactly symmetric)."""
     from symnet.render import Renderer
 
     models = bop.load_object_models(tless_models_dir, [obj_id])
@@ -326,7 +370,7 @@ def test_code_maps_at_symmetric_poses_agree_for_symcode_not_zebrapose(tless_tabl
     zeb_all, zeb_same = _agreement(tless_tables["zebrapose"], models, obj_id, first_bits, r, np.random.default_rng(0))
     print(f"obj {obj_id}, first {first_bits} bits agree at symmetric poses: SymCode {sym_all:.4f} "
           f"(same surface {sym_same:.4f}), ZebraPose {zeb_all:.4f} (same surface {zeb_same:.4f})")
-    assert sym_same >= min_same and sym_all >= 0.88
+    assert sym_same >= 0.98 and sym_all >= 0.9
     assert zeb_all < 0.5 and zeb_same < 0.5  # one-to-one codes differ between poses that look alike
     assert sym_same - zeb_same > 0.5
 

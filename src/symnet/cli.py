@@ -54,7 +54,7 @@ def cmd_labels(a: argparse.Namespace) -> None:
     from symnet.labels import cache_labels
 
     out = cache_labels(a.dataset_dir, split=a.split, scheme=a.scheme, code_dir=a.code_dir,
-                       workers=a.workers, shard=a.shard)
+                       workers=a.workers, shard=a.shard, label_mode=a.label_mode)
     print(f"labels cached in {out}")
 
 
@@ -139,6 +139,9 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--code-dir", type=Path, default=None)
     s.add_argument("--workers", type=int, default=1)
     s.add_argument("--shard", type=_shard, default=(0, 1), help="I/N: this node's share")
+    s.add_argument("--label-mode", choices=["canonical", "vertex"], default="canonical",
+                   help="canonical: codes of canonicalised surface points (default); vertex: code of the "
+                        "face vertex with the largest barycentric weight")
     s.set_defaults(func=cmd_labels)
 
     s = sub.add_parser("train", help="train SymNet (symnet.train.train); run under torchrun for DDP")

@@ -49,6 +49,7 @@ class DataConfig:
     num_workers: int = 0
     label_source: str = "auto"  # auto (cache if present, else render) | cache | render
     pre_render: int = 0  # >0: pre-render this many samples into memory before training (CPU)
+    label_mode: str = "canonical"  # canonical (codes of canonicalised surface points) | vertex (largest barycentric weight)
 
 
 @dataclass

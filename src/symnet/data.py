@@ -258,7 +258,7 @@ class TrainDataset(torch.utils.data.Dataset):
         self.seed = int(cfg.train.seed)
         self.epoch = 0
         self.ds = bop.BopDataset(root)
-        self._fingerprint = lbl.tables_fingerprint(tables)
+        self._fingerprint = lbl.tables_fingerprint(tables, cfg.data.label_mode)
         self._mem = None  # pre-rendered base crops
         self._mem_rows: np.ndarray | None = None
         self._init_process_state()
@@ -309,7 +309,7 @@ class TrainDataset(torch.utils.data.Dataset):
             from symnet.render import Renderer
 
             self._renderer = Renderer(self.s_out, self.s_out, max_fbos=8)
-            lbl.add_meshes(self._renderer, self.tables)
+            lbl.add_meshes(self._renderer, self.tables, label_mode=self.cfg.data.label_mode)
         return self._renderer
 
     def _marker(self, scene_id: int, im_id: int) -> dict | None:
@@ -380,7 +380,8 @@ class TrainDataset(torch.utils.data.Dataset):
             occ = self._occluder_meshes()
             lbl.add_meshes(self._renderer_get(), {}, occ)
         w = lbl.render_windows(self._renderer_get(), self.tables, instances, K_crop, size, size,
-                               targets=[gt_id], visib=not use_ds_mask, occluder_meshes=occ, full=True)[0]
+                               targets=[gt_id], visib=not use_ds_mask, occluder_meshes=occ, full=True,
+                               label_mode=self.cfg.data.label_mode)[0]
         if use_ds_mask:
             vis = nearest_crop(bop.load_mask(vis_path), center, side, size, False)
         else:
@@ -620,6 +621,8 @@ def build_train_data(dataset_dir: str | os.PathLike, cfg: Config, *, progress: b
     d = cfg.data
     if d.label_source not in ("auto", "cache", "render"):
         raise ValueError(f"data.label_source must be auto, cache or render, got {d.label_source!r}")
+    if d.label_mode not in lbl.LABEL_MODES:
+        raise ValueError(f"data.label_mode must be one of {', '.join(lbl.LABEL_MODES)}, got {d.label_mode!r}")
     code_dir = Path(d.code_dir) if d.code_dir else lbl.default_code_dir(root, d.scheme)
     tables = lbl.load_code_tables(code_dir, d.obj_ids, dataset_dir=root, scheme=d.scheme)
     obj_ids = sorted(tables)
@@ -630,7 +633,7 @@ def build_train_data(dataset_dir: str | os.PathLike, cfg: Config, *, progress: b
     objects = bop.load_object_models(bop.find_models_dir(root), obj_ids)
     index = build_index(root, d.split, obj_ids, float(d.visib_fract_min))
     cache_dir = None
-    fingerprint = lbl.tables_fingerprint(tables)
+    fingerprint = lbl.tables_fingerprint(tables, d.label_mode)
     if d.label_source in ("auto", "cache"):
         cand = lbl.labels_dir(root, d.split, d.scheme)
         info = lbl.read_labels_info(cand)

@@ -34,6 +34,24 @@ Code table file ``DIR/obj_XXXXXX.npz`` (docs/interfaces.md, ``symnet.encoding``)
     obj_id             ()     int
     scheme             ()     str      'symcode' or 'zebrapose'
 
+Symmetry groups (what :func:`codes_of_points` needs to canonicalise a surface point; tables
+written before they existed load, and :func:`codes_of_points` then asks to re-run
+``symnet encode``)::
+
+    group_id                (N,)     int16    group of each vertex: 0 = no symmetry, g >= 1 =
+                                              the (g-1)-th candidate symmetry of the summary
+    group_kind              (G,)     int8     sym_class of each group (0 for group 0)
+    group_transform_offsets (G+1,)   int64
+    group_transforms        (T,4,4)  float64  the discrete group of group g, identity first:
+                                              group_transforms[offsets[g]:offsets[g+1]], mm
+                                              (continuous: its discrete part, identity alone
+                                              when none; group 0: identity)
+    group_axis              (G,3)    float64  unit axis (continuous / n-fold; 0 otherwise)
+    group_offset            (G,3)    float64  a point of the axis, mm (0 otherwise)
+    original_faces          (M0,3)   int64    faces of the model before densification; they index
+                                              the first vertices (densification keeps the original
+                                              vertices first), same surface as ``faces``
+
 plus ``DIR/obj_XXXXXX.json``: vertex counts per class, codes used, thresholds, timings, the
 candidate symmetries, and the mean nearest-neighbour Hamming distance (locality).
 """
@@ -63,8 +81,10 @@ from symnet.symmetry import (
     DEFAULT_CONTINUOUS_STEPS,
     DEFAULT_THRESHOLD,
     MERGE_TOL,
+    SYM_NONE,
     TYPE_CODES,
     analyse_model,
+    canonical_points,
     load_parts,
 )
 
@@ -72,6 +92,11 @@ SCHEMES = ("symcode", "zebrapose")
 MAX_BITS = 20
 _FIELDS = ("vertices", "faces", "codes", "bits", "sym_class", "main_vertices", "code_values",
            "code_point_offsets", "code_point_values", "code_main_points", "obj_id", "scheme")
+# additive fields (symmetry groups, original mesh); optional when loading
+_GROUP_FIELDS = ("group_id", "group_kind", "group_transform_offsets", "group_transforms", "group_axis",
+                 "group_offset", "original_faces")
+# signed-sum quantisation of the main-vertex rule, relative to the model size (symmetry.main_vertices)
+_TIE_TOL_REL = 1e-6
 
 
 def check_bits(bits: Any) -> int:
@@ -193,8 +218,16 @@ class CodeTable:
     code_main_points: np.ndarray
     obj_id: int
     scheme: str
+    group_id: np.ndarray | None = None
+    group_kind: np.ndarray | None = None
+    group_transform_offsets: np.ndarray | None = None
+    group_transforms: np.ndarray | None = None
+    group_axis: np.ndarray | None = None
+    group_offset: np.ndarray | None = None
+    original_faces: np.ndarray | None = None
     summary: dict = field(default_factory=dict, repr=False, compare=False)
     _tree: Any = field(default=None, repr=False, compare=False)
+    _group_lookup: dict = field(default_factory=dict, repr=False, compare=False)
 
     def code_points(self, code: int) -> np.ndarray:
         """(P, 3) float32 mm: the correspondence set of ``code`` (empty if the code is unused)."""
@@ -208,10 +241,46 @@ class CodeTable:
             self._tree = cKDTree(self.vertices)
         return self._tree
 
+    def has_groups(self) -> bool:
+        """Whether the table holds the symmetry-group fields (tables written since they exist)."""
+        return all(getattr(self, k) is not None for k in _GROUP_FIELDS)
+
+    def require_groups(self) -> None:
+        """ValueError telling the user to re-run ``symnet encode`` when group fields are missing."""
+        missing = [k for k in _GROUP_FIELDS if getattr(self, k) is None]
+        if missing:
+            raise ValueError(f"code table of object {self.obj_id} lacks {', '.join(missing)} (written by an "
+                             f"older symnet); re-run `symnet encode` to rewrite it")
+
+    def original_mesh(self) -> tuple[np.ndarray, np.ndarray]:
+        """``(vertices (N0,3) float32 mm, faces (M0,3) int64)``: the mesh before densification
+        (the same surface with far fewer faces: cheaper to render)."""
+        self.require_groups()
+        n0 = int(self.original_faces.max()) + 1 if len(self.original_faces) else 0
+        return self.vertices[:n0], self.original_faces
+
+    def group_transforms_Rt(self, g: int) -> tuple[np.ndarray, np.ndarray]:
+        """``(R (K,3,3), t (K,3) mm)`` of group ``g`` (identity first)."""
+        m = self.group_transforms[self.group_transform_offsets[g]:self.group_transform_offsets[g + 1]]
+        return m[:, :3, :3], m[:, :3, 3]
+
+    def group_lookup(self, g: int) -> tuple[cKDTree, np.ndarray]:
+        """KD-tree over the distinct main vertices of group ``g``'s vertices and their codes
+        (K,) int64 (cached)."""
+        hit = self._group_lookup.get(g)
+        if hit is None:
+            sel = np.flatnonzero(self.group_id == g)
+            pts, first = np.unique(self.main_vertices[sel], axis=0, return_index=True)
+            hit = (cKDTree(pts.astype(np.float64)), self.codes[sel[first]].astype(np.int64))
+            self._group_lookup[g] = hit
+        return hit
+
 
 def build_table(vertices: np.ndarray, faces: np.ndarray, codes: np.ndarray, bits: int,
-                sym_class: np.ndarray, main: np.ndarray, obj_id: int, scheme: str) -> CodeTable:
-    """Assemble a :class:`CodeTable` (code point sets grouped by code)."""
+                sym_class: np.ndarray, main: np.ndarray, obj_id: int, scheme: str,
+                groups: dict | None = None) -> CodeTable:
+    """Assemble a :class:`CodeTable` (code point sets grouped by code); ``groups``: the group
+    fields (:func:`group_fields`), left unset when None."""
     codes = np.asarray(codes, dtype=np.uint32)
     order = np.argsort(codes, kind="stable")
     code_values, first, counts = np.unique(codes[order], return_index=True, return_counts=True)
@@ -225,7 +294,30 @@ def build_table(vertices: np.ndarray, faces: np.ndarray, codes: np.ndarray, bits
         main_vertices=np.asarray(main, dtype=np.float32), code_values=code_values.astype(np.uint32),
         code_point_offsets=offsets, code_point_values=np.asarray(vertices, np.float32)[order],
         code_main_points=(sums / counts[:, None]).astype(np.float32), obj_id=int(obj_id),
-        scheme=scheme)
+        scheme=scheme, **(groups or {}))
+
+
+def group_fields(candidate_of_vertex: np.ndarray, candidates: list, original_faces: np.ndarray) -> dict:
+    """The group fields of a code table (module doc) from the per-vertex candidate index (N,)
+    (-1 = none) and the candidates of :func:`symnet.symmetry.analyse_model`."""
+    mats = [np.eye(4)[None]]
+    kinds, axes, offsets = [SYM_NONE], [np.zeros(3)], [np.zeros(3)]
+    for c in candidates:
+        m = np.tile(np.eye(4), (len(c.group_R), 1, 1))
+        m[:, :3, :3] = c.group_R
+        m[:, :3, 3] = c.group_t
+        mats.append(m)
+        kinds.append(int(c.kind))
+        axes.append(np.zeros(3) if c.axis is None else np.asarray(c.axis, np.float64))
+        offsets.append(np.zeros(3) if c.offset is None else np.asarray(c.offset, np.float64))
+    if len(candidates) >= np.iinfo(np.int16).max:
+        raise ValueError(f"{len(candidates)} candidate symmetries: more than group_id (int16) holds")
+    return {"group_id": (np.asarray(candidate_of_vertex, np.int64) + 1).astype(np.int16),
+            "group_kind": np.asarray(kinds, np.int8),
+            "group_transform_offsets": np.concatenate([[0], np.cumsum([len(m) for m in mats])]).astype(np.int64),
+            "group_transforms": np.concatenate(mats).astype(np.float64),
+            "group_axis": np.stack(axes), "group_offset": np.stack(offsets),
+            "original_faces": np.asarray(original_faces, np.int64).reshape(-1, 3)}
 
 
 def nn_hamming(table: CodeTable) -> float:
@@ -265,7 +357,8 @@ def encode_object(model: ObjectModel, bits: int = 16, scheme: str = "symcode",
     set_codes = hierarchical_codes(main[uniq_first], bits, balanced, seed)
     codes = set_codes[orbit_id]
     t2 = time.perf_counter()
-    table = build_table(res.vertices, res.faces, codes, bits, res.sym_class, main, model.obj_id, scheme)
+    table = build_table(res.vertices, res.faces, codes, bits, res.sym_class, main, model.obj_id, scheme,
+                        group_fields(res.candidate, res.candidates, model.faces))
     t3 = time.perf_counter()
     table.summary = {
         "obj_id": int(model.obj_id), "scheme": scheme, "bits": bits, "seed": int(seed),
@@ -289,6 +382,7 @@ def save_code_table(path: str | os.PathLike, table: CodeTable) -> None:
     """Write ``table`` as npz (atomically)."""
     buf = io.BytesIO()
     np.savez(buf, **{k: getattr(table, k) for k in _FIELDS if k not in ("bits", "obj_id", "scheme")},
+             **{k: getattr(table, k) for k in _GROUP_FIELDS if getattr(table, k) is not None},
              bits=np.array(table.bits, dtype=np.int64), obj_id=np.array(table.obj_id, dtype=np.int64),
              scheme=np.array(table.scheme))
     with atomic_write(path, "wb") as f:
@@ -312,6 +406,12 @@ def load_code_table(path: str | os.PathLike) -> CodeTable:
     for k in ("codes", "sym_class", "main_vertices"):
         if len(data[k]) != n:
             raise ValueError(f"{path}: field {k!r} has {len(data[k])} rows, vertices has {n}")
+    groups = {k: data.get(k) for k in _GROUP_FIELDS}
+    if groups["group_id"] is not None and len(groups["group_id"]) != n:
+        raise ValueError(f"{path}: field 'group_id' has {len(groups['group_id'])} rows, vertices has {n}")
+    if groups["group_kind"] is not None and groups["group_transform_offsets"] is not None and \
+            len(groups["group_transform_offsets"]) != len(groups["group_kind"]) + 1:
+        raise ValueError(f"{path}: field 'group_transform_offsets' needs {len(groups['group_kind']) + 1} entries")
     json_path = path.with_suffix(".json")
     summary = json.loads(json_path.read_text()) if json_path.is_file() else {}
     return CodeTable(
@@ -322,7 +422,7 @@ def load_code_table(path: str | os.PathLike) -> CodeTable:
         code_point_offsets=data["code_point_offsets"].astype(np.int64),
         code_point_values=data["code_point_values"].astype(np.float32),
         code_main_points=data["code_main_points"].astype(np.float32), obj_id=int(data["obj_id"]),
-        scheme=str(data["scheme"]), summary=summary)
+        scheme=str(data["scheme"]), summary=summary, **groups)
 
 
 def code_of_points(table: CodeTable, points: np.ndarray) -> np.ndarray:
@@ -330,6 +430,39 @@ def code_of_points(table: CodeTable, points: np.ndarray) -> np.ndarray:
     p = np.asarray(points, dtype=np.float64).reshape(-1, 3)
     _, j = table.tree().query(p, workers=-1)
     return table.codes[j]
+
+
+def codes_of_points(table: CodeTable, points: np.ndarray) -> np.ndarray:
+    """Canonical-point codes (P,) int64 of surface points (P, 3) mm, model frame.
+
+    ``zebrapose``: the nearest vertex's code (one-to-one). ``symcode``: the point takes the
+    symmetry group of its nearest (densified) vertex, is canonicalised analytically under that
+    group (:func:`symnet.symmetry.canonical_points`: the image the main-vertex rule picks, or
+    the flattening about the axis) and takes the code of the nearest main vertex among the
+    vertices of that group. So ``codes_of_points(m x) == codes_of_points(x)`` for every
+    element ``m`` of the group wherever the mesh has the symmetry (the nearest vertices of
+    ``x`` and ``m x`` are in the same group), independent of the triangulation. Every code
+    returned is a code of the table. Needs the group fields (ValueError asking to re-run
+    ``symnet encode`` otherwise).
+    """
+    p = np.asarray(points, dtype=np.float64).reshape(-1, 3)
+    _, j = table.tree().query(p, workers=-1)
+    out = table.codes[j].astype(np.int64)
+    if table.scheme == "zebrapose" or len(p) == 0:
+        return out
+    table.require_groups()
+    g = table.group_id[j].astype(np.int64)
+    tol = _TIE_TOL_REL * float(np.linalg.norm(table.vertices.max(0) - table.vertices.min(0)))
+    for gid in np.unique(g):
+        if table.group_kind[gid] == SYM_NONE:
+            continue  # no symmetry: the vertex is its own main vertex
+        sel = np.flatnonzero(g == gid)
+        R, t = table.group_transforms_Rt(int(gid))
+        c = canonical_points(p[sel], int(table.group_kind[gid]), R, t, table.group_axis[gid],
+                             table.group_offset[gid], tol)
+        tree, codes = table.group_lookup(int(gid))
+        out[sel] = codes[tree.query(c, workers=-1)[1]]
+    return out
 
 
 def encode_dataset(dataset_dir: str | os.PathLike, models_dir_name: str | None = None,
@@ -375,5 +508,5 @@ def encode_dataset(dataset_dir: str | os.PathLike, models_dir_name: str | None =
 
 
 __all__ = ["CodeTable", "encode_object", "encode_dataset", "load_code_table", "save_code_table",
-           "code_of_points", "hierarchical_codes", "code_bits", "hamming", "nn_hamming",
+           "code_of_points", "codes_of_points", "group_fields", "hierarchical_codes", "code_bits", "hamming", "nn_hamming",
            "check_bits", "TYPE_CODES"]

@@ -1,8 +1,19 @@
 """Training labels: visible mask, amodal mask and code map per instance, rendered or cached.
 
-Code map rule: a pixel covered by a face of the (densified) code-table mesh takes the code of
-the face vertex with the largest barycentric weight at the pixel centre; codes are never
-interpolated. Each instance is rendered alone, so pixels hidden by other instances still get
+Code map rule (``label_mode``):
+
+- ``canonical`` (default): the instance's model-frame surface point ``x`` at each pixel centre
+  (exact per pixel from the renderer's xyz pass) takes the canonical-point code
+  :func:`symnet.encoding.codes_of_points`: ``x`` is canonicalised analytically under the
+  symmetry group of its nearest densified vertex and takes the code of the nearest main vertex
+  of that group. The code at a symmetric pose ``T m`` then equals the code at ``T`` wherever the
+  mesh has the symmetry, whatever the triangulation. Only xyz is needed, so the *original*
+  (not densified) mesh is rendered -- midpoint subdivision keeps flat faces, the surface is the
+  same -- and the densified vertices serve only as the lookup set.
+- ``vertex``: the pixel takes the code of the (densified) face vertex with the largest
+  barycentric weight at the pixel centre.
+
+Codes are never interpolated: every code is the code of one vertex of the table. Each instance is rendered alone, so pixels hidden by other instances still get
 a code (the amodal code map). The visible mask is the amodal mask minus pixels where another
 instance is nearer (scene depth pass), or the dataset's ``mask_visib`` when it has one.
 
@@ -57,6 +68,8 @@ NO_CODE_PNG = 65535  # value of code PNG pixels without a code (validity: mask b
 MASK_BIT_AMODAL, MASK_BIT_VISIB, MASK_BIT_CODE = 1, 2, 4
 WINDOW_MARGIN_PX = 2
 WINDOW_QUANTUM_PX = 32
+LABEL_MODES = ("canonical", "vertex")
+DEFAULT_LABEL_MODE = "canonical"
 _LABEL_KEY_BASE = 1 << 40  # renderer keys of code-table meshes, apart from callers' own keys
 
 
@@ -104,9 +117,17 @@ def load_code_tables(code_dir: str | os.PathLike, obj_ids: Sequence[int] | None 
     return {i: load_code_table(found[i]) for i in ids}
 
 
-def tables_fingerprint(tables: dict) -> str:
-    """Hex digest of the code tables (object ids, bits, meshes, codes): tells caches apart."""
+def check_label_mode(label_mode: str) -> str:
+    if label_mode not in LABEL_MODES:
+        raise ValueError(f"label_mode must be one of {', '.join(LABEL_MODES)}, got {label_mode!r}")
+    return label_mode
+
+
+def tables_fingerprint(tables: dict, label_mode: str = DEFAULT_LABEL_MODE) -> str:
+    """Hex digest of the code tables (object ids, bits, meshes, codes) and the label mode:
+    tells caches apart."""
     h = hashlib.blake2b(digest_size=12)
+    h.update(f"label_mode={check_label_mode(label_mode)};".encode())
     for obj_id in sorted(tables):
         t = tables[obj_id]
         h.update(f"{obj_id}:{int(t.bits)}:{np.asarray(t.faces).shape}".encode())
@@ -115,30 +136,38 @@ def tables_fingerprint(tables: dict) -> str:
     return h.hexdigest()
 
 
-_MESH_KEYS: dict[int, tuple[object, int]] = {}  # id(table) -> (table, renderer key)
+_MESH_KEYS: dict[tuple[int, bool], tuple[object, int]] = {}  # (id(table), original) -> (table, key)
 
 
-def _mesh_key(renderer, table) -> int:
-    """Renderer key of a code-table mesh (added on first use; keyed by the mesh's content)."""
-    hit = _MESH_KEYS.get(id(table))
+def _table_mesh(table, original: bool) -> tuple[np.ndarray, np.ndarray]:
+    return table.original_mesh() if original else (table.vertices, table.faces)
+
+
+def _mesh_key(renderer, table, original: bool = False) -> int:
+    """Renderer key of a code-table mesh (added on first use; keyed by the mesh's content):
+    the densified mesh, or with ``original`` the mesh before densification (same surface)."""
+    hit = _MESH_KEYS.get((id(table), original))
     if hit is None or hit[0] is not table:
-        v = np.ascontiguousarray(table.vertices, dtype=np.float32)
-        f = np.ascontiguousarray(table.faces, dtype=np.int64)
+        v, f = _table_mesh(table, original)
+        v = np.ascontiguousarray(v, dtype=np.float32)
+        f = np.ascontiguousarray(f, dtype=np.int64)
         digest = hashlib.blake2b(v.tobytes() + f.tobytes(), digest_size=5).digest()
         hit = (table, _LABEL_KEY_BASE + int.from_bytes(digest, "little"))
-        _MESH_KEYS[id(table)] = hit
+        _MESH_KEYS[(id(table), original)] = hit
     key = hit[1]
     if not renderer.has_model(key):
-        renderer.add_model(key, table.vertices, table.faces)
+        renderer.add_model(key, *_table_mesh(table, original))
     return key
 
 
-def add_meshes(renderer, tables: dict, occluder_meshes: dict | None = None) -> None:
-    """Add every code-table mesh (and occluder mesh) to ``renderer`` at once: the renderer
-    rebuilds its face tables whenever a model is added, so adding them all up front does it
-    once instead of once per newly seen object."""
+def add_meshes(renderer, tables: dict, occluder_meshes: dict | None = None,
+               label_mode: str = DEFAULT_LABEL_MODE) -> None:
+    """Add every code-table mesh that ``label_mode`` renders (and occluder mesh) to ``renderer``
+    at once: the renderer rebuilds its face tables whenever a model is added, so adding them
+    all up front does it once instead of once per newly seen object."""
+    original = check_label_mode(label_mode) == "canonical"
     for table in tables.values():
-        _mesh_key(renderer, table)
+        _mesh_key(renderer, table, original)
     for obj_id, mesh in (occluder_meshes or {}).items():
         _occluder_key(renderer, obj_id, mesh)
 
@@ -153,6 +182,17 @@ def _occluder_key(renderer, obj_id: int, mesh) -> int:
 
 # --------------------------------------------------------------------------------------
 # Rendering
+
+
+def codes_from_xyz(table, xyz: np.ndarray, covered: np.ndarray) -> np.ndarray:
+    """(H, W) int64 code map (-1 = none) from model-frame surface points xyz (H, W, 3) mm and
+    the covered pixels (H, W) bool: canonical-point codes
+    (:func:`symnet.encoding.codes_of_points`)."""
+    from symnet.encoding import codes_of_points
+
+    out = np.full(covered.shape, -1, np.int64)
+    out[covered] = codes_of_points(table, xyz[covered])
+    return out
 
 
 def codes_from_tri(table, tri_id: np.ndarray, bary: np.ndarray) -> np.ndarray:
@@ -224,20 +264,27 @@ def _shift_K(K: np.ndarray, x0: int, y0: int) -> np.ndarray:
 def render_windows(renderer, tables: dict, instances: Sequence[tuple[int, np.ndarray, np.ndarray]],
                    K: np.ndarray, width: int, height: int, *, targets: Sequence[int] | None = None,
                    visib: bool = True, occluder_meshes: dict | None = None,
-                   windows: Sequence[tuple[int, int, int, int]] | None = None, full: bool = False) -> list[dict]:
+                   windows: Sequence[tuple[int, int, int, int]] | None = None, full: bool = False,
+                   label_mode: str = DEFAULT_LABEL_MODE) -> list[dict]:
     """Labels of ``targets`` (indices into ``instances``, default those with a table), each in
     its own window. Returns per target ``{'window': (x0, y0, w, h), 'code' (h, w) int64 (-1 =
-    none), 'amodal' (h, w) bool, 'visib' (h, w) bool or None}``.
+    none), 'amodal' (h, w) bool, 'visib' (h, w) bool or None}``. ``label_mode``: ``canonical``
+    or ``vertex`` (module doc).
 
     ``instances``: ``(obj_id, R (3, 3), t_mm (3,))`` of every object in the image (all occlude).
     ``occluder_meshes``: ``{obj_id: (vertices, faces)}`` for instances without a code table.
     ``windows``: given windows instead of projected ones; ``full``: the whole image each.
     """
     occluder_meshes = occluder_meshes or {}
+    canonical = check_label_mode(label_mode) == "canonical"
+    if canonical:
+        for obj_id in {inst[0] for inst in instances if inst[0] in tables}:
+            tables[obj_id].require_groups()  # a clear error for old tables, before any rendering
 
     def key_of(obj_id: int) -> int:
         if obj_id in tables:
-            return _mesh_key(renderer, tables[obj_id])
+            # canonical codes need only the surface point: the original mesh has far fewer faces
+            return _mesh_key(renderer, tables[obj_id], canonical)
         if obj_id in occluder_meshes:
             return _occluder_key(renderer, obj_id, occluder_meshes[obj_id])
         raise ValueError(f"object {obj_id}: no code table and no mesh to render it with")
@@ -265,7 +312,7 @@ def render_windows(renderer, tables: dict, instances: Sequence[tuple[int, np.nda
     for i in list(targets) + others:
         obj_id, R, t = instances[i]
         x0, y0, w, h = window_of(i)
-        modes = ("tri", "depth") if i in set(targets) else ("depth",)
+        modes = (("xyz" if canonical else "tri"), "depth") if i in set(targets) else ("depth",)
         renders[i] = ((x0, y0, w, h),
                       renderer.render([(key_of(obj_id), R, t)], _shift_K(K, x0, y0), width=w, height=h, modes=modes))
     scene_depth = None
@@ -277,7 +324,10 @@ def render_windows(renderer, tables: dict, instances: Sequence[tuple[int, np.nda
     out = []
     for i in targets:
         (x0, y0, w, h), r = renders[i]
-        code = codes_from_tri(tables[instances[i][0]], r.tri_id, r.bary)
+        if canonical:
+            code = codes_from_xyz(tables[instances[i][0]], r.xyz, r.depth_mm > 0)
+        else:
+            code = codes_from_tri(tables[instances[i][0]], r.tri_id, r.bary)
         amodal = code >= 0
         vis = None
         if visib:
@@ -294,7 +344,8 @@ def render_windows(renderer, tables: dict, instances: Sequence[tuple[int, np.nda
 
 def render_labels(renderer, tables: dict, instances: Sequence[tuple[int, np.ndarray, np.ndarray]],
                   K: np.ndarray, width: int, height: int, *, targets: Sequence[int] | None = None,
-                  visib: bool = True, occluder_meshes: dict | None = None) -> list[InstanceLabels]:
+                  visib: bool = True, occluder_meshes: dict | None = None,
+                  label_mode: str = DEFAULT_LABEL_MODE) -> list[InstanceLabels]:
     """Full-size labels (H = height, W = width) of the instances that have a code table.
 
     ``renderer``: a :class:`symnet.render.Renderer` (the code-table meshes are added to it);
@@ -302,10 +353,11 @@ def render_labels(renderer, tables: dict, instances: Sequence[tuple[int, np.ndar
     objects in the image; ``K`` (3, 3): image intrinsics, or those of a crop (then width and
     height are the crop's). ``targets``: indices of the instances to label (default: all with a
     table); ``visib=False`` skips the occlusion pass (visib_mask None). Instances without a
-    table must come with ``occluder_meshes[obj_id] = (vertices, faces)``.
+    table must come with ``occluder_meshes[obj_id] = (vertices, faces)``. ``label_mode``:
+    ``canonical`` (default) or ``vertex`` (module doc).
     """
     wins = render_windows(renderer, tables, instances, K, width, height, targets=targets,
-                          visib=visib, occluder_meshes=occluder_meshes)
+                          visib=visib, occluder_meshes=occluder_meshes, label_mode=label_mode)
     if targets is None:
         targets = [i for i, inst in enumerate(instances) if inst[0] in tables]
     out = []
@@ -417,12 +469,17 @@ def _image_size(ds: bop.BopDataset, split: str, scene_id: int, im_id: int) -> tu
 class _LabelJob:
     """State of one labelling process: dataset, tables, renderer, scene files (cached)."""
 
-    def __init__(self, dataset_dir: str, split: str, scheme: str, code_dir: str, out_dir: str):
+    def __init__(self, dataset_dir: str, split: str, scheme: str, code_dir: str, out_dir: str,
+                 label_mode: str = DEFAULT_LABEL_MODE):
         self.ds = bop.BopDataset(dataset_dir)
         self.split, self.scheme = split, scheme
+        self.label_mode = check_label_mode(label_mode)
         self.out_dir = Path(out_dir)
         self.tables = load_code_tables(code_dir, dataset_dir=dataset_dir, scheme=scheme)
-        self.fingerprint = tables_fingerprint(self.tables)
+        if self.label_mode == "canonical":
+            for t in self.tables.values():
+                t.require_groups()
+        self.fingerprint = tables_fingerprint(self.tables, self.label_mode)
         self.bits = int(next(iter(self.tables.values())).bits)
         self.renderer = None
         self._scene: dict = {}
@@ -458,7 +515,7 @@ class _LabelJob:
         width, height = _image_size(self.ds, self.split, scene_id, im_id)
         if self.renderer is None:
             self.renderer = Renderer(width, height, max_fbos=16)
-            add_meshes(self.renderer, self.tables)
+            add_meshes(self.renderer, self.tables, label_mode=self.label_mode)
         gt = gts[im_id]
         instances = [(g["obj_id"], g["cam_R_m2c"], g["cam_t_m2c"]) for g in gt]
         targets = [i for i, g in enumerate(gt) if g["obj_id"] in self.tables]
@@ -488,7 +545,7 @@ class _LabelJob:
             add_meshes(self.renderer, {}, occ)
         wins = render_windows(self.renderer, self.tables, instances, K, width, height,
                               targets=targets, visib=need_render_visib, occluder_meshes=occ,
-                              windows=windows)
+                              windows=windows, label_mode=self.label_mode)
         scene_out = self.out_dir / f"{scene_id:06d}"
         records = []
         for i, w in zip(targets, wins):
@@ -532,23 +589,24 @@ def _worker_run(item: tuple[int, int]) -> int:
 def cache_labels(dataset_dir: str | os.PathLike, split: str = "train_pbr", scheme: str = "symcode",
                  code_dir: str | os.PathLike | None = None, workers: int = 1,
                  shard: tuple[int, int] = (0, 1), *, progress: bool = True,
-                 start_method: str = "spawn") -> Path:
+                 start_method: str = "spawn", label_mode: str = DEFAULT_LABEL_MODE) -> Path:
     """Render and cache the labels of every (image, instance) of ``split`` (this shard's images).
 
     Layout and format: see the module docstring. ``workers`` > 1 runs that many processes
     (``start_method`` spawn or forkserver; each makes its own GL context). ``shard=(I, N)``
     takes the images at positions I, I + N, ... of the sorted image list. Resumable: images
-    with a done marker for the same code tables are skipped. Returns the split's label folder.
+    with a done marker for the same code tables and label mode are skipped. ``label_mode``:
+    ``canonical`` (default) or ``vertex`` (module doc). Returns the split's label folder.
     """
     from tqdm import tqdm
 
     dataset_dir = Path(dataset_dir)
     code_dir = Path(code_dir) if code_dir is not None else default_code_dir(dataset_dir, scheme)
     out_dir = labels_dir(dataset_dir, split, scheme)
-    job = _LabelJob(str(dataset_dir), split, scheme, str(code_dir), str(out_dir))  # validates early
+    job = _LabelJob(str(dataset_dir), split, scheme, str(code_dir), str(out_dir), label_mode)  # validates early
     images = shard_images(list_images(dataset_dir, split), shard)
     info = {"format": LABELS_FORMAT, "scheme": scheme, "bits": job.bits, "code_dir": str(code_dir),
-            "fingerprint": job.fingerprint, "no_code_png": NO_CODE_PNG,
+            "label_mode": job.label_mode, "fingerprint": job.fingerprint, "no_code_png": NO_CODE_PNG,
             "mask_bits": {"amodal": MASK_BIT_AMODAL, "visib": MASK_BIT_VISIB, "code": MASK_BIT_CODE}}
     old = read_labels_info(out_dir)
     if old != info:
@@ -564,7 +622,7 @@ def cache_labels(dataset_dir: str | os.PathLike, split: str = "train_pbr", schem
             bar.set_postfix(instances=n_inst)
     else:
         ctx = mp.get_context(start_method)
-        args = (str(dataset_dir), split, scheme, str(code_dir), str(out_dir))
+        args = (str(dataset_dir), split, scheme, str(code_dir), str(out_dir), job.label_mode)
         # one BLAS thread per worker process (they are the parallelism); restored afterwards
         saved = {k: os.environ.get(k) for k in _BLAS_ENV}
         os.environ.update({k: "1" for k in _BLAS_ENV})
@@ -587,7 +645,8 @@ def cache_labels(dataset_dir: str | os.PathLike, split: str = "train_pbr", schem
     return out_dir
 
 
-__all__ = ["InstanceLabels", "render_labels", "add_meshes", "render_windows", "codes_from_tri", "cache_labels",
+__all__ = ["InstanceLabels", "render_labels", "add_meshes", "render_windows", "codes_from_tri", "codes_from_xyz",
+           "cache_labels", "check_label_mode", "LABEL_MODES", "DEFAULT_LABEL_MODE",
            "load_code_tables", "tables_fingerprint", "labels_dir", "read_cached_instance",
            "read_marker", "read_labels_info", "list_images", "shard_images", "project_window",
            "default_code_dir", "NO_CODE_PNG", "MASK_BIT_AMODAL", "MASK_BIT_VISIB", "MASK_BIT_CODE"]

@@ -488,10 +488,38 @@ def flatten_continuous(points: np.ndarray, axis: np.ndarray, offset: np.ndarray)
 
 def continuous_main(points: np.ndarray, cand: Candidate, tol: float) -> np.ndarray:
     """Main vertices (N,3) of continuous-class points: flattening (of the best discrete member)."""
-    flat = np.stack([flatten_continuous(m, cand.axis, cand.offset)
-                     for m in _transform(points, cand.group_R, cand.group_t)])
-    best = _argmax_by_score(flat, tol)
-    return flat[best, np.arange(len(points))]
+    return canonical_points(points, SYM_CONTINUOUS, cand.group_R, cand.group_t, cand.axis,
+                            cand.offset, tol)
+
+
+def canonical_points(points: np.ndarray, kind: int, group_R: np.ndarray, group_t: np.ndarray,
+                     axis: np.ndarray | None, offset: np.ndarray | None, tol: float) -> np.ndarray:
+    """Canonical image (P,3) float64 mm of points (P,3) mm (model frame) under one symmetry group.
+
+    The same rule that picks main vertices, applied to arbitrary (surface) points, so that
+    ``canonical_points(m x) == canonical_points(x)`` for every group element ``m`` (up to
+    rounding):
+
+    - ``SYM_NONE``: the points themselves;
+    - ``SYM_DISCRETE`` / ``SYM_NFOLD``: the image ``m x`` over ``group_R (G,3,3)``, ``group_t
+      (G,3)`` (identity included) with the largest signed sum ``x + y + z`` (quantised by
+      ``tol`` mm), ties broken by the largest x, then y, then z -- a point of the fundamental
+      region;
+    - ``SYM_CONTINUOUS``: the flattening (:func:`flatten_continuous`, ``axis``, ``offset`` mm)
+      of each discrete image ``m_d x``, the one with the largest key as above.
+    """
+    p = np.asarray(points, dtype=np.float64).reshape(-1, 3)
+    if kind == SYM_NONE or len(p) == 0:
+        return p.copy()
+    # matmul, not einsum: this runs per rendered pixel
+    R = np.asarray(group_R, np.float64)
+    moved = np.matmul(p[None], R.transpose(0, 2, 1)) + np.asarray(group_t, np.float64)[:, None, :]
+    if kind == SYM_CONTINUOUS:
+        moved = np.stack([flatten_continuous(m, axis, offset) for m in moved])
+    elif kind not in (SYM_DISCRETE, SYM_NFOLD):
+        raise ValueError(f"unknown symmetry kind {kind!r} (expected 0..3)")
+    best = _argmax_by_score(moved, tol)
+    return moved[best, np.arange(len(p))]
 
 
 def _argmax_by_score(cands: np.ndarray, tol: float) -> np.ndarray:
