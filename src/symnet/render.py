@@ -16,7 +16,9 @@ How it renders (why it is exact and fast on a CPU rasteriser):
   y-flip, so the framebuffer read back row by row is the image as is. That mirror turns the
   winding around; back faces are culled with ``front_face='cw'`` (optional).
 - Pass 1 rasterises visibility only: every instance is drawn with the depth test and writes
-  ``(face id + 1, instance + 1)`` per pixel (``gl_PrimitiveID``), a trivial fragment shader.
+  ``(face id + 1, instance + 1)`` per pixel, a trivial fragment shader. The face id is a flat
+  varying derived from ``gl_VertexID`` of unindexed face corners (``gl_PrimitiveID`` would
+  route every triangle through llvmpipe's slow primitive assembler).
 - Pass 2 (a full-screen triangle, scissored to the instances' screen box) resolves each
   covered pixel: the ray through the pixel centre is intersected with the face found there
   (Moller-Trumbore on the face corners, fetched from a texture by face id), which gives the
@@ -95,15 +97,23 @@ _TEX_W = 4096  # data textures are (rows, 4096) texels; texel i at (i % 4096, i 
 _VERTEX_SHADER = """
 #version 330
 uniform mat4 u_mvp;        // clip = P [R|t] x
-in vec3 in_pos;            // model frame, mm
-void main() { gl_Position = u_mvp * vec4(in_pos, 1.0); }
+in vec3 in_pos;            // model frame, mm; face corners one after the other (no index buffer)
+flat out float v_tri;      // face index + 1: vertex i is corner i % 3 of face i / 3
+void main() {
+    v_tri = float(gl_VertexID / 3 + 1);
+    gl_Position = u_mvp * vec4(in_pos, 1.0);
+}
 """
 
+# The face id travels as a flat varying, not gl_PrimitiveID: a fragment shader reading
+# gl_PrimitiveID sends every triangle through llvmpipe's primitive assembler (measured twice
+# the pass-1 time on a 100k-triangle model).
 _FRAGMENT_SHADER = """
 #version 330
 uniform float u_inst;      // instance index + 1
+flat in float v_tri;
 out vec2 out_tri_inst;     // (face index + 1, instance index + 1), exact integers in float32
-void main() { out_tri_inst = vec2(float(gl_PrimitiveID + 1), u_inst); }
+void main() { out_tri_inst = vec2(v_tri, u_inst); }
 """
 
 _FULLSCREEN_VERTEX_SHADER = """
@@ -352,8 +362,7 @@ class _Model:
     radius: float  # max |x| over vertices (mm): bounding sphere about the origin
     gen: int = -1  # context generation the GL objects below belong to
     vao: object = None
-    vbo: object = None
-    ibo: object = None
+    vbo: object = None  # (3 M, 3) float32 face corners, face after face
 
 
 class Renderer:
@@ -408,15 +417,14 @@ class Renderer:
         return key in self._models
 
     def _upload(self, ctx, m: _Model) -> None:
-        m.vbo = ctx.buffer(m.vertices.tobytes())
-        m.ibo = ctx.buffer(m.faces.astype(np.uint32).tobytes())
-        m.vao = ctx.vertex_array(self._prog, [(m.vbo, "3f", "in_pos")],
-                                 index_buffer=m.ibo, index_element_size=4)
+        # unindexed corners: the vertex shader derives the face id from gl_VertexID
+        m.vbo = ctx.buffer(m.vertices[m.faces.reshape(-1)].tobytes())
+        m.vao = ctx.vertex_array(self._prog, [(m.vbo, "3f", "in_pos")])
         m.gen = _CTX_GEN
 
     def _release(self, m: _Model) -> None:
         if m.gen == _CTX_GEN and _CTX_PID == os.getpid():
-            for r in (m.vao, m.vbo, m.ibo):
+            for r in (m.vao, m.vbo):
                 if r is not None:
                     r.release()
         m.gen = -1
