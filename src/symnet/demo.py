@@ -34,7 +34,7 @@ import numpy as np
 from symnet import bop
 
 DEMO_TOTAL_MINUTES = 15.0
-POST_TRAIN_RESERVE_MIN = 2.0  # predict x2 + eval x3 + pictures + report, measured on 2 cores
+POST_TRAIN_RESERVE_MIN = 1.5  # predict x2 + eval x3 + pictures + report: 1.0 min measured on 2 loaded cores
 MIN_TRAIN_MINUTES = 0.5
 
 
