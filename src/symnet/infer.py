@@ -9,8 +9,8 @@ network as one batch, and the pose comes from one of two solvers:
 * ``epnp-ransac``: the predicted visible mask and code maps are turned into 2D-3D
   correspondences (each pixel's code -> the representative main vertex of its correspondence
   set, ``code_main_points``, or every member of the set) in original image pixels, solved
-  with OpenCV ``solvePnPRansac(..., SOLVEPNP_EPNP)`` and refined with Levenberg-Marquardt on
-  the inliers. A crop where PnP fails (too few correspondences, no consensus, a pose behind
+  with OpenCV ``solvePnPRansac(..., SOLVEPNP_EPNP)`` (inlier threshold: two output-map pixels
+  in image pixels, at least 3 px) and refined with Levenberg-Marquardt on the inliers. A crop where PnP fails (too few correspondences, no consensus, a pose behind
   the camera) keeps the CPR pose with its score multiplied by :data:`FALLBACK_SCORE_FACTOR`
   (so the evaluation ranks it last) and is counted in the summary printed at the end.
 
@@ -44,6 +44,8 @@ from symnet.geometry import crop_image, dzi_box
 
 FALLBACK_SCORE_FACTOR = 1e-3  # EPnP failure: the CPR pose, ranked below every PnP pose
 SOLVERS = ("cpr", "epnp-ransac")
+EPNP_REPROJ_MAP_PX = 2.0  # RANSAC inlier threshold in output-map pixels (scaled to image px)
+EPNP_MIN_REPROJ_PX = 3.0
 
 
 # --------------------------------------------------------------------------------------
@@ -400,7 +402,10 @@ def predict(checkpoint: str | Path, dataset_dir: str | Path, split: str | None =
                 for i, d in enumerate(chunk):
                     p2, p3 = correspondences_from_maps(mask[i], codes[i], lookups[d.obj_id],
                                                        boxes[i][0], boxes[i][1], members=members)
-                    ok, R, t, _ = solve_epnp_ransac(p2, p3, K)
+                    # inlier threshold: 2 output-map pixels in the image (a map pixel covers
+                    # box_size / S_out image pixels), at least EPNP_MIN_REPROJ_PX
+                    reproj = max(EPNP_MIN_REPROJ_PX, EPNP_REPROJ_MAP_PX * boxes[i][1] / mask.shape[-1])
+                    ok, R, t, _ = solve_epnp_ransac(p2, p3, K, reproj_error_px=reproj)
                     if ok:
                         poses.append((R, t, d.score))
                     else:
