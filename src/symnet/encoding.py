@@ -227,7 +227,7 @@ class CodeTable:
     original_faces: np.ndarray | None = None
     summary: dict = field(default_factory=dict, repr=False, compare=False)
     _tree: Any = field(default=None, repr=False, compare=False)
-    _group_lookup: dict = field(default_factory=dict, repr=False, compare=False)
+    _group_lookup: dict = field(default_factory=dict, repr=False, compare=False)  # caches
 
     def code_points(self, code: int) -> np.ndarray:
         """(P, 3) float32 mm: the correspondence set of ``code`` (empty if the code is unused)."""
@@ -263,6 +263,20 @@ class CodeTable:
         """``(R (K,3,3), t (K,3) mm)`` of group ``g`` (identity first)."""
         m = self.group_transforms[self.group_transform_offsets[g]:self.group_transform_offsets[g + 1]]
         return m[:, :3, :3], m[:, :3, 3]
+
+    def tie_tol(self) -> float:
+        """Signed-sum quantisation (mm) of the main-vertex rule: 1e-6 of the mesh's bounding-box
+        diagonal (about its diameter; cached)."""
+        if "tie_tol" not in self._group_lookup:
+            extent = self.vertices.max(0).astype(np.float64) - self.vertices.min(0)
+            self._group_lookup["tie_tol"] = _TIE_TOL_REL * float(np.linalg.norm(extent))
+        return self._group_lookup["tie_tol"]
+
+    def groups_present(self) -> np.ndarray:
+        """Sorted ids (k,) of the groups that have vertices (cached)."""
+        if "present" not in self._group_lookup:
+            self._group_lookup["present"] = np.unique(self.group_id)
+        return self._group_lookup["present"]
 
     def group_lookup(self, g: int) -> tuple[cKDTree, np.ndarray]:
         """KD-tree over the distinct main vertices of group ``g``'s vertices and their codes
@@ -446,13 +460,19 @@ def codes_of_points(table: CodeTable, points: np.ndarray) -> np.ndarray:
     ``symnet encode`` otherwise).
     """
     p = np.asarray(points, dtype=np.float64).reshape(-1, 3)
-    _, j = table.tree().query(p, workers=-1)
-    out = table.codes[j].astype(np.int64)
     if table.scheme == "zebrapose" or len(p) == 0:
-        return out
+        return table.codes[table.tree().query(p, workers=-1)[1]].astype(np.int64)
     table.require_groups()
-    g = table.group_id[j].astype(np.int64)
-    tol = _TIE_TOL_REL * float(np.linalg.norm(table.vertices.max(0) - table.vertices.min(0)))
+    groups = table.groups_present()
+    if len(groups) == 1 and table.group_kind[groups[0]] != SYM_NONE:
+        # one symmetric group for the whole mesh: no need to look the group up per point
+        out = np.zeros(len(p), np.int64)
+        g = np.full(len(p), groups[0], np.int64)
+    else:
+        _, j = table.tree().query(p, workers=-1)
+        out = table.codes[j].astype(np.int64)
+        g = table.group_id[j].astype(np.int64)
+    tol = table.tie_tol()
     for gid in np.unique(g):
         if table.group_kind[gid] == SYM_NONE:
             continue  # no symmetry: the vertex is its own main vertex
