@@ -157,7 +157,12 @@ vec2 seg(vec2 p, vec2 q, vec2 x) {
 void main() {
     ivec2 pix = ivec2(gl_FragCoord.xy);
     vec2 vis = texelFetch(u_vis, pix, 0).xy;
-    if (vis.y < 0.5) discard;
+    if (vis.y < 0.5) {  // background: zeros (written, so the targets need no clear)
+        out_depth_xyz = vec4(0.0);
+        out_bary_tri = vec4(0.0);
+        out_rgb = vec4(0.0);
+        return;
+    }
     int tri = int(vis.x) - 1;
     int inst = int(vis.y) - 1;
     vec4 r0 = texelFetch(u_inst, ivec2(0, inst), 0);
@@ -555,39 +560,60 @@ class Renderer:
         rp["u_ambient"].value = float(ambient)
         rp["u_cos_crease"].value = float(np.cos(np.deg2rad(crease_deg)))
 
-        # pass 1 (visible face and instance) and pass 2 (resolve) for the whole scene
+        # pass 1 (visible face and instance) and pass 2 (resolve) for the whole scene, both
+        # only inside the instances' screen box: nothing outside it is cleared, drawn or read
+        # back (the outputs there are background), so a small object costs little
         boxes = [_screen_box(K, t, self._models[k].radius, width, height) for k, _, t in poses]
-        self._draw(fb["vis"], poses, range(n), P)
-        self._resolve(ctx, fb, inst_tex, "rgb" not in modes, _union_box(boxes))
+        box = _union_box(boxes, width, height)
+        self._draw(fb, poses, range(n), P, box)
+        self._resolve(ctx, fb, inst_tex, "rgb" not in modes, box)
+        win = _window(box)
         out = RenderOutput()
         out_fbo = fb["out"]
         if "mask" in modes or "tri" in modes:
-            ti = _read(fb["vis"], 0, 2, "f4", width, height)
-            inst_index = ti[..., 1].astype(np.int32) - 1
-        if "depth" in modes or "xyz" in modes or (n == 1 and "mask" in modes):
-            a = _read(out_fbo, 0, 4 if "xyz" in modes else 1, "f4", width, height)
-            depth = np.ascontiguousarray(a[..., 0])
+            ti = _read(fb["vis"], 0, 2, "f4", box)
+            inst_win = ti[..., 1].astype(np.int16) - np.int16(1)
+        if "depth" in modes or "xyz" in modes or "mask" in modes:
+            a = _read(out_fbo, 0, 4 if "xyz" in modes else 1, "f4", box)
+            depth = np.zeros((height, width), np.float32)
+            depth[win] = a[..., 0]
             if "depth" in modes:
                 out.depth_mm = depth
             if "xyz" in modes:
-                out.xyz = np.ascontiguousarray(a[..., 1:4])
+                out.xyz = np.zeros((height, width, 3), np.float32)
+                out.xyz[win] = a[..., 1:4]
         if "tri" in modes:
-            a = _read(out_fbo, 1, 4, "f4", width, height)
-            out.bary = np.ascontiguousarray(a[..., :3])
-            out.tri_id = np.where(inst_index >= 0, ti[..., 0].astype(np.int32) - 1, -1).astype(np.int32)
+            a = _read(out_fbo, 1, 4, "f4", box)
+            out.bary = np.zeros((height, width, 3), np.float32)
+            out.bary[win] = a[..., :3]
+            out.tri_id = np.full((height, width), -1, np.int32)
+            out.tri_id[win] = np.where(inst_win >= 0, ti[..., 0].astype(np.int32) - 1, -1)
         if "rgb" in modes:
-            out.rgb = _read(out_fbo, 2, 3, "f1", width, height)
+            out.rgb = np.zeros((height, width, 3), np.uint8)
+            out.rgb[win] = _read(out_fbo, 2, 3, "f1", box)
         if "mask" in modes:
-            out.inst_index = inst_index.astype(np.int16)
-            out.visib_masks = out.inst_index[None] == np.arange(n, dtype=np.int16)[:, None, None]
+            out.inst_index = np.full((height, width), -1, np.int16)
+            out.inst_index[win] = inst_win
+            out.visib_masks = np.zeros((n, height, width), bool)
+            out.visib_masks[(slice(None), *win)] = inst_win[None] == np.arange(n, dtype=np.int16)[:, None, None]
             if n == 1:
                 out.inst_depth_mm = depth[None]
             else:
-                out.inst_depth_mm = np.empty((n, height, width), np.float32)
-                for i in range(n):  # each instance alone: depth only
-                    self._draw(fb["vis"], poses, [i], P)
-                    self._resolve(ctx, fb, inst_tex, True, boxes[i])
-                    out_fbo.read_into(out.inst_depth_mm[i], components=1, attachment=0, dtype="f4")
+                out.inst_depth_mm = np.zeros((n, height, width), np.float32)
+                depth_win = depth[win]
+                for i in range(n):
+                    if _isolated(boxes, i):
+                        # no other instance's box meets this one: alone it renders exactly as
+                        # in the scene (same faces win the depth test), no second draw needed
+                        wi = _window(boxes[i])
+                        inner = (slice(wi[0].start - win[0].start, wi[0].stop - win[0].start),
+                                 slice(wi[1].start - win[1].start, wi[1].stop - win[1].start))
+                        out.inst_depth_mm[(i, *wi)] = np.where(inst_win[inner] == i, depth_win[inner], 0)
+                        continue
+                    bi = _clip_box(boxes[i], width, height)
+                    self._draw(fb, poses, [i], P, bi)  # this instance alone: depth only
+                    self._resolve(ctx, fb, inst_tex, True, bi)
+                    out.inst_depth_mm[(i, *_window(bi))] = _read(out_fbo, 0, 1, "f4", bi)[..., 0]
             out.amodal_masks = out.inst_depth_mm > 0
         inst_tex.release()
         return out
@@ -609,14 +635,14 @@ class Renderer:
         tex.filter = (ctx.NEAREST, ctx.NEAREST)
         return tex
 
-    def _resolve(self, ctx, fb, inst_tex, depth_only: bool, box: tuple[int, int, int, int] | None) -> None:
-        """Pass 2: the resolve shader over the pixels of ``box`` (x, y, w, h; None = all)."""
+    def _resolve(self, ctx, fb, inst_tex, depth_only: bool, box: tuple[int, int, int, int]) -> None:
+        """Pass 2: the resolve shader over the pixels of ``box`` (x, y, w, h). It writes every
+        pixel of the box (zeros on background), so the targets need no clear."""
+        if box[2] <= 0 or box[3] <= 0:
+            return
         ctx.disable(ctx.DEPTH_TEST)
         ctx.disable(ctx.CULL_FACE)
         fb["out"].use()
-        fb["out"].clear(0.0, 0.0, 0.0, 0.0)
-        if box is not None and (box[2] <= 0 or box[3] <= 0):
-            return
         fb["vis_tex"].use(0)
         for unit, tex in enumerate(self._tables["tex"], start=1):
             if tex is not None:
@@ -627,8 +653,11 @@ class Renderer:
         vao.render(mode=ctx.TRIANGLES, vertices=3)
         ctx.scissor = None
 
-    def _draw(self, fbo, poses, which, P: np.ndarray) -> None:
-        """Pass 1: the instances ``which`` with the depth test into the (face, instance) target."""
+    def _draw(self, fb, poses, which, P: np.ndarray, box: tuple[int, int, int, int]) -> None:
+        """Pass 1: the instances ``which`` with the depth test into the (face, instance) target,
+        cleared and drawn inside ``box`` (x, y, w, h) only."""
+        if box[2] <= 0 or box[3] <= 0:
+            return
         ctx = get_context()
         ctx.enable(ctx.DEPTH_TEST)
         if self.cull_back_faces:
@@ -637,8 +666,10 @@ class Renderer:
             ctx.cull_face = "back"
         else:
             ctx.disable(ctx.CULL_FACE)
+        fbo = fb["vis"]
         fbo.use()
-        fbo.clear(0.0, 0.0, 0.0, 0.0, depth=1.0)
+        fbo.clear(0.0, 0.0, 0.0, 0.0, depth=1.0, viewport=box)
+        ctx.scissor = box
         for i in which:
             key, R, t = poses[i]
             mv = np.eye(4)
@@ -647,6 +678,7 @@ class Renderer:
             self._prog["u_mvp"].write((P @ mv).T.astype("f4").tobytes())  # GL is column-major
             self._prog["u_inst"].value = float(i + 1)
             self._models[key].vao.render()
+        ctx.scissor = None
 
 
 def _data_texture(ctx, arrays: list[np.ndarray]):
@@ -660,10 +692,35 @@ def _data_texture(ctx, arrays: list[np.ndarray]):
     return tex
 
 
-def _read(fbo, attachment: int, comps: int, dtype: str, width: int, height: int) -> np.ndarray:
-    buf = np.empty((height, width, comps), np.float32 if dtype == "f4" else np.uint8)
-    fbo.read_into(buf, components=comps, attachment=attachment, dtype=dtype)
+def _read(fbo, attachment: int, comps: int, dtype: str, box: tuple[int, int, int, int]) -> np.ndarray:
+    """(h, w, comps) float32 or uint8 pixels of ``box`` (x, y, w, h) of one colour attachment
+    (framebuffer row 0 = image row 0)."""
+    buf = np.empty((box[3], box[2], comps), np.float32 if dtype == "f4" else np.uint8)
+    if buf.size:
+        fbo.read_into(buf, viewport=box, components=comps, attachment=attachment, dtype=dtype)
     return buf
+
+
+def _window(box: tuple[int, int, int, int]) -> tuple[slice, slice]:
+    """(rows, columns) slices of the image array covered by ``box`` (x, y, w, h)."""
+    x, y, w, h = box
+    return slice(y, y + h), slice(x, x + w)
+
+
+def _clip_box(box: tuple[int, int, int, int] | None, width: int, height: int) -> tuple[int, int, int, int]:
+    """``box``, or the whole image for None."""
+    return (0, 0, width, height) if box is None else box
+
+
+def _isolated(boxes: list, i: int) -> bool:
+    """True when box ``i`` meets no other instance's box (None boxes meet everything)."""
+    if any(b is None for b in boxes):
+        return False
+    x, y, w, h = boxes[i]
+    for j, (xj, yj, wj, hj) in enumerate(boxes):
+        if j != i and x < xj + wj and xj < x + w and y < yj + hj and yj < y + h:
+            return False
+    return True
 
 
 def _screen_box(K: np.ndarray, t: np.ndarray, radius: float, width: int, height: int) -> tuple[int, int, int, int] | None:
@@ -682,9 +739,10 @@ def _screen_box(K: np.ndarray, t: np.ndarray, radius: float, width: int, height:
     return x0, y0, x1 - x0, y1 - y0
 
 
-def _union_box(boxes: list) -> tuple[int, int, int, int] | None:
+def _union_box(boxes: list, width: int, height: int) -> tuple[int, int, int, int]:
+    """Box (x, y, w, h) holding all ``boxes``; the whole image when one is None (or none given)."""
     if not boxes or any(b is None for b in boxes):
-        return None
+        return 0, 0, width, height
     x0 = min(b[0] for b in boxes)
     y0 = min(b[1] for b in boxes)
     x1 = max(b[0] + b[2] for b in boxes)
