@@ -29,7 +29,6 @@ ensure_venv() {
   fi
   if [ ! -f "$stamp" ] || [ "$(cat "$stamp")" != "$want" ]; then
     echo "[setup] installing pinned dependencies (torch from the local wheels takes about a minute)"
-    "$VENV/bin/pip" install -q --upgrade pip >/dev/null 2>&1 || true
     "$VENV/bin/pip" install -q -r requirements-pinned.txt
     "$VENV/bin/pip" install -q --no-deps -e .
     echo "$want" > "$stamp"
