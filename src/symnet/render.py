@@ -212,7 +212,8 @@ void main() {
     vec3 n = R * (dot(nv, nf) >= u_cos_crease ? nv : nf);
     if (dot(n, x_cam) > 0.0) n = -n;  // two-sided: the normal faces the camera
     float diffuse = 0.0;
-    for (int i = 0; i < u_n_lights; ++i) diffuse += max(dot(n, u_lights[i]), 0.0);
+    for (int i = 0; i < 8; ++i)  // constant bound: unrolled, constant indices (a dynamic loop is slow on llvmpipe)
+        if (i < u_n_lights) diffuse += max(dot(n, u_lights[i]), 0.0);
     diffuse /= float(max(u_n_lights, 1));
     vec3 base = col.w > 0.5 ? (bary.x * fetch(u_ccolors, 3 * face).xyz + bary.y * fetch(u_ccolors, 3 * face + 1).xyz
                                + bary.z * fetch(u_ccolors, 3 * face + 2).xyz) : col.xyz;
