@@ -6,7 +6,9 @@
    rotations, t_z = 500 mm: all modes (depth, xyz, tri, mask, rgb) and depth only;
 2. renders/s of 128x128 crops of the same model (crop intrinsics around its projection):
    all modes and the label modes (tri + mask);
-3. synthetic images/s of ``make_dataset`` (built-in objects, 720x540, PNG files written).
+3. renders/s of a 640x480 scene of 5 overlapping instances of it (depth + mask + rgb, as
+   ``symnet synth`` renders: amodal masks need each occluded instance drawn alone too);
+4. synthetic images/s of ``make_dataset`` (built-in objects, 720x540, PNG files written).
 
 Each figure is given per wall-clock second and per CPU second of this process (llvmpipe's
 threads included): on a shared machine the second is the steadier one.
@@ -65,6 +67,13 @@ def main() -> None:
         fps, cps = _rate(lambda i, m=modes: r.render([(0, Rs[i % len(Rs)], t)], Kc, width=128, height=128, modes=m),
                          2 * a.repeats)
         print(f"{label:28s} {fps:7.1f} renders/s  {cps:7.1f} per CPU-s")
+    xs = np.array([-90.0, -45.0, 0.0, 45.0, 90.0])
+
+    def scene(i: int) -> list:
+        return [(0, Rs[(i + j) % len(Rs)], np.array([x, 0.3 * x, 600.0 + 40 * j])) for j, x in enumerate(xs)]
+
+    fps, cps = _rate(lambda i: r.render(scene(i), K, modes=("depth", "mask", "rgb")), a.repeats // 2)
+    print(f"{'640x480 5 instances d+m+rgb':28s} {fps:7.1f} renders/s  {cps:7.1f} per CPU-s")
     with tempfile.TemporaryDirectory() as d:
         n_test = max(1, a.synth_images // 5)
         t0, c0 = time.perf_counter(), time.process_time()

@@ -140,9 +140,10 @@ uniform float u_ambient;
 uniform float u_cos_crease;
 uniform int u_n_lights;
 uniform vec3 u_lights[8];
-layout(location = 0) out vec4 out_depth_xyz;
-layout(location = 1) out vec4 out_bary_tri;
-layout(location = 2) out vec4 out_rgb;
+layout(location = 0) out float out_depth;  // one target per output, so each reads back as is
+layout(location = 1) out vec4 out_xyz;
+layout(location = 2) out vec4 out_bary_tri;
+layout(location = 3) out vec4 out_rgb;
 
 vec4 fetch(sampler2D s, int i) { return texelFetch(s, ivec2(i & 4095, i >> 12), 0); }
 
@@ -158,7 +159,8 @@ void main() {
     ivec2 pix = ivec2(gl_FragCoord.xy);
     vec2 vis = texelFetch(u_vis, pix, 0).xy;
     if (vis.y < 0.5) {  // background: zeros (written, so the targets need no clear)
-        out_depth_xyz = vec4(0.0);
+        out_depth = 0.0;
+        out_xyz = vec4(0.0);
         out_bary_tri = vec4(0.0);
         out_rgb = vec4(0.0);
         return;
@@ -200,7 +202,8 @@ void main() {
     }
     vec3 x = bary.x * a + bary.y * b + bary.z * c;
     vec3 x_cam = R * x + t;
-    out_depth_xyz = vec4(x_cam.z, x);
+    out_depth = x_cam.z;
+    out_xyz = vec4(x, 0.0);
     out_bary_tri = vec4(bary, float(tri + 1));
 #ifdef DEPTH_ONLY
     out_rgb = vec4(0.0);
@@ -488,8 +491,8 @@ class Renderer:
         vis = ctx.texture(size, 2, dtype="f4")
         vis.filter = (ctx.NEAREST, ctx.NEAREST)
         depth = ctx.depth_renderbuffer(size)
-        att = [ctx.renderbuffer(size, 4, dtype="f4"), ctx.renderbuffer(size, 4, dtype="f4"),
-               ctx.renderbuffer(size, 4, dtype="f1")]
+        att = [ctx.renderbuffer(size, 1, dtype="f4"), ctx.renderbuffer(size, 4, dtype="f4"),
+               ctx.renderbuffer(size, 4, dtype="f4"), ctx.renderbuffer(size, 4, dtype="f1")]
         fb = {"vis_tex": vis, "vis": ctx.framebuffer(color_attachments=[vis], depth_attachment=depth),
               "out": ctx.framebuffer(color_attachments=att), "res": [vis, depth, *att]}
         self._fbos[key] = fb
@@ -574,24 +577,19 @@ class Renderer:
         if "mask" in modes or "tri" in modes:
             ti = _read(fb["vis"], 0, 2, "f4", box)
             inst_win = ti[..., 1].astype(np.int16) - np.int16(1)
-        if "depth" in modes or "xyz" in modes or "mask" in modes:
-            a = _read(out_fbo, 0, 4 if "xyz" in modes else 1, "f4", box)
-            depth = np.zeros((height, width), np.float32)
-            depth[win] = a[..., 0]
+        if "depth" in modes or "mask" in modes:
+            depth = _read_image(out_fbo, 0, 1, np.zeros((height, width), np.float32), box)
             if "depth" in modes:
                 out.depth_mm = depth
-            if "xyz" in modes:
-                out.xyz = np.zeros((height, width, 3), np.float32)
-                out.xyz[win] = a[..., 1:4]
+        if "xyz" in modes:
+            out.xyz = _read_image(out_fbo, 1, 3, np.zeros((height, width, 3), np.float32), box)
         if "tri" in modes:
-            a = _read(out_fbo, 1, 4, "f4", box)
-            out.bary = np.zeros((height, width, 3), np.float32)
-            out.bary[win] = a[..., :3]
+            out.bary = _read_image(out_fbo, 2, 3, np.zeros((height, width, 3), np.float32), box)
             out.tri_id = np.full((height, width), -1, np.int32)
-            out.tri_id[win] = np.where(inst_win >= 0, ti[..., 0].astype(np.int32) - 1, -1)
+            out.tri_id[win] = ti[..., 0]  # face + 1, exact integers; 0 on background
+            out.tri_id[win] -= 1
         if "rgb" in modes:
-            out.rgb = np.zeros((height, width, 3), np.uint8)
-            out.rgb[win] = _read(out_fbo, 2, 3, "f1", box)
+            out.rgb = _read_image(out_fbo, 3, 3, np.zeros((height, width, 3), np.uint8), box)
         if "mask" in modes:
             out.inst_index = np.full((height, width), -1, np.int16)
             out.inst_index[win] = inst_win
@@ -614,7 +612,7 @@ class Renderer:
                     bi = _clip_box(boxes[i], width, height)
                     self._draw(fb, poses, [i], P, bi)  # this instance alone: depth only
                     self._resolve(ctx, fb, inst_tex, True, bi)
-                    out.inst_depth_mm[(i, *_window(bi))] = _read(out_fbo, 0, 1, "f4", bi)[..., 0]
+                    _read_image(out_fbo, 0, 1, out.inst_depth_mm[i], bi)
             out.amodal_masks = out.inst_depth_mm > 0
         inst_tex.release()
         return out
@@ -700,6 +698,20 @@ def _read(fbo, attachment: int, comps: int, dtype: str, box: tuple[int, int, int
     if buf.size:
         fbo.read_into(buf, viewport=box, components=comps, attachment=attachment, dtype=dtype)
     return buf
+
+
+def _read_image(fbo, attachment: int, comps: int, image: np.ndarray, box: tuple[int, int, int, int]) -> np.ndarray:
+    """``image`` (H, W[, comps]) float32 or uint8 with the pixels of ``box`` (x, y, w, h) of one
+    colour attachment read into it (straight into its rows when the box spans them)."""
+    dtype = "f4" if image.dtype == np.float32 else "f1"
+    x, y, w, h = box
+    if w <= 0 or h <= 0:
+        return image
+    if x == 0 and w == image.shape[1]:
+        fbo.read_into(image[y:y + h], viewport=box, components=comps, attachment=attachment, dtype=dtype)
+    else:
+        image[y:y + h, x:x + w] = _read(fbo, attachment, comps, dtype, box).reshape(image[y:y + h, x:x + w].shape)
+    return image
 
 
 def _window(box: tuple[int, int, int, int]) -> tuple[slice, slice]:
