@@ -11,7 +11,8 @@ How it renders (why it is exact and fast on a CPU rasteriser):
   :class:`Renderer` made (not yet used) in a parent works in forked workers, re-uploading its
   models into the worker's context. After the parent has rendered, a forked child gets a
   clear error on Mesa llvmpipe (it would hang): use ``spawn`` workers then.
-- Each model is uploaded once (:meth:`Renderer.add_model`) as indexed vertex/face buffers.
+- Each model is uploaded once (:meth:`Renderer.add_model`) as an unindexed buffer of its
+  face corners (float32 xyz, face after face).
 - The projection maps OpenCV pixel ``(u, v)`` to GL window ``(u + 0.5, v + 0.5)``, without a
   y-flip, so the framebuffer read back row by row is the image as is. That mirror turns the
   winding around; back faces are culled with ``front_face='cw'`` (optional).
@@ -29,9 +30,17 @@ How it renders (why it is exact and fast on a CPU rasteriser):
   fragment shader in pass 1 would run once per tiny triangle on llvmpipe; this way the
   per-pixel work runs once per pixel. :func:`intersect_faces` and :func:`snap_to_faces`
   are the float64 numpy reference of that shader (used by the tests).
-- For more than one instance, each instance is also drawn and resolved alone (depth only):
-  amodal masks and per-instance depth.
+- Both passes clear, draw and resolve only the screen box of the instances' bounding spheres,
+  and only that box of the requested outputs is read back (the rest of each output is
+  background): a small object in a large image costs little.
+- For more than one instance, with masks requested, each instance whose box meets another
+  instance's box is also drawn and resolved alone (depth only): amodal masks and
+  per-instance depth. An instance whose box meets no other renders alone exactly as in the
+  scene, so its amodal mask and depth are taken from the scene pass.
 - Only the outputs of the requested ``modes`` are computed. Framebuffers are kept per size.
+- Speed (100k triangles, llvmpipe, see BENCHMARKS.md): pass 1 costs about 5-6 ms of CPU for the
+  geometry (single-threaded in llvmpipe) plus rasterisation; the resolve about 0.1-0.2 us per
+  covered pixel (shading included).
 
 IMPORTANT: ``roma`` (it pulls in triton/LLVM) must be imported before a GL context exists;
 importing it afterwards segfaults against Mesa llvmpipe. This module imports it first.
@@ -599,20 +608,21 @@ class Renderer:
                 out.inst_depth_mm = depth[None]
             else:
                 out.inst_depth_mm = np.zeros((n, height, width), np.float32)
-                depth_win = depth[win]
+                full = [_clip_box(b, width, height) for b in boxes]
                 for i in range(n):
-                    if _isolated(boxes, i):
-                        # no other instance's box meets this one: alone it renders exactly as
-                        # in the scene (same faces win the depth test), no second draw needed
-                        wi = _window(boxes[i])
-                        inner = (slice(wi[0].start - win[0].start, wi[0].stop - win[0].start),
-                                 slice(wi[1].start - win[1].start, wi[1].stop - win[1].start))
-                        out.inst_depth_mm[(i, *wi)] = np.where(inst_win[inner] == i, depth_win[inner], 0)
-                        continue
-                    bi = _clip_box(boxes[i], width, height)
-                    self._draw(fb, poses, [i], P, bi)  # this instance alone: depth only
-                    self._resolve(ctx, fb, inst_tex, True, bi)
-                    _read_image(out_fbo, 0, 1, out.inst_depth_mm[i], bi)
+                    # Alone, instance i renders as in the scene wherever no other instance's
+                    # box reaches (the same faces win the depth test there): take those pixels
+                    # from the scene pass and draw it alone (depth only) just over the box of
+                    # its overlaps with the other instances' boxes (none: no second draw).
+                    wi = _window(full[i])
+                    inner = (slice(wi[0].start - win[0].start, wi[0].stop - win[0].start),
+                             slice(wi[1].start - win[1].start, wi[1].stop - win[1].start))
+                    out.inst_depth_mm[(i, *wi)] = np.where(inst_win[inner] == i, depth[wi], 0)
+                    overlap = _overlap_box(full, i)
+                    if overlap is not None:
+                        self._draw(fb, poses, [i], P, overlap)
+                        self._resolve(ctx, fb, inst_tex, True, overlap)
+                        _read_image(out_fbo, 0, 1, out.inst_depth_mm[i], overlap)
             out.amodal_masks = out.inst_depth_mm > 0
         inst_tex.release()
         return out
@@ -725,15 +735,21 @@ def _clip_box(box: tuple[int, int, int, int] | None, width: int, height: int) ->
     return (0, 0, width, height) if box is None else box
 
 
-def _isolated(boxes: list, i: int) -> bool:
-    """True when box ``i`` meets no other instance's box (None boxes meet everything)."""
-    if any(b is None for b in boxes):
-        return False
+def _overlap_box(boxes: list, i: int) -> tuple[int, int, int, int] | None:
+    """Box (x, y, w, h) holding every overlap of box ``i`` with another of ``boxes``; None when
+    box ``i`` meets no other."""
     x, y, w, h = boxes[i]
+    lo, hi = [], []
     for j, (xj, yj, wj, hj) in enumerate(boxes):
-        if j != i and x < xj + wj and xj < x + w and y < yj + hj and yj < y + h:
-            return False
-    return True
+        x0, y0, x1, y1 = max(x, xj), max(y, yj), min(x + w, xj + wj), min(y + h, yj + hj)
+        if j != i and x0 < x1 and y0 < y1:
+            lo.append((x0, y0))
+            hi.append((x1, y1))
+    if not lo:
+        return None
+    x0, y0 = np.min(lo, axis=0)
+    x1, y1 = np.max(hi, axis=0)
+    return int(x0), int(y0), int(x1 - x0), int(y1 - y0)
 
 
 def _screen_box(K: np.ndarray, t: np.ndarray, radius: float, width: int, height: int) -> tuple[int, int, int, int] | None:
