@@ -10,8 +10,9 @@
    ``symnet synth`` renders: amodal masks need each occluded instance drawn alone too);
 4. synthetic images/s of ``make_dataset`` (built-in objects, 720x540, PNG files written).
 
-Each figure is given per wall-clock second and per CPU second of this process (llvmpipe's
-threads included): on a shared machine the second is the steadier one.
+Each figure is given per wall-clock second, per CPU second of this process (llvmpipe's
+threads included) and for the fastest round of 10 calls (wall clock): on a shared machine the
+last two are the steadier ones.
 """
 
 from __future__ import annotations
@@ -32,13 +33,19 @@ from symnet.render import ALL_MODES, Renderer, get_context
 from symnet.synth import make_dataset
 
 
-def _rate(fn, n: int) -> tuple[float, float]:
-    """(calls per wall-clock second, calls per CPU second of this process, all threads)."""
+def _rate(fn, n: int, round_size: int = 10) -> tuple[float, float, float]:
+    """(calls per wall-clock second, calls per CPU second of this process, all threads; and
+    calls per wall-clock second of the fastest round of ``round_size`` calls, the least
+    disturbed by other processes on a shared machine)."""
     fn(0)  # warm-up (upload, framebuffers)
     t0, c0 = time.perf_counter(), time.process_time()
-    for i in range(n):
-        fn(i)
-    return n / (time.perf_counter() - t0), n / max(time.process_time() - c0, 1e-9)
+    best = np.inf
+    for start in range(0, n, round_size):
+        r0 = time.perf_counter()
+        for i in range(start, min(start + round_size, n)):
+            fn(i)
+        best = min(best, (time.perf_counter() - r0) / (min(start + round_size, n) - start))
+    return n / (time.perf_counter() - t0), n / max(time.process_time() - c0, 1e-9), 1.0 / best
 
 
 def main() -> None:
@@ -59,21 +66,22 @@ def main() -> None:
           f"GL: {ctx.info['GL_RENDERER']}")
     print(f"model: {len(torus.faces)} triangles, {len(torus.vertices)} vertices")
     for label, modes in (("640x480 all modes", ALL_MODES), ("640x480 depth only", ("depth",))):
-        fps, cps = _rate(lambda i, m=modes: r.render([(0, Rs[i % len(Rs)], t)], K, modes=m), a.repeats)
+        fps, cps, best = _rate(lambda i, m=modes: r.render([(0, Rs[i % len(Rs)], t)], K, modes=m), a.repeats)
         cov = (r.render([(0, Rs[0], t)], K, modes=("depth",)).depth_mm > 0).mean()
-        print(f"{label:28s} {fps:7.1f} renders/s  {cps:7.1f} per CPU-s  (object covers {100 * cov:.0f}% of the image)")
+        print(f"{label:28s} {fps:7.1f} renders/s  {cps:7.1f} per CPU-s  {best:7.1f} best round"
+              f"  (object covers {100 * cov:.0f}% of the image)")
     Kc = crop_camera(K, np.array([319.5, 239.5]), 330.0, 128)
     for label, modes in (("128x128 crop all modes", ALL_MODES), ("128x128 crop tri+mask", ("tri", "mask"))):
-        fps, cps = _rate(lambda i, m=modes: r.render([(0, Rs[i % len(Rs)], t)], Kc, width=128, height=128, modes=m),
-                         2 * a.repeats)
-        print(f"{label:28s} {fps:7.1f} renders/s  {cps:7.1f} per CPU-s")
+        fps, cps, best = _rate(lambda i, m=modes: r.render([(0, Rs[i % len(Rs)], t)], Kc, width=128, height=128,
+                                                          modes=m), 2 * a.repeats)
+        print(f"{label:28s} {fps:7.1f} renders/s  {cps:7.1f} per CPU-s  {best:7.1f} best round")
     xs = np.array([-90.0, -45.0, 0.0, 45.0, 90.0])
 
     def scene(i: int) -> list:
         return [(0, Rs[(i + j) % len(Rs)], np.array([x, 0.3 * x, 600.0 + 40 * j])) for j, x in enumerate(xs)]
 
-    fps, cps = _rate(lambda i: r.render(scene(i), K, modes=("depth", "mask", "rgb")), a.repeats // 2)
-    print(f"{'640x480 5 instances d+m+rgb':28s} {fps:7.1f} renders/s  {cps:7.1f} per CPU-s")
+    fps, cps, best = _rate(lambda i: r.render(scene(i), K, modes=("depth", "mask", "rgb")), a.repeats // 2, 5)
+    print(f"{'640x480 5 instances d+m+rgb':28s} {fps:7.1f} renders/s  {cps:7.1f} per CPU-s  {best:7.1f} best round")
     with tempfile.TemporaryDirectory() as d:
         n_test = max(1, a.synth_images // 5)
         t0, c0 = time.perf_counter(), time.process_time()
