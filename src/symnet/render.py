@@ -404,6 +404,7 @@ class Renderer:
         self._tables_gen = -1
         self._tables: dict = {}
         self._fbos: OrderedDict[tuple[int, int], dict] = OrderedDict()
+        self._inst_tex = None  # instance data texture, reused (grown when a render has more)
 
     # ---- models ------------------------------------------------------------------------
 
@@ -460,6 +461,7 @@ class Renderer:
                         prog[name].value = unit
                 self._resolve_progs[depth_only] = (prog, ctx.vertex_array(prog, []))
             self._fbos.clear()
+            self._inst_tex = None
             self._tables_gen = -1
             self._gen = _CTX_GEN
         return ctx
@@ -624,7 +626,6 @@ class Renderer:
                         self._resolve(ctx, fb, inst_tex, True, overlap)
                         _read_image(out_fbo, 0, 1, out.inst_depth_mm[i], overlap)
             out.amodal_masks = out.inst_depth_mm > 0
-        inst_tex.release()
         return out
 
     def _instance_texture(self, ctx, poses, obj_colors):
@@ -640,8 +641,14 @@ class Renderer:
             else:
                 data[i, 3, :3] = np.full(3, 0.7) if col is None else np.asarray(col, np.float64).reshape(3)
             data[i, 4, 0] = offsets[key]
-        tex = ctx.texture((5, len(data)), 4, data.tobytes(), dtype="f4")
-        tex.filter = (ctx.NEAREST, ctx.NEAREST)
+        tex = self._inst_tex
+        if tex is None or tex.height < len(data):
+            if tex is not None:
+                tex.release()
+            tex = ctx.texture((5, 1 << (len(data) - 1).bit_length()), 4, dtype="f4")
+            tex.filter = (ctx.NEAREST, ctx.NEAREST)
+            self._inst_tex = tex
+        tex.write(data.tobytes(), viewport=(0, 0, 5, len(data)))
         return tex
 
     def _resolve(self, ctx, fb, inst_tex, depth_only: bool, box: tuple[int, int, int, int]) -> None:
