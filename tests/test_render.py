@@ -238,3 +238,29 @@ def test_forked_workers(case, expected):
         pytest.skip("the fork restriction is Mesa llvmpipe's")
     rc = subprocess.run([sys.executable, "-c", _FORK_SCRIPT, case], timeout=120).returncode
     assert rc == expected
+
+
+def test_amodal_where_instance_boxes_meet_partly_or_not(tless, renderer):
+    """Amodal masks and per-instance depth come from the scene pass where no other instance's
+    screen box reaches (alone draws only over the overlaps): they must still equal rendering
+    each instance as the only one, for an isolated instance and for partly overlapping ones."""
+    from symnet.render import _clip_box, _overlap_box, _screen_box
+
+    rng = np.random.default_rng(7)
+    z = 900.0
+    # (object, pixel of its centre): isolated, a partly overlapping pair, isolated
+    placed = [(1, 15.0, 15.0), (4, 80.0, 62.0), (27, 95.0, 66.0), (11, 145.0, 105.0)]
+    inst = [(obj, random_rotation(rng),
+             np.array([(u - K[0, 2]) * z / K[0, 0], (v - K[1, 2]) * z / K[1, 1], z + 10.0 * i]))
+            for i, (obj, u, v) in enumerate(placed)]
+    boxes = [_clip_box(_screen_box(K, t, renderer._models[k].radius, W, H), W, H) for k, _, t in inst]
+    overlaps = [_overlap_box(boxes, i) for i in range(len(inst))]
+    assert overlaps[0] is None and overlaps[3] is None
+    assert all(overlaps[i] is not None and overlaps[i][2] * overlaps[i][3] < boxes[i][2] * boxes[i][3] for i in (1, 2))
+    out = renderer.render(inst, K, modes=("depth", "mask", "rgb"))
+    assert np.any(out.visib_masks[1:3].sum(axis=(1, 2)) < out.amodal_masks[1:3].sum(axis=(1, 2))), "no occlusion"
+    for i in range(len(inst)):
+        single = renderer.render([inst[i]], K, modes=("depth", "mask"))
+        assert single.amodal_masks[0].any()
+        np.testing.assert_array_equal(single.amodal_masks[0], out.amodal_masks[i])
+        np.testing.assert_allclose(single.depth_mm, out.inst_depth_mm[i], atol=1e-4)
