@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import re
 import subprocess
 import sys
 from pathlib import Path
@@ -19,9 +20,10 @@ def _run(args: list[str], timeout: int = 300) -> str:
 
 def test_speed_smoke():
     out = _run(["benchmarks/speed.py", "--smoke"])
+    # the figures are timings (not asserted: the machines are shared); the format is fixed
     last = out.strip().splitlines()[-1]
-    assert last.startswith("CPR vs EPnP-RANSAC: ") and last.endswith("x")
-    assert float(last.split(": ")[1][:-1]) > 0
+    assert re.fullmatch(r"CPR vs EPnP-RANSAC: \d+\.\dx", last), last
+    assert "pose step per RoI: CPR head" in out and "per image, batched RoIs" in out
 
 
 def test_ablation_smoke(tless_models_dir, tmp_path):
