@@ -418,20 +418,28 @@ def save_scene_camera(path: str | os.PathLike, scene_camera: dict[int, dict]) ->
     save_json(path, out)
 
 
+def _load_per_image_lists(path: Path, what: str) -> dict[int, list]:
+    """``{im_id: [entry, ...]}`` of a per-image BOP file, with the ids and list types checked."""
+    raw = _load_json(path)
+    if not isinstance(raw, dict):
+        raise BopFormatError(f"{path}: expected a JSON object {{im_id: [{what}, ...]}}")
+    out = {}
+    for key, entries in raw.items():
+        im_id = _int_key(path, key)
+        if not isinstance(entries, list):
+            raise BopFormatError(f"{path}: image {key}: expected a list of {what}")
+        out[im_id] = entries
+    return out
+
+
 def load_scene_gt(path: str | os.PathLike) -> dict[int, list[dict]]:
     """``{im_id: [{'obj_id': int, 'cam_R_m2c': (3,3) float64, 'cam_t_m2c': (3,) float64 mm}]}``."""
     path = Path(path)
-    raw = _load_json(path)
-    if not isinstance(raw, dict):
-        raise BopFormatError(f"{path}: expected a JSON object {{im_id: [gt, ...]}}")
     out = {}
-    for key, gts in raw.items():
-        im_id = _int_key(path, key)
-        if not isinstance(gts, list):
-            raise BopFormatError(f"{path}: image {key}: expected a list of GT instances")
+    for im_id, gts in _load_per_image_lists(path, "GT instances").items():
         lst = []
         for i, gt in enumerate(gts):
-            where = f"image {key}, instance {i}"
+            where = f"image {im_id}, instance {i}"
             lst.append({
                 "obj_id": int(_get(path, where, gt, "obj_id")),
                 "cam_R_m2c": _array(path, where, _get(path, where, gt, "cam_R_m2c"), 9, "cam_R_m2c").reshape(3, 3),
@@ -459,19 +467,11 @@ GT_INFO_KEYS = ("bbox_obj", "bbox_visib", "px_count_all", "px_count_valid", "px_
 def load_scene_gt_info(path: str | os.PathLike) -> dict[int, list[dict]]:
     """``{im_id: [{bbox_obj [x,y,w,h], bbox_visib, px_count_all, px_count_valid, px_count_visib, visib_fract}]}``."""
     path = Path(path)
-    raw = _load_json(path)
-    if not isinstance(raw, dict):
-        raise BopFormatError(f"{path}: expected a JSON object {{im_id: [info, ...]}}")
     out = {}
-    for key, infos in raw.items():
-        im_id = _int_key(path, key)
-        lst = []
+    for im_id, infos in _load_per_image_lists(path, "GT info entries").items():
         for i, inf in enumerate(infos):
-            where = f"image {key}, instance {i}"
-            for k in ("visib_fract",):
-                _get(path, where, inf, k)
-            lst.append(dict(inf))
-        out[im_id] = lst
+            _get(path, f"image {im_id}, instance {i}", inf, "visib_fract")
+        out[im_id] = [dict(inf) for inf in infos]
     return out
 
 
