@@ -207,18 +207,6 @@ class Candidate:
         return d
 
 
-def _axis(value: Any, where: str) -> np.ndarray:
-    try:
-        a = np.asarray(value, dtype=np.float64).reshape(-1)
-    except (TypeError, ValueError):
-        raise ValueError(f"{where}: axis must be 3 numbers, got {value!r}") from None
-    if a.size != 3 or not np.all(np.isfinite(a)):
-        raise ValueError(f"{where}: axis must be 3 finite numbers, got {value!r}")
-    if np.linalg.norm(a) < 1e-9:
-        raise ValueError(f"{where}: axis has zero length")
-    return a / np.linalg.norm(a)
-
-
 def _vec3(value: Any, where: str, name: str) -> np.ndarray:
     try:
         a = np.asarray(value, dtype=np.float64).reshape(-1)
@@ -227,6 +215,13 @@ def _vec3(value: Any, where: str, name: str) -> np.ndarray:
     if a.size != 3 or not np.all(np.isfinite(a)):
         raise ValueError(f"{where}: {name} must be 3 finite numbers, got {value!r}")
     return a
+
+
+def _axis(value: Any, where: str) -> np.ndarray:
+    a = _vec3(value, where, "axis")
+    if np.linalg.norm(a) < 1e-9:
+        raise ValueError(f"{where}: axis has zero length")
+    return a / np.linalg.norm(a)
 
 
 def _discrete_group(mats: list) -> tuple[np.ndarray, np.ndarray]:
