@@ -90,6 +90,9 @@ class TrainRunConfig:
     compile: bool = False  # torch.compile on CUDA
     device: str = "auto"
     metrics: str = "csv"  # csv | tensorboard
+    val_every: int = 0  # >0: validate on fixed crops of val_split every this many steps (and at the end)
+    val_split: str = "test"  # split of the dataset whose GT boxes give the validation crops
+    val_crops: int = 256  # number of validation crops (a seeded draw of the split's instances)
 
 
 @dataclass
