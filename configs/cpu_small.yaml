@@ -1,0 +1,1 @@
+../src/symnet/configs/cpu_small.yaml

@@ -1,0 +1,1 @@
+../src/symnet/configs/tless_pbr.yaml
