@@ -146,7 +146,8 @@ def build_parser() -> argparse.ArgumentParser:
 
     s = sub.add_parser("train", help="train SymNet (symnet.train.train); run under torchrun for DDP")
     s.add_argument("dataset_dir", type=Path)
-    s.add_argument("--config", default="cpu_small", help="YAML file or a shipped name (cpu_small, tless_pbr)")
+    s.add_argument("--config", default=None,
+                   help="YAML file or a shipped name (cpu_small, tless_pbr); default cpu_small, or on --resume the stored one")
     s.add_argument("--out", type=Path, required=True)
     s.add_argument("--max-steps", type=int, default=None)
     s.add_argument("--seed", type=int, default=None)
@@ -204,9 +205,8 @@ def build_parser() -> argparse.ArgumentParser:
     return p
 
 
-def main(argv: list[str] | None = None) -> int:
-    from symnet.bop import BopFormatError
-
+def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
+    """The parsed command line (what :func:`main` runs); argparse errors exit with status 2."""
     parser = build_parser()
     # argparse cannot take positionals after options (`train DS --out R optim.lr=1e-3`):
     # collect trailing key=value words into the command's overrides
@@ -216,6 +216,13 @@ def main(argv: list[str] | None = None) -> int:
         if len(kv) != len(extra) or not hasattr(args, "overrides"):
             parser.error(f"unrecognized arguments: {' '.join(x for x in extra if x not in kv or not hasattr(args, 'overrides'))}")
         args.overrides = list(args.overrides or []) + kv
+    return args
+
+
+def main(argv: list[str] | None = None) -> int:
+    from symnet.bop import BopFormatError
+
+    args = parse_args(argv)
     try:
         args.func(args)
     except (BopFormatError, ValueError, FileNotFoundError, KeyError) as e:
