@@ -156,11 +156,13 @@ def test_truncated_silhouette_counts_match_a_large_render(ds):
         r.add_model(i, m.vertices, m.faces)
     checked = 0
     for split in ("train_pbr", "test"):
-        cams, gts, infos = (dset.scene_camera(split, 0), dset.scene_gt(split, 0), dset.scene_gt_info(split, 0))
+        scene = dset.scene_ids(split)[0]
+        cams, gts, infos = (dset.scene_camera(split, scene), dset.scene_gt(split, scene),
+                            dset.scene_gt_info(split, scene))
         for im_id, gt in gts.items():
             for gt_id, g in enumerate(gt):
                 inf = infos[im_id][gt_id]
-                amodal = bop.load_mask(dset.mask_path(split, 0, im_id, gt_id))
+                amodal = bop.load_mask(dset.mask_path(split, scene, im_id, gt_id))
                 if inf["px_count_all"] == amodal.sum():
                     continue
                 K = cams[im_id]["cam_K"].copy()
@@ -190,6 +192,25 @@ def test_targets(ds):
     assert got == expected and len(got) > 0
 
 
+def test_scenes_numbered_as_in_bop(tmp_path):
+    """test scenes from 1 (BOP test splits; the toolkit hard-codes e.g. T-LESS's test scene ids
+    1-20), train_pbr scenes from 0; 25 images per scene, the image index restarting at 0 in
+    each scene; the test targets name the test scenes."""
+    out = synth.make_dataset(tmp_path / "n", obj_ids=[2, 5], n_train=26, n_test=27, seed=0, width=48, height=36)
+    dset = bop.BopDataset(out)
+    assert dset.scene_ids("train_pbr") == [0, 1] and dset.scene_ids("test") == [1, 2]
+    assert sorted(p.name for p in (out / "test").iterdir()) == ["000001", "000002"]
+    assert sorted(dset.scene_gt("test", 1)) == list(range(25)) and sorted(dset.scene_gt("test", 2)) == [0, 1]
+    assert sorted(dset.scene_gt("train_pbr", 1)) == [0]
+    targets = bop.load_test_targets(out / "test_targets_bop19.json")
+    assert {t["scene_id"] for t in targets} == {1, 2}
+    # the numbering does not change the images: test image k is drawn from the same seed as before
+    small = synth.make_dataset(tmp_path / "s", obj_ids=[2, 5], n_train=0, n_test=2, seed=0, width=48, height=36)
+    for im_id in range(2):
+        assert (small / "test" / "000001" / "rgb" / f"{im_id:06d}.png").read_bytes() == \
+            (out / "test" / "000001" / "rgb" / f"{im_id:06d}.png").read_bytes()
+
+
 def test_same_seed_same_bytes(tmp_path):
     kw = dict(n_train=2, n_test=1, width=96, height=72, obj_ids=[2, 3])
     a = synth.make_dataset(tmp_path / "a", seed=5, **kw)
@@ -207,7 +228,7 @@ def test_bop_models_folder(tless_models_dir, tmp_path):
     got = bop.load_models_info(out / "models" / "models_info.json")
     assert got == {1: src[1], 5: src[5]}
     assert (out / "models" / "obj_000001.ply").read_bytes() == (tless_models_dir / "obj_000001.ply").read_bytes()
-    ids = {g["obj_id"] for gts in bop.load_scene_gt(out / "test" / "000000" / "scene_gt.json").values() for g in gts}
+    ids = {g["obj_id"] for gts in bop.load_scene_gt(out / "test" / "000001" / "scene_gt.json").values() for g in gts}
     assert ids <= {1, 5}
     assert not (out / "parts.json").exists()
     with pytest.raises(ValueError, match="unknown obj_id 99"):
@@ -220,6 +241,6 @@ def test_cli(tmp_path, capsys):
                "--width", "96", "--height", "72", "--seed", "1"])
     assert rc == 0 and str(out) in capsys.readouterr().out
     assert sorted(bop.load_models_info(out / "models" / "models_info.json")) == [1, 5]
-    assert (out / "test" / "000000" / "rgb" / "000000.png").is_file()
+    assert (out / "test" / "000001" / "rgb" / "000000.png").is_file()
     rc = main(["synth", str(tmp_path / "bad"), "--objects", "9", "--train-images", "1"])
     assert rc == 2 and "unknown built-in object id 9" in capsys.readouterr().err

@@ -5,6 +5,8 @@
     OUT/models/{obj_XXXXXX.ply, models_info.json}
     OUT/{train_pbr,test}/SCENE/{rgb,depth,mask,mask_visib}/, scene_camera.json, scene_gt.json,
                                scene_gt_info.json
+      (25 images per scene; as in BOP, train_pbr scenes are numbered from 0 and test
+      scenes from 1)
     OUT/test_targets_bop19.json, OUT/camera.json
     OUT/parts.json   (built-in objects only: the parts-file entry of the mixture object)
 
@@ -455,15 +457,18 @@ def _ray_lengths(K: np.ndarray, width: int, height: int) -> np.ndarray:
 
 def _write_split(root: Path, split: str, split_index: int, n_images: int, renderer: Renderer,
                  obj_ids: Sequence[int], models: dict[int, bop.ObjectModel], colours: dict,
-                 K: np.ndarray, width: int, height: int, seed: int) -> list[dict]:
-    """Write ``n_images`` images of one split; returns its test targets."""
+                 K: np.ndarray, width: int, height: int, seed: int, first_scene: int = 0) -> list[dict]:
+    """Write ``n_images`` images of one split in scenes numbered from ``first_scene``; returns
+    its test targets. Image contents depend on the image's index in the split, not on the
+    scene numbering."""
     radii = {i: float(np.linalg.norm(m.vertices.astype(np.float64), axis=1).max()) for i, m in models.items()}
     verts = {i: m.vertices.astype(np.float64) for i, m in models.items()}
     targets = []
-    for scene_id in range(-(-n_images // IMAGES_PER_SCENE)):
+    for scene_index in range(-(-n_images // IMAGES_PER_SCENE)):
+        scene_id = first_scene + scene_index
         d = root / split / f"{scene_id:06d}"
         cams, gts, infos = {}, {}, {}
-        first = scene_id * IMAGES_PER_SCENE
+        first = scene_index * IMAGES_PER_SCENE
         for im_id in range(min(IMAGES_PER_SCENE, n_images - first)):
             rng = np.random.default_rng([seed, split_index, first + im_id])
             im = render_image(renderer, rng, obj_ids, radii, colours, K, width, height)
@@ -498,8 +503,8 @@ def make_dataset(out_dir: str | os.PathLike, models_dir: str | os.PathLike | Non
 
     ``models_dir``: a BOP models folder (its PLYs and ``models_info.json`` annotations are
     copied); default: the built-in objects 1-5. ``obj_ids``: a subset (default all).
-    ``n_train``/``n_test``: images in ``train_pbr``/``test`` (25 per scene). Same arguments,
-    same bytes.
+    ``n_train``/``n_test``: images in ``train_pbr``/``test`` (25 per scene; ``train_pbr``
+    scenes numbered from 0, ``test`` scenes from 1, as in BOP). Same arguments, same bytes.
     """
     if n_train < 0 or n_test < 0:
         raise ValueError(f"image counts must be >= 0, got n_train={n_train}, n_test={n_test}")
@@ -527,7 +532,10 @@ def make_dataset(out_dir: str | os.PathLike, models_dir: str | os.PathLike | Non
         renderer.add_model(i, m.vertices, m.faces)
     colours = _object_colours(seed, ids)
     _write_split(root, "train_pbr", 0, n_train, renderer, ids, models, colours, K, width, height, seed)
-    targets = _write_split(root, "test", 1, n_test, renderer, ids, models, colours, K, width, height, seed)
+    # BOP numbers test scenes from 1 (the toolkit hard-codes e.g. T-LESS's test scene ids);
+    # train_pbr scenes from 0, as BOP's PBR splits do
+    targets = _write_split(root, "test", 1, n_test, renderer, ids, models, colours, K, width, height, seed,
+                           first_scene=1)
     bop.save_test_targets(root / "test_targets_bop19.json", targets)
     if verbose:
         dt = time.perf_counter() - t0
