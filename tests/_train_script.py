@@ -1,7 +1,9 @@
 """Subprocess entry for the train tests: trains a tiny SymNet on analytic crops.
 
 usage: python _train_script.py OUT_DIR STEPS [--resume] [--delay S] [--dump-rank-weights]
-(under torchrun for DDP). One thread per process, so runs are bit-reproducible.
+[--kill-after-step N] (under torchrun for DDP). One thread per process, so runs are
+bit-reproducible. ``--kill-after-step N``: the process SIGKILLs itself once step N is done and
+every hook has seen it -- a kill at a known instant instead of a timed one.
 """
 
 from __future__ import annotations
@@ -16,7 +18,7 @@ import torch  # noqa: E402
 from _synth_crops import BoxObject, SynthCrops  # noqa: E402
 
 from symnet.config import Config, config_from_dict  # noqa: E402
-from symnet.train import fit  # noqa: E402
+from symnet.train import Hook, fit  # noqa: E402
 
 TINY_MODEL = dict(backbone="resnet18", backbone_layers=3, input_size=64, output_size=32, bits=8,
                   decoder_channels=32, cpr_channels=32, cpr_fc=64, channels_last=False)
@@ -35,11 +37,25 @@ def tiny_data(n: int = 16, delay_s: float = 0.0):
                            objects={1: BoxObject()}, code_dir=None, scheme="symcode", bits=8)
 
 
+class KillAfterStep(Hook):
+    def __init__(self, step: int):
+        self.step = step
+
+    def after_step(self, state) -> None:
+        if state.step == self.step:
+            import os
+            import signal
+
+            os.kill(os.getpid(), signal.SIGKILL)
+
+
 def main() -> None:
     torch.set_num_threads(1)
     out, steps = Path(sys.argv[1]), int(sys.argv[2])
     delay = float(sys.argv[sys.argv.index("--delay") + 1]) if "--delay" in sys.argv else 0.0
-    res = fit(tiny_data(delay_s=delay), tiny_config(steps), out, resume="--resume" in sys.argv)
+    hooks = [KillAfterStep(int(sys.argv[sys.argv.index("--kill-after-step") + 1]))] \
+        if "--kill-after-step" in sys.argv else []
+    res = fit(tiny_data(delay_s=delay), tiny_config(steps), out, resume="--resume" in sys.argv, hooks=hooks)
     if "--dump-rank-weights" in sys.argv:
         import os
 

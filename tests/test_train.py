@@ -6,7 +6,6 @@ import os
 import signal
 import subprocess
 import sys
-import time
 from pathlib import Path
 
 import pytest
@@ -115,24 +114,9 @@ def test_batch_order_is_a_function_of_step_and_ranks_are_disjoint():
         ResumableBatchSampler(5, 8, 1, 0, seed=0)
 
 
-def test_sigkill_and_resume_reaches_the_uninterrupted_weights(tmp_path):
-    steps = 12
-    ref, killed = tmp_path / "ref", tmp_path / "killed"
-    subprocess.run([sys.executable, str(SCRIPT), str(ref), str(steps)], check=True, env=_env(),
-                   capture_output=True, timeout=300)
-    proc = subprocess.Popen([sys.executable, str(SCRIPT), str(killed), str(steps), "--delay", "0.1"],
-                            env=_env(), stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
-    marker = killed / "checkpoints" / "step_0000004.pt"
-    deadline = time.monotonic() + 240
-    while not marker.exists() and proc.poll() is None and time.monotonic() < deadline:
-        time.sleep(0.05)
-    time.sleep(0.3)  # well inside step 5 or 6: a mid-run kill
-    proc.send_signal(signal.SIGKILL)
-    proc.wait()
-    assert marker.exists() and not (killed / "checkpoints" / f"step_{steps:07d}.pt").exists()
-    assert read_checkpoint(killed / "checkpoints" / "last.pt")["step"] in (4, 8)
-    subprocess.run([sys.executable, str(SCRIPT), str(killed), str(steps), "--resume"], check=True,
-                   env=_env(), capture_output=True, timeout=300)
+def _resume_and_compare(ref: Path, killed: Path, steps: int) -> subprocess.CompletedProcess:
+    r = subprocess.run([sys.executable, str(SCRIPT), str(killed), str(steps), "--resume"], check=True,
+                       env=_env(), capture_output=True, text=True, timeout=300)
     a = read_checkpoint(ref / "checkpoints" / "last.pt")
     b = read_checkpoint(killed / "checkpoints" / "last.pt")
     assert a["step"] == b["step"] == steps
@@ -142,6 +126,74 @@ def test_sigkill_and_resume_reaches_the_uninterrupted_weights(tmp_path):
     # metrics were continued, not duplicated
     steps_logged = [int(r.split(",")[0]) for r in (killed / "metrics.csv").read_text().splitlines()[1:]]
     assert steps_logged == sorted(set(steps_logged)) and steps_logged[-1] == steps
+    return r
+
+
+@pytest.fixture(scope="module")
+def reference_run(tmp_path_factory):
+    ref = tmp_path_factory.mktemp("ref")
+    subprocess.run([sys.executable, str(SCRIPT), str(ref), "12"], check=True, env=_env(),
+                   capture_output=True, timeout=300)
+    return ref
+
+
+@pytest.mark.parametrize("kill_after", [6, 8])
+def test_sigkill_and_resume_reaches_the_uninterrupted_weights(tmp_path, reference_run, kill_after):
+    """SIGKILL mid-interval (after step 6: resume from step 4) and right after a checkpoint
+    (step 8); the kill instant is signalled by the training itself, not timed."""
+    steps, killed = 12, tmp_path / "killed"
+    p = subprocess.run([sys.executable, str(SCRIPT), str(killed), str(steps), "--kill-after-step", str(kill_after)],
+                       env=_env(), capture_output=True, timeout=300)
+    assert p.returncode == -signal.SIGKILL
+    ckpts = killed / "checkpoints"
+    assert read_checkpoint(ckpts / "last.pt")["step"] == 4 * (kill_after // 4)
+    assert not (ckpts / f"step_{steps:07d}.pt").exists()
+    _resume_and_compare(reference_run, killed, steps)
+
+
+def test_resume_after_a_kill_between_the_two_checkpoint_writes(tmp_path, reference_run):
+    """Every instant of a checkpoint is safe: a run whose last.pt is missing (or unreadable)
+    resumes from its newest readable step file and says so."""
+    steps, killed = 12, tmp_path / "killed"
+    p = subprocess.run([sys.executable, str(SCRIPT), str(killed), str(steps), "--kill-after-step", "9"],
+                       env=_env(), capture_output=True, timeout=300)
+    assert p.returncode == -signal.SIGKILL
+    ckpts = killed / "checkpoints"
+    (ckpts / "last.pt").unlink()  # the state a kill between "step file" and "last.pt" would leave
+    r = _resume_and_compare(reference_run, killed, steps)
+    assert "resuming from" in r.stderr and "step_0000008.pt" in r.stderr
+    # an unreadable newer file is reported and skipped
+    (ckpts / "step_0000016.pt").write_bytes(b"torn")
+    from symnet.train import find_resume_checkpoint
+
+    path, ckpt = find_resume_checkpoint(ckpts)
+    assert path.name == "last.pt" and ckpt["step"] == steps
+
+
+def test_resume_refuses_changed_settings_but_takes_safe_ones(tmp_path):
+    from symnet.train import resume_config
+
+    stored = tiny_config(8)
+    cfg = resume_config(stored, replace(stored, train={"max_steps": 20}), "run")
+    assert cfg.train.max_steps == 20
+    with pytest.raises(ValueError, match=r"optim.lr: 0.001 in the run, 0.01 asked.*train.seed"):
+        resume_config(stored, replace(stored, optim={"lr": 1e-2}, train={"seed": 9}), "run")
+
+
+def test_non_finite_loss_stops_with_the_step_and_term(tmp_path):
+    from symnet.train import Hook
+
+    class PoisonLr(Hook):  # an absurd LR makes the loss blow up within a few steps
+        def after_step(self, state):
+            if state.step == 2:
+                for g in state.optimizer.param_groups:
+                    g["lr"] = 1e30
+
+    cfg = tiny_config(40, ckpt_every=2)
+    with pytest.raises(FloatingPointError, match=r"step \d+: non-finite loss \(.*(nan|inf)"):
+        fit(tiny_data(8), replace(cfg, optim={"grad_clip": 0.0, "warmup_steps": 0}), tmp_path, hooks=[PoisonLr()])
+    w = read_checkpoint(tmp_path / "checkpoints" / "last.pt")["model"]
+    assert all(torch.isfinite(v).all() for v in w.values() if v.is_floating_point())
 
 
 def test_torchrun_two_processes_keep_identical_weights(tmp_path):

@@ -60,7 +60,7 @@ import torch
 
 from symnet import bop, geometry
 from symnet import labels as lbl
-from symnet.config import Config
+from symnet.config import Config, replace
 
 # --------------------------------------------------------------------------------------
 # Crops
@@ -651,5 +651,25 @@ def build_train_data(dataset_dir: str | os.PathLike, cfg: Config, *, progress: b
                      scheme=d.scheme, bits=table_bits, label_cache=cache_dir)
 
 
-__all__ = ["TrainData", "TrainDataset", "build_train_data", "build_index", "nearest_crop",
+def build_val_crops(dataset_dir: str | os.PathLike, cfg: Config, *, progress: bool = True) -> list[dict]:
+    """Fixed validation samples: ``cfg.train.val_crops`` instances of ``cfg.train.val_split`` (a
+    seeded draw without repeats; all of them when the split has fewer), each cropped at its GT
+    visible box padded by ``data.dzi_pad`` with no jitter and no augmentation, labels rendered at
+    the GT pose. Returns the sample dicts of docs/interfaces.md "A training sample"; the same
+    dataset and config give the same crops."""
+    d = cfg.data
+    vcfg = replace(cfg, data={"split": cfg.train.val_split, "dzi_scale": 0.0, "dzi_shift": 0.0,
+                              "color_aug": False, "occlusion_aug": 0.0, "background_aug": False,
+                              "label_source": "auto" if d.label_source == "cache" else d.label_source,
+                              "pre_render": 0})
+    data = build_train_data(dataset_dir, vcfg, progress=progress)
+    n = min(int(cfg.train.val_crops), len(data.dataset.index))
+    if n < 1:
+        raise ValueError(f"train.val_crops must be >= 1, got {cfg.train.val_crops}")
+    data.dataset.pre_render(n, workers=int(d.num_workers) if d.num_workers > 0 else min(2, os.cpu_count() or 1),
+                            progress=progress)
+    return [data.dataset[i] for i in range(n)]
+
+
+__all__ = ["TrainData", "TrainDataset", "build_train_data", "build_val_crops", "build_index", "nearest_crop",
            "color_augment", "procedural_background"]

@@ -35,7 +35,7 @@ import os
 import random
 import sys
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
@@ -253,12 +253,21 @@ def _to_device(batch: dict, device: torch.device) -> dict:
     return {k: v.to(device, non_blocking=True) if torch.is_tensor(v) else v for k, v in batch.items()}
 
 
+def metric_fields(bits: int) -> tuple[str, ...]:
+    """Columns of ``metrics.csv`` for ``bits`` code bits (validation columns empty on rows
+    without validation)."""
+    bit_cols = [f"bit_err_{i + 1}" for i in range(int(bits))]
+    val = ["amodal_iou", "visib_iou", *bit_cols, "rot_err_med_deg", "adds_recall", "adds_recall_none",
+           "adds_recall_discrete", "adds_recall_continuous"]
+    return ("step", "epoch", *METRIC_KEYS, "train_amodal_iou", *(f"train_{c}" for c in bit_cols), "lr",
+            "samples_per_s", "elapsed_s", *(f"val_{c}" for c in val))
+
+
 class _Metrics:
     """Rank-0 metrics: CSV rows (and TensorBoard scalars when asked and available)."""
 
-    FIELDS = ("step", "epoch", *METRIC_KEYS, "lr", "samples_per_s", "elapsed_s")
-
-    def __init__(self, run_dir: Path, start_step: int, tensorboard: bool):
+    def __init__(self, run_dir: Path, start_step: int, tensorboard: bool, bits: int):
+        self.FIELDS = metric_fields(bits)
         self.path = run_dir / "metrics.csv"
         rows = []
         if start_step > 0 and self.path.is_file():  # resume: keep the rows up to the checkpoint
@@ -284,8 +293,9 @@ class _Metrics:
         self.writer.writerow({k: row.get(k, "") for k in self.FIELDS})
         self.file.flush()
         if self.tb is not None:
-            for k in (*METRIC_KEYS, "lr", "samples_per_s"):
-                self.tb.add_scalar(k, row[k], row["step"])
+            for k in self.FIELDS[2:]:
+                if isinstance(row.get(k), float):
+                    self.tb.add_scalar(k, row[k], row["step"])
 
     def close(self) -> None:
         self.file.close()
@@ -294,7 +304,8 @@ class _Metrics:
 
 
 # --------------------------------------------------------------------------------------
-# The loop
+# The loop (a short loop; checkpoints, metrics, validation, time budget and the non-finite
+# guard are hooks, detectron2-style)
 
 
 @dataclass
@@ -303,6 +314,302 @@ class FitResult:
     step: int
     model: torch.nn.Module  # the bare SymNet (not the DDP / compiled wrapper)
     stopped_on_time: bool = False
+
+
+@dataclass
+class LoopState:
+    """What hooks see: the run's objects and the last step's data.
+
+    ``losses``: detached loss terms of the last step (scalars); ``out`` / ``batch``: that step's
+    model output and batch; ``extra``: values hooks add to the next metrics row (validation);
+    ``stop``: set by a hook to end the run after this step (its reason)."""
+
+    cfg: Config
+    model: SymNet
+    optimizer: torch.optim.Optimizer
+    scheduler: Any
+    scaler: Any
+    dinfo: DistInfo
+    device: torch.device
+    run_dir: Path
+    payload_extra: dict
+    total: int
+    start: int
+    steps_per_epoch: int
+    step: int = 0
+    losses: dict | None = None
+    out: dict | None = None
+    batch: dict | None = None
+    extra: dict = field(default_factory=dict)
+    stop: str | None = None
+
+    def payload(self) -> dict[str, Any]:
+        """The checkpoint dict (module docstring) at the current step."""
+        return {"model": self.model.state_dict(), "optimizer": self.optimizer.state_dict(),
+                "scheduler": self.scheduler.state_dict(), "scaler": self.scaler.state_dict(),
+                "step": self.step, "rng": _rng_state(), "config": self.cfg.to_dict(), **self.payload_extra}
+
+
+class Hook:
+    """Called by :func:`fit` in list order: ``before_train`` once, ``after_loss`` before each
+    backward pass, ``after_step`` after each optimiser step, ``after_train`` once (also after a
+    hook stopped the run). Every method may read and change the :class:`LoopState`."""
+
+    def before_train(self, state: LoopState) -> None: ...
+    def after_loss(self, state: LoopState) -> None: ...
+    def after_step(self, state: LoopState) -> None: ...
+    def after_train(self, state: LoopState) -> None: ...
+
+
+class NonFiniteGuard(Hook):
+    """Stops training at the first non-finite loss term, before the step can spoil the weights
+    (so no checkpoint ever holds them)."""
+
+    def after_loss(self, state: LoopState) -> None:
+        vals = torch.stack([state.losses[k].detach().float() for k in METRIC_KEYS])
+        if not bool(torch.isfinite(vals).all()):
+            bad = [f"{k}={v:g}" for k, v in zip(METRIC_KEYS, vals.tolist()) if not math.isfinite(v)]
+            raise FloatingPointError(f"step {state.step + 1}: non-finite loss ({', '.join(bad)}); the weights of "
+                                     f"step {state.step} are kept in the checkpoints (lower optim.lr or check the data)")
+
+
+class CheckpointHook(Hook):
+    """``last.pt`` and ``step_XXXXXXX.pt`` every ``every`` steps and at the end (rank 0).
+
+    ``last.pt`` is written first: a kill between the two writes leaves ``last.pt`` at the new
+    step, and :func:`find_resume_checkpoint` also takes a newer step file when ``last.pt`` is
+    missing or unreadable -- every instant leaves a resumable run."""
+
+    def __init__(self, ckpt_dir: Path, every: int):
+        self.dir, self.every = Path(ckpt_dir), max(1, int(every))
+
+    def save(self, state: LoopState) -> None:
+        if not state.dinfo.main:
+            return
+        self.dir.mkdir(parents=True, exist_ok=True)
+        buf = io.BytesIO()
+        torch.save(state.payload(), buf)
+        atomic_write_bytes(self.dir / "last.pt", buf.getvalue())
+        atomic_write_bytes(self.dir / f"step_{state.step:07d}.pt", buf.getvalue())
+
+    def after_step(self, state: LoopState) -> None:
+        if state.step % self.every == 0 and state.step < state.total:
+            self.save(state)
+
+    def after_train(self, state: LoopState) -> None:
+        self.save(state)
+
+
+class TimeBudgetHook(Hook):
+    """Stops after ``max_minutes`` of wall time (all ranks decide together)."""
+
+    def __init__(self, max_minutes: float):
+        self.max_s = 60.0 * float(max_minutes)
+
+    def before_train(self, state: LoopState) -> None:
+        self.t0 = time.monotonic()
+
+    def after_step(self, state: LoopState) -> None:
+        flag = torch.tensor([float(time.monotonic() - self.t0 > self.max_s)], device=state.device)
+        if state.dinfo.world > 1:
+            dist.all_reduce(flag, op=dist.ReduceOp.MAX)
+        if flag.item() > 0:
+            state.stop = f"stopped on train.max_minutes={state.cfg.train.max_minutes} at step {state.step}/{state.total}"
+
+
+def batch_bit_errors(code_logits: torch.Tensor, code_bits: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
+    """(d,) fraction of wrong bits inside ``mask``, pooled over the batch.
+
+    code_logits, code_bits (B,d,H,W); mask (B,H,W) or (B,1,H,W) in {0,1}."""
+    m = mask.reshape(mask.shape[0], 1, *mask.shape[-2:]).float()
+    wrong = ((code_logits > 0).float() != code_bits.float()).float() * m
+    return wrong.sum(dim=(0, 2, 3)) / m.sum().clamp_min(1.0)
+
+
+def mask_iou(logits: torch.Tensor, target: torch.Tensor) -> torch.Tensor:
+    """(B,) IoU of ``logits > 0`` with a {0,1} target; logits (B,1,H,W), target (B,H,W)."""
+    p = (logits[:, 0] > 0)
+    t = target > 0.5
+    inter = (p & t).flatten(1).sum(1).float()
+    union = (p | t).flatten(1).sum(1).float()
+    return inter / union.clamp_min(1.0)
+
+
+class MetricsHook(Hook):
+    """Rank 0: a ``metrics.csv`` row every ``every`` steps (mean loss terms, training-batch
+    amodal IoU and per-bit errors in the GT amodal mask, lr, samples/s) and whenever a hook put
+    values into ``state.extra`` (validation); TensorBoard scalars too when asked; progress bar."""
+
+    def __init__(self, run_dir: Path, every: int, bits: int, tensorboard: bool):
+        self.run_dir, self.every, self.bits, self.tensorboard = run_dir, max(1, int(every)), int(bits), tensorboard
+
+    def before_train(self, state: LoopState) -> None:
+        self.acc = torch.zeros(len(METRIC_KEYS) + 1 + self.bits, device=state.device)
+        self.n, self.t_log, self.t0 = 0, time.monotonic(), time.monotonic()
+        self.metrics = _Metrics(self.run_dir, state.start, self.tensorboard, self.bits) if state.dinfo.main else None
+        self.bar = None
+        if state.dinfo.main:
+            from tqdm import tqdm
+
+            self.bar = tqdm(total=state.total, initial=state.start, desc="train", unit="step",
+                            dynamic_ncols=True, mininterval=1.0)
+
+    def after_step(self, state: LoopState) -> None:
+        out, b = state.out, state.batch
+        with torch.no_grad():
+            iou = mask_iou(out["mask_amodal_logits"], b["mask_amodal"]).mean()
+            errs = batch_bit_errors(out["code_logits"], b["code_bits"], b["mask_amodal"])
+        self.acc += torch.cat([torch.stack([state.losses[k].detach().float() for k in METRIC_KEYS]),
+                               iou.reshape(1), errs.float()])
+        self.n += 1
+        if self.bar is not None:
+            self.bar.update(1)
+        if state.step % self.every == 0 or state.step == state.total or state.extra:
+            self.flush(state)
+
+    def flush(self, state: LoopState) -> None:
+        vals = self.acc / max(self.n, 1)
+        if state.dinfo.world > 1:
+            dist.all_reduce(vals)
+            vals /= state.dinfo.world
+        now = time.monotonic()
+        sps = self.n * int(state.cfg.train.batch_size) * state.dinfo.world / max(now - self.t_log, 1e-9)
+        if state.dinfo.main and self.n > 0:
+            v = vals.tolist()
+            row = {"step": state.step, "epoch": (state.step - 1) // state.steps_per_epoch,
+                   **dict(zip(METRIC_KEYS, v)), "train_amodal_iou": v[len(METRIC_KEYS)],
+                   **{f"train_bit_err_{i + 1}": e for i, e in enumerate(v[len(METRIC_KEYS) + 1:])},
+                   "lr": state.scheduler.get_last_lr()[0], "samples_per_s": round(sps, 2),
+                   "elapsed_s": round(now - self.t0, 1), **state.extra}
+            self.metrics.write(row)
+            post = {"loss": f"{row['loss']:.4f}", "bit1": f"{row['train_bit_err_1']:.2f}"}
+            if "val_bit_err_1" in state.extra:
+                post["val_bit1"] = f"{state.extra['val_bit_err_1']:.2f}"
+            self.bar.set_postfix(**post, sps=f"{sps:.1f}")
+        state.extra = {}
+        self.acc.zero_()
+        self.t_log, self.n = now, 0
+
+    def after_train(self, state: LoopState) -> None:
+        if self.n > 0 or state.extra:
+            self.flush(state)
+        if self.bar is not None:
+            self.bar.close()
+        if self.metrics is not None:
+            self.metrics.close()
+
+
+class ValidationHook(Hook):
+    """Every ``every`` steps and at the end: :func:`validate` on fixed crops (rank 0); the
+    figures go into ``state.extra`` (so into ``metrics.csv``) with the prefix ``val_``."""
+
+    def __init__(self, crops, objects: dict, obj_ids: list[int], every: int, batch_size: int):
+        self.crops, self.objects, self.obj_ids = crops, objects, obj_ids
+        self.every, self.batch_size = max(1, int(every)), int(batch_size)
+        self.done_at = -1
+
+    def run(self, state: LoopState) -> None:
+        if state.dinfo.main and self.done_at != state.step:
+            res = validate(state.model, self.crops, self.objects, self.obj_ids, self.batch_size, state.device)
+            state.extra.update({f"val_{k}": v for k, v in res.items()})
+            self.done_at = state.step
+
+    def after_step(self, state: LoopState) -> None:
+        if state.step % self.every == 0 or state.step == state.total:
+            self.run(state)
+
+    def after_train(self, state: LoopState) -> None:
+        self.run(state)
+
+
+def validate(model: SymNet, crops: list[dict], objects: dict, obj_ids: list[int], batch_size: int = 64,
+             device: torch.device | str = "cpu") -> dict[str, float]:
+    """Masks, codes and poses of ``model`` on fixed crops (sample dicts of docs/interfaces.md).
+
+    Returns ``amodal_iou``, ``visib_iou`` (mean per crop), ``bit_err_i`` (i = 1..d: fraction of
+    wrong bits inside the GT amodal mask, pooled), ``rot_err_med_deg`` (median over crops of the
+    angle to the closest symmetric GT rotation; continuous symmetries at 1 degree) and
+    ``adds_recall`` (ADD(-S) < 0.1 d: ADD-S for symmetric objects, ADD otherwise, the functions of
+    :mod:`symnet.eval`), plus ``adds_recall_<type>`` per symmetry type present.
+    """
+    from symnet.eval import add, adi
+
+    was_training = model.training
+    model.eval()
+    ious_a, ious_v, rot_err, ok, types = [], [], [], [], []
+    wrong = None
+    n_in = 0.0
+    with torch.no_grad():
+        for i in range(0, len(crops), batch_size):
+            b = _to_device(torch.utils.data.default_collate(crops[i:i + batch_size]), torch.device(device))
+            out = model(b["image"], b["obj_index"], b["box_center"], b["box_size"], b["K"])
+            ious_a.append(mask_iou(out["mask_amodal_logits"], b["mask_amodal"]).cpu())
+            ious_v.append(mask_iou(out["mask_visib_logits"], b["mask_visib"]).cpu())
+            m = b["mask_amodal"][:, None].float()
+            w = (((out["code_logits"] > 0).float() != b["code_bits"]).float() * m).sum(dim=(0, 2, 3)).cpu()
+            wrong = w if wrong is None else wrong + w
+            n_in += float(m.sum())
+            R_p, t_p = out["R"].double().cpu().numpy(), out["t_mm"].double().cpu().numpy()
+            for j in range(len(R_p)):
+                obj = objects[obj_ids[int(b["obj_index"][j])]]
+                R_g, t_g = b["R"][j].double().cpu().numpy(), b["t_mm"][j].double().cpu().numpy()
+                sym_R, _ = obj.sym_transforms(math.radians(1.0))
+                rot_err.append(float(np.min(_angles_deg(R_p[j], R_g @ sym_R))))
+                sym = obj.symmetry_type != "none"
+                e = (adi if sym else add)(R_p[j], t_p[j], R_g, t_g, obj.vertices)
+                ok.append(e < 0.1 * obj.diameter)
+                types.append(obj.symmetry_type)
+    model.train(was_training)
+    res = {"amodal_iou": float(torch.cat(ious_a).mean()), "visib_iou": float(torch.cat(ious_v).mean()),
+           **{f"bit_err_{k + 1}": float(v) / max(n_in, 1.0) for k, v in enumerate(wrong.tolist())},
+           "rot_err_med_deg": float(np.median(rot_err)), "adds_recall": float(np.mean(ok))}
+    ok_a, types_a = np.asarray(ok), np.asarray(types)
+    for t in ("none", "discrete", "continuous"):
+        if (types_a == t).any():
+            res[f"adds_recall_{t}"] = float(ok_a[types_a == t].mean())
+    return res
+
+
+def _angles_deg(R: np.ndarray, Rs: np.ndarray) -> np.ndarray:
+    """Angles (deg) between R (3,3) and each of Rs (K,3,3)."""
+    tr = np.einsum("ij,kij->k", R, Rs)
+    return np.degrees(np.arccos(np.clip((tr - 1.0) / 2.0, -1.0, 1.0)))
+
+
+def find_resume_checkpoint(ckpt_dir: str | os.PathLike) -> tuple[Path, dict[str, Any]] | None:
+    """The newest readable checkpoint of a run: ``(path, raw dict)``, or None when there is none.
+
+    Candidates are ``last.pt`` and every ``step_XXXXXXX.pt``, newest step first; an unreadable
+    one is reported on stderr and skipped, so a run killed at any instant resumes from the last
+    step that reached the disk."""
+    ckpt_dir = Path(ckpt_dir)
+    if not ckpt_dir.is_dir():
+        return None
+    last = ckpt_dir / "last.pt"
+    found = []
+    last_ckpt = None
+    if last.is_file():
+        try:
+            last_ckpt = read_checkpoint(last, "cpu")
+            found.append((int(last_ckpt["step"]), 1, last))
+        except ValueError as e:
+            print(f"--resume: skipping {last}: {e}", file=sys.stderr)
+    for p in ckpt_dir.glob("step_*.pt"):
+        tail = p.stem[len("step_"):]
+        if tail.isdigit():
+            found.append((int(tail), 0, p))
+    for _step, _, path in sorted(found, reverse=True):
+        if path == last:
+            return path, last_ckpt
+        try:
+            ckpt = read_checkpoint(path, "cpu")
+        except ValueError as e:
+            print(f"--resume: skipping {path}: {e}", file=sys.stderr)
+            continue
+        print(f"--resume: {last} is {'older' if last_ckpt is not None else 'missing or unreadable'}; "
+              f"resuming from {path}", file=sys.stderr)
+        return path, ckpt
+    return None
 
 
 def _resolve_config(config: str | os.PathLike | Config | None, overrides: list[str] | None) -> Config:
@@ -315,27 +622,10 @@ def _resolve_config(config: str | os.PathLike | Config | None, overrides: list[s
     return load_config(config, overrides)
 
 
-def fit(data, cfg: Config, out_dir: str | os.PathLike, resume: bool = False) -> FitResult:
-    """Train on ``data`` (a ``symnet.data.TrainData``-like object: ``.dataset``, ``.obj_ids``,
-    ``.objects``, ``.code_dir``, optional ``.scheme`` / ``.bits``) into ``out_dir``.
-
-    ``resume``: continue from ``out_dir/checkpoints/last.pt`` (the caller passes the config that
-    checkpoint holds; :func:`train` does).
-    """
-    dinfo, device = _init_distributed(cfg.train.device)
-    run_dir = Path(out_dir)
-    ckpt_dir = run_dir / "checkpoints"
-    last = ckpt_dir / "last.pt"
-    ckpt = read_checkpoint(last, "cpu") if resume and last.is_file() else None
-    if dinfo.main:
-        run_dir.mkdir(parents=True, exist_ok=True)
-        if ckpt is None:
-            with atomic_write(run_dir / "config.yaml") as f:
-                f.write(cfg.to_yaml())
-
+def _build_state(data, cfg: Config, run_dir: Path, dinfo: DistInfo, device: torch.device,
+                 ckpt: dict | None, steps_per_epoch: int) -> tuple[LoopState, Any]:
+    """Model, loss, optimiser, schedule and scaler, restored from ``ckpt`` when given."""
     obj_ids = [int(i) for i in data.obj_ids]
-    if ckpt is not None and [int(i) for i in ckpt["obj_ids"]] != obj_ids:
-        raise ValueError(f"{last}: trained for objects {ckpt['obj_ids']} but the data has {obj_ids}")
     seed = int(cfg.train.seed)
     torch.manual_seed(seed)
     np.random.seed(seed % 2**32)
@@ -347,9 +637,7 @@ def fit(data, cfg: Config, out_dir: str | os.PathLike, resume: bool = False) -> 
     scheduler = torch.optim.lr_scheduler.LambdaLR(
         optimizer, lr_lambda_factory(int(cfg.optim.warmup_steps), total, cfg.optim.schedule))
     cuda = device.type == "cuda"
-    amp_dtype = {"bf16": torch.bfloat16, "fp16": torch.float16}.get(cfg.train.precision) if cuda else None
     scaler = torch.amp.GradScaler("cuda", enabled=cuda and cfg.train.precision == "fp16")
-
     start = 0
     if ckpt is not None:
         model.load_state_dict(ckpt["model"])
@@ -359,146 +647,190 @@ def fit(data, cfg: Config, out_dir: str | os.PathLike, resume: bool = False) -> 
             scaler.load_state_dict(ckpt["scaler"])
         start = int(ckpt["step"])
         _set_rng_state(ckpt["rng"])
-        if dinfo.main:
-            print(f"resuming {run_dir} at step {start}", file=sys.stderr)
-    elif resume and dinfo.main:
-        print(f"--resume: no checkpoint in {ckpt_dir}, starting from step 0", file=sys.stderr)
+    extra = {"obj_ids": obj_ids, "scheme": str(getattr(data, "scheme", cfg.data.scheme)),
+             "bits": int(getattr(data, "bits", cfg.model.bits)),
+             "code_dir": str(data.code_dir) if data.code_dir is not None else None}
+    state = LoopState(cfg=cfg, model=model, optimizer=optimizer, scheduler=scheduler, scaler=scaler, dinfo=dinfo,
+                      device=device, run_dir=run_dir, payload_extra=extra, total=total, start=start,
+                      steps_per_epoch=steps_per_epoch, step=start)
+    return state, loss_fn
 
-    net: torch.nn.Module = model
+
+def default_hooks(cfg: Config, run_dir: Path, val_crops: list | None = None, data=None) -> list[Hook]:
+    """The hooks of a run from its config: non-finite guard, validation (when ``val_crops``),
+    metrics, time budget, checkpoints -- in that order (validation feeds the metrics row; the
+    checkpoint comes last so that it holds the step every other hook has seen)."""
+    hooks: list[Hook] = [NonFiniteGuard()]
+    if val_crops:
+        hooks.append(ValidationHook(val_crops, data.objects, [int(i) for i in data.obj_ids],
+                                    cfg.train.val_every, max(int(cfg.train.batch_size), 32)))
+    hooks.append(MetricsHook(run_dir, cfg.train.log_every, cfg.model.bits, cfg.train.metrics == "tensorboard"))
+    if cfg.train.max_minutes is not None:
+        hooks.append(TimeBudgetHook(cfg.train.max_minutes))
+    hooks.append(CheckpointHook(run_dir / "checkpoints", cfg.train.ckpt_every))
+    return hooks
+
+
+def fit(data, cfg: Config, out_dir: str | os.PathLike, resume: bool = False, *,
+        val_crops: list | None = None, hooks: list[Hook] | None = None) -> FitResult:
+    """Train on ``data`` (a ``symnet.data.TrainData``-like object: ``.dataset``, ``.obj_ids``,
+    ``.objects``, ``.code_dir``, optional ``.scheme`` / ``.bits``) into ``out_dir``.
+
+    ``resume``: continue from the newest readable checkpoint of ``out_dir/checkpoints`` (the
+    caller passes the config it holds; :func:`train` does). ``val_crops``: fixed validation
+    samples (:func:`symnet.data.build_val_crops`), evaluated every ``train.val_every`` steps.
+    ``hooks``: extra :class:`Hook` objects, run after the default ones.
+    """
+    dinfo, device = _init_distributed(cfg.train.device)
+    run_dir = Path(out_dir)
+    found = find_resume_checkpoint(run_dir / "checkpoints") if resume else None
+    ckpt = found[1] if found else None
+    if dinfo.main:
+        run_dir.mkdir(parents=True, exist_ok=True)
+        if ckpt is None:
+            with atomic_write(run_dir / "config.yaml") as f:
+                f.write(cfg.to_yaml())
+    obj_ids = [int(i) for i in data.obj_ids]
+    if ckpt is not None and [int(i) for i in ckpt["obj_ids"]] != obj_ids:
+        raise ValueError(f"{found[0]}: trained for objects {ckpt['obj_ids']} but the data has {obj_ids}")
+    seed = int(cfg.train.seed)
+    dataset = SeededSamples(data.dataset, seed)
+    sampler = ResumableBatchSampler(len(dataset), int(cfg.train.batch_size), dinfo.world, dinfo.rank, seed,
+                                    int(ckpt["step"]) if ckpt is not None else 0)
+    state, loss_fn = _build_state(data, cfg, run_dir, dinfo, device, ckpt, sampler.steps_per_epoch)
+    if dinfo.main:
+        if ckpt is not None:
+            print(f"resuming {run_dir} at step {state.start} ({found[0].name})", file=sys.stderr)
+        elif resume:
+            print(f"--resume: no checkpoint in {run_dir / 'checkpoints'}, starting from step 0", file=sys.stderr)
+    cuda = device.type == "cuda"
+    net: torch.nn.Module = state.model
     if dinfo.world > 1:
-        net = torch.nn.parallel.DistributedDataParallel(model, device_ids=[device.index] if cuda else None)
+        net = torch.nn.parallel.DistributedDataParallel(state.model, device_ids=[device.index] if cuda else None)
     if cfg.train.compile and cuda:
         net = torch.compile(net)
-
-    dataset = SeededSamples(data.dataset, seed)
-    sampler = ResumableBatchSampler(len(dataset), int(cfg.train.batch_size), dinfo.world, dinfo.rank, seed, start)
+    amp_dtype = {"bf16": torch.bfloat16, "fp16": torch.float16}.get(cfg.train.precision) if cuda else None
     loader = torch.utils.data.DataLoader(dataset, batch_sampler=sampler, num_workers=int(cfg.data.num_workers),
                                          pin_memory=cuda, persistent_workers=False)
-
-    def payload(step: int) -> dict[str, Any]:
-        return {"model": model.state_dict(), "optimizer": optimizer.state_dict(),
-                "scheduler": scheduler.state_dict(), "scaler": scaler.state_dict(), "step": step,
-                "rng": _rng_state(), "config": cfg.to_dict(), "obj_ids": obj_ids,
-                "scheme": str(getattr(data, "scheme", cfg.data.scheme)),
-                "bits": int(getattr(data, "bits", cfg.model.bits)),
-                "code_dir": str(data.code_dir) if data.code_dir is not None else None}
-
-    def checkpoint(step: int) -> None:
-        if dinfo.main:
-            ckpt_dir.mkdir(parents=True, exist_ok=True)
-            buf = io.BytesIO()
-            torch.save(payload(step), buf)
-            atomic_write_bytes(ckpt_dir / f"step_{step:07d}.pt", buf.getvalue())
-            atomic_write_bytes(last, buf.getvalue())
-
-    metrics = _Metrics(run_dir, start, cfg.train.metrics == "tensorboard") if dinfo.main else None
-    bar = None
-    if dinfo.main:
-        from tqdm import tqdm
-
-        bar = tqdm(total=total, initial=start, desc="train", unit="step", dynamic_ncols=True, mininterval=1.0)
-
-    t_start = time.monotonic()
-    t_log, n_log = t_start, 0
-    acc = torch.zeros(len(METRIC_KEYS), device=device)
-    step, stopped = start, False
-    log_every, ckpt_every = max(1, int(cfg.train.log_every)), max(1, int(cfg.train.ckpt_every))
-    max_s = None if cfg.train.max_minutes is None else 60.0 * float(cfg.train.max_minutes)
-    model.train()
+    all_hooks = default_hooks(cfg, run_dir, val_crops, data) + list(hooks or [])
+    for h in all_hooks:
+        h.before_train(state)
+    state.model.train()
     it = iter(loader)
-    while step < total:
-        batch = _to_device(next(it), device)
+    while state.step < state.total and state.stop is None:
+        state.batch = b = _to_device(next(it), device)
         with torch.autocast(device_type=device.type, dtype=amp_dtype, enabled=amp_dtype is not None):
-            out = net(batch["image"], batch["obj_index"], batch["box_center"], batch["box_size"], batch["K"])
-        losses = loss_fn(out, batch)
-        optimizer.zero_grad(set_to_none=True)
-        scaler.scale(losses["loss"]).backward()
+            state.out = net(b["image"], b["obj_index"], b["box_center"], b["box_size"], b["K"])
+        state.losses = loss_fn(state.out, b)
+        for h in all_hooks:
+            h.after_loss(state)
+        state.optimizer.zero_grad(set_to_none=True)
+        state.scaler.scale(state.losses["loss"]).backward()
         if cfg.optim.grad_clip and cfg.optim.grad_clip > 0:
-            scaler.unscale_(optimizer)
-            torch.nn.utils.clip_grad_norm_(model.parameters(), cfg.optim.grad_clip)
-        scaler.step(optimizer)
-        scaler.update()
-        scheduler.step()
-        step += 1
-        acc += torch.stack([losses[k].detach().float() for k in METRIC_KEYS])
-        n_log += 1
-
-        if bar is not None:
-            bar.update(1)
-        if step % log_every == 0 or step == total:
-            vals = acc / n_log
-            if dinfo.world > 1:
-                dist.all_reduce(vals)
-                vals /= dinfo.world
-            now = time.monotonic()
-            sps = n_log * int(cfg.train.batch_size) * dinfo.world / max(now - t_log, 1e-9)
-            if dinfo.main:
-                row = {"step": step, "epoch": (step - 1) // sampler.steps_per_epoch,
-                       **{k: float(v) for k, v in zip(METRIC_KEYS, vals.tolist())},
-                       "lr": scheduler.get_last_lr()[0], "samples_per_s": round(sps, 2),
-                       "elapsed_s": round(now - t_start, 1)}
-                metrics.write(row)
-                bar.set_postfix(loss=f"{row['loss']:.4f}", sps=f"{sps:.1f}")
-            acc.zero_()
-            t_log, n_log = now, 0
-        if step % ckpt_every == 0 and step < total:
-            checkpoint(step)
-        if max_s is not None:
-            flag = torch.tensor([float(time.monotonic() - t_start > max_s)], device=device)
-            if dinfo.world > 1:
-                dist.all_reduce(flag, op=dist.ReduceOp.MAX)
-            if flag.item() > 0:
-                stopped = True
-                break
-    checkpoint(step)
-    if bar is not None:
-        bar.close()
-        if stopped:
-            print(f"stopped on train.max_minutes={cfg.train.max_minutes} at step {step}/{total}", file=sys.stderr)
-    if metrics is not None:
-        metrics.close()
+            state.scaler.unscale_(state.optimizer)
+            torch.nn.utils.clip_grad_norm_(state.model.parameters(), cfg.optim.grad_clip)
+        state.scaler.step(state.optimizer)
+        state.scaler.update()
+        state.scheduler.step()
+        state.step += 1
+        for h in all_hooks:
+            h.after_step(state)
+    for h in all_hooks:
+        h.after_train(state)
+    if state.stop and dinfo.main:
+        print(state.stop, file=sys.stderr)
     del it
     if dinfo.world > 1:
         # parameters are identical by construction (DDP averages gradients); BN running stats
         # are per rank between DDP's start-of-forward broadcasts: hand back rank 0's everywhere
-        for buf in model.buffers():
+        for buf in state.model.buffers():
             dist.broadcast(buf, 0)
         dist.barrier()
-    return FitResult(run_dir=run_dir, step=step, model=model, stopped_on_time=stopped)
+    return FitResult(run_dir=run_dir, step=state.step, model=state.model, stopped_on_time=state.stop is not None)
 
 
-def train(dataset_dir: str | os.PathLike, config: str | os.PathLike | Config | None = "cpu_small",
+# settings a resumed run may change: they alter neither the weights' history nor the data order
+RESUME_SAFE_KEYS = frozenset({"train.max_steps", "train.max_minutes", "train.log_every", "train.ckpt_every",
+                              "train.val_every", "train.metrics", "data.num_workers"})
+
+
+def _flat(d: dict, prefix: str = "") -> dict[str, Any]:
+    out = {}
+    for k, v in d.items():
+        if isinstance(v, dict):
+            out.update(_flat(v, f"{prefix}{k}."))
+        else:
+            out[f"{prefix}{k}"] = v
+    return out
+
+
+def resume_config(stored: Config, requested: Config, where: str) -> Config:
+    """The config of a resumed run: the stored one with the requested values of
+    :data:`RESUME_SAFE_KEYS`; any other difference is a ValueError listing the keys."""
+    a, b = _flat(stored.to_dict()), _flat(requested.to_dict())
+    unsafe = sorted(k for k in a if a[k] != b.get(k) and k not in RESUME_SAFE_KEYS)
+    if unsafe:
+        diffs = ", ".join(f"{k}: {a[k]!r} in the run, {b.get(k)!r} asked" for k in unsafe)
+        raise ValueError(f"{where}: --resume continues the stored config; these settings differ ({diffs}). "
+                         f"Drop them, or start a new run with another --out. Only "
+                         f"{', '.join(sorted(RESUME_SAFE_KEYS))} may change on resume")
+    from symnet.config import config_from_dict as _from
+
+    merged = stored.to_dict()
+    for k in RESUME_SAFE_KEYS:
+        sec, key = k.split(".")
+        merged[sec][key] = requested.to_dict()[sec][key]
+    return _from(merged, source=where)
+
+
+def train(dataset_dir: str | os.PathLike, config: str | os.PathLike | Config | None = None,
           out_dir: str | os.PathLike = "runs/symnet", max_steps: int | None = None, seed: int | None = None,
           resume: bool = False, overrides: list[str] | None = None) -> Path:
     """Train SymNet on a BOP dataset (see the module docstring); returns the run folder.
 
-    ``config``: a YAML path, a shipped name (``cpu_small``, ``tless_pbr``) or a Config;
-    ``overrides``: ``section.key=value`` strings; ``max_steps`` / ``seed`` override
-    ``train.max_steps`` / ``train.seed``. With ``resume`` and a ``last.pt`` in
-    ``out_dir/checkpoints`` the stored config is used (``max_steps`` may still extend it).
+    ``config``: a YAML path, a shipped name (``cpu_small``, ``tless_pbr``) or a Config (None:
+    ``cpu_small``, or on resume the stored one); ``overrides``: ``section.key=value`` strings;
+    ``max_steps`` / ``seed`` override ``train.max_steps`` / ``train.seed``. With ``resume`` and a
+    checkpoint in ``out_dir/checkpoints`` the stored config is used: only
+    :data:`RESUME_SAFE_KEYS` may differ (e.g. ``max_steps`` extends the run), anything else asked
+    is an error naming the keys. With ``train.val_every > 0`` the run validates on fixed crops
+    of ``train.val_split`` (:func:`symnet.data.build_val_crops`).
     """
-    from symnet.data import build_train_data
+    from symnet.data import build_train_data, build_val_crops
 
     out = Path(out_dir)
-    last = out / "checkpoints" / "last.pt"
-    if resume and last.is_file():
-        cfg = config_from_dict(read_checkpoint(last)["config"], source=f"{last}: config")
+    found = find_resume_checkpoint(out / "checkpoints") if resume else None
+    if found is not None:
+        where = f"{found[0]}: config"
+        stored = config_from_dict(found[1]["config"], source=where)
+        base = config_from_dict(stored.to_dict(), source=where) if config is None else config  # a copy
+        requested = _resolve_config(base, overrides)
+        if seed is not None:
+            requested.train.seed = int(seed)
+        if max_steps is not None:
+            requested.train.max_steps = int(max_steps)
+        cfg = resume_config(stored, requested, where)
     else:
-        if not resume and last.is_file():
+        if not resume and (out / "checkpoints").is_dir() and any((out / "checkpoints").glob("*.pt")):
             raise ValueError(f"{out}: the run folder already has checkpoints; pass --resume to continue it "
                              f"or choose another --out")
-        cfg = _resolve_config(config, overrides)
+        cfg = _resolve_config("cpu_small" if config is None else config, overrides)
         if seed is not None:
             cfg.train.seed = int(seed)
-    if max_steps is not None:
-        cfg.train.max_steps = int(max_steps)
+        if max_steps is not None:
+            cfg.train.max_steps = int(max_steps)
     main = int(os.environ.get("RANK", "0")) == 0
     data = build_train_data(dataset_dir, cfg, progress=main)
-    res = fit(data, cfg, out, resume=resume)
+    val = None
+    if cfg.train.val_every > 0 and main:
+        val = build_val_crops(dataset_dir, cfg, progress=main)
+    res = fit(data, cfg, out, resume=resume, val_crops=val)
     if dist.is_initialized():
         dist.destroy_process_group()
     return res.run_dir
 
 
 __all__ = ["train", "fit", "load_checkpoint", "read_checkpoint", "save_checkpoint", "FitResult",
-           "ResumableBatchSampler", "SeededSamples", "lr_lambda_factory"]
+           "ResumableBatchSampler", "SeededSamples", "lr_lambda_factory", "Hook", "LoopState", "CheckpointHook",
+           "MetricsHook", "ValidationHook", "TimeBudgetHook", "NonFiniteGuard", "validate", "default_hooks",
+           "find_resume_checkpoint", "resume_config", "RESUME_SAFE_KEYS", "metric_fields"]
