@@ -70,7 +70,7 @@ class LossConfig:
 
 @dataclass
 class OptimConfig:
-    optimizer: str = "adamw"
+    optimizer: str = "adamw"  # adamw | adam | sgd
     lr: float = 1e-4
     weight_decay: float = 0.0
     warmup_steps: int = 100
@@ -88,7 +88,7 @@ class TrainRunConfig:
     seed: int = 0
     precision: str = "fp32"  # fp32 | bf16 | fp16 (CUDA)
     compile: bool = False  # torch.compile on CUDA
-    device: str = "auto"
+    device: str = "auto"  # auto (CUDA when available) | cpu | cuda | cuda:N
     metrics: str = "csv"  # csv | tensorboard
     val_every: int = 0  # >0: validate on fixed crops of val_split every this many steps (and at the end)
     val_split: str = "test"  # split of the dataset whose GT boxes give the validation crops
@@ -178,23 +178,47 @@ def config_from_dict(d: dict[str, Any], source: str = "config") -> Config:
     return cfg
 
 
+# Every enumerated option and its allowed values, checked here in one place whenever a config
+# is built (file, overrides, checkpoint, replace()): code that reads one of these fields may
+# rely on the value being one of these. (A new str field goes here or in FREE_FORM_FIELDS;
+# tests/test_config.py fails until it does.)
+CHOICES: dict[str, tuple[str, ...]] = {
+    "model.backbone": ("resnet18", "resnet34", "resnet50"),
+    "model.obj_conditioning": ("channels", "embedding"),
+    "data.scheme": ("symcode", "zebrapose"),
+    "data.label_source": ("auto", "cache", "render"),
+    "data.label_mode": ("canonical", "vertex"),
+    "loss.code_loss": ("l1", "bce"),
+    "loss.code_mask": ("amodal", "visible", "predicted"),
+    "optim.optimizer": ("adamw", "adam", "sgd"),
+    "optim.schedule": ("cosine", "constant"),
+    "train.precision": ("fp32", "bf16", "fp16"),
+    "train.metrics": ("csv", "tensorboard"),
+    "train.device": ("auto", "cpu", "cuda", "cuda:N"),  # cuda:N: N a device index
+}
+# str fields that take any value (paths, split names)
+FREE_FORM_FIELDS = ("model.pretrained_path", "data.code_dir", "data.split", "train.val_split")
+
+
+def _check_choice(source: str, key: str, value: Any) -> None:
+    allowed = CHOICES[key]
+    ok = value in allowed
+    if not ok and "cuda:N" in allowed and isinstance(value, str) and value.startswith("cuda:"):
+        ok = value[5:].isdigit()
+    if not ok:
+        raise ValueError(f"{source}: {key}={value!r} is not an allowed value; allowed: {', '.join(allowed)}")
+
+
 def validate_config(cfg: Config, source: str = "config") -> None:
+    for key in CHOICES:
+        sec, name = key.split(".")
+        _check_choice(source, key, getattr(getattr(cfg, sec), name))
     m = cfg.model
     if not 1 <= m.bits <= 20:
         raise ValueError(f"{source}: model.bits must be between 1 and 20, got {m.bits}")
-    if m.backbone not in ("resnet18", "resnet34", "resnet50"):
-        raise ValueError(f"{source}: model.backbone must be resnet18, resnet34 or resnet50, got {m.backbone!r}")
     if m.input_size % 32 or m.output_size <= 0 or m.input_size % m.output_size:
         raise ValueError(f"{source}: model.input_size must be a multiple of 32 and of model.output_size "
                          f"(got {m.input_size}, {m.output_size})")
-    if cfg.data.scheme not in ("symcode", "zebrapose"):
-        raise ValueError(f"{source}: data.scheme must be symcode or zebrapose, got {cfg.data.scheme!r}")
-    if cfg.loss.code_loss not in ("l1", "bce"):
-        raise ValueError(f"{source}: loss.code_loss must be l1 or bce, got {cfg.loss.code_loss!r}")
-    if cfg.loss.code_mask not in ("amodal", "visible", "predicted"):
-        raise ValueError(f"{source}: loss.code_mask must be amodal, visible or predicted")
-    if cfg.train.precision not in ("fp32", "bf16", "fp16"):
-        raise ValueError(f"{source}: train.precision must be fp32, bf16 or fp16")
 
 
 def apply_overrides(cfg: Config, overrides: list[str]) -> Config:
