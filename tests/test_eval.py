@@ -347,6 +347,45 @@ def test_malformed_row_names_file_and_line(bop_fixture_dir, tmp_path):
     assert main(["eval", str(bad), "--dataset", str(bop_fixture_dir / "tless")]) == 2
 
 
+def test_skip_invalid_rows_evaluates_the_rest(bop_fixture_dir, tmp_path, capsys):
+    """--skip-invalid-rows (third-party files, e.g. ZebraPoseSAT's T-LESS submission with rows
+    whose t has one value): the valid rows score exactly as the file without the broken ones;
+    the skipped rows are counted and their line numbers listed in the JSON warnings and on
+    stderr. Without the flag the first one still stops the evaluation."""
+    from symnet.cli import main
+
+    lines = _results(bop_fixture_dir, "mixed").read_text().splitlines()
+    bad_lines = [4, 9, 17]
+    broken = list(lines)
+    broken[3] = broken[3].rsplit(",", 2)[0] + ",712.5,0.5"  # t with one value
+    broken[8] = ",".join(broken[8].split(",")[:4] + ["1 0 0 0 1 0 0 0"] + broken[8].split(",")[5:])  # R: 8
+    broken[16] = ",".join(broken[16].split(",")[:5] + ["nan 0 700"] + broken[16].split(",")[6:])
+    bad = tmp_path / "broken_tless-test.csv"
+    bad.write_text("\n".join(broken) + "\n")
+    clean = tmp_path / "clean_tless-test.csv"
+    clean.write_text("\n".join(ln for i, ln in enumerate(lines, start=1) if i not in bad_lines) + "\n")
+    with pytest.raises(bop.BopFormatError, match=r"broken_tless-test\.csv: line 4: t must have 3 values"):
+        ev.evaluate(bad, bop_fixture_dir / "tless", progress=False)
+
+    out = tmp_path / "SCORES.json"
+    capsys.readouterr()
+    assert main(["eval", str(bad), "--dataset", str(bop_fixture_dir / "tless"), "--out", str(out),
+                 "--skip-invalid-rows"]) == 0
+    err = capsys.readouterr().err
+    assert "skipped 3 invalid rows" in err and "lines 4, 9, 17" in err
+    scores = json.loads(out.read_text())
+    assert scores["counts"]["rows_invalid_skipped"] == 3
+    assert scores["counts"]["rows"] == len(lines) - 1 - 3
+    warning = [w for w in scores["warnings"] if "invalid rows" in w]
+    assert len(warning) == 1 and "lines 4, 9, 17" in warning[0] and "t must have 3 values" in warning[0]
+    ref = ev.evaluate(clean, bop_fixture_dir / "tless", progress=False)
+    assert ref["counts"]["rows_invalid_skipped"] == 0
+    for k in ("bop19_average_recall", "bop19_average_recall_vsd", "bop19_average_recall_mssd",
+              "bop19_average_recall_mspd", "recalls", "paper_vsd_tau20mm_recall_0.3"):
+        assert scores[k] == ref[k], k
+    assert ref["bop19_average_recall"] < _expected(bop_fixture_dir, "", "mixed")["bop19_average_recall"]
+
+
 def test_unknown_objects_and_images_are_reported(bop_fixture_dir, tmp_path):
     lines = _results(bop_fixture_dir, "exact").read_text().splitlines()
     row = lines[1].split(",")

@@ -588,8 +588,41 @@ class PoseEstimate:
 RESULTS_HEADER = "scene_id,im_id,obj_id,score,R,t,time"
 
 
-def load_results_csv(path: str | os.PathLike) -> list[PoseEstimate]:
-    """Read a BOP 2019 results CSV; every malformed row raises naming the file and line."""
+def _results_row(path: Path, lineno: int, line: str) -> PoseEstimate:
+    """One results CSV row; a malformed one raises naming the file and line."""
+    parts = line.split(",")
+    if len(parts) != 7:
+        raise BopFormatError(
+            f"{path}: line {lineno}: expected 7 comma-separated fields "
+            f"({RESULTS_HEADER}), got {len(parts)}"
+        )
+    try:
+        scene_id, im_id, obj_id = int(parts[0]), int(parts[1]), int(parts[2])
+        score = float(parts[3])
+        time_s = float(parts[6])
+    except ValueError:
+        raise BopFormatError(f"{path}: line {lineno}: scene_id, im_id, obj_id must be integers and score, time numbers") from None
+    try:
+        R = np.array([float(x) for x in parts[4].split()], dtype=np.float64)
+        t = np.array([float(x) for x in parts[5].split()], dtype=np.float64)
+    except ValueError:
+        raise BopFormatError(f"{path}: line {lineno}: R and t must be space-separated numbers") from None
+    if R.size != 9:
+        raise BopFormatError(f"{path}: line {lineno}: R must have 9 values (row-major 3x3), got {R.size}")
+    if t.size != 3:
+        raise BopFormatError(f"{path}: line {lineno}: t must have 3 values (mm), got {t.size}")
+    if not (np.all(np.isfinite(R)) and np.all(np.isfinite(t))):
+        raise BopFormatError(f"{path}: line {lineno}: R and t must be finite")
+    return PoseEstimate(scene_id, im_id, obj_id, score, R.reshape(3, 3), t, time_s)
+
+
+def load_results_csv(path: str | os.PathLike,
+                     skipped: list[tuple[int, str]] | None = None) -> list[PoseEstimate]:
+    """Read a BOP 2019 results CSV; every malformed row raises naming the file and line.
+
+    ``skipped``: when a list is given, malformed rows are skipped instead, each appended to it
+    as ``(line number, message)`` (third-party files with a few broken rows).
+    """
     path = Path(path)
     if not path.is_file():
         raise BopFormatError(f"{path}: results file not found")
@@ -601,30 +634,12 @@ def load_results_csv(path: str | os.PathLike) -> list[PoseEstimate]:
                 continue
             if lineno == 1 and line.replace(" ", "").startswith("scene_id"):
                 continue
-            parts = line.split(",")
-            if len(parts) != 7:
-                raise BopFormatError(
-                    f"{path}: line {lineno}: expected 7 comma-separated fields "
-                    f"({RESULTS_HEADER}), got {len(parts)}"
-                )
             try:
-                scene_id, im_id, obj_id = int(parts[0]), int(parts[1]), int(parts[2])
-                score = float(parts[3])
-                time_s = float(parts[6])
-            except ValueError:
-                raise BopFormatError(f"{path}: line {lineno}: scene_id, im_id, obj_id must be integers and score, time numbers") from None
-            try:
-                R = np.array([float(x) for x in parts[4].split()], dtype=np.float64)
-                t = np.array([float(x) for x in parts[5].split()], dtype=np.float64)
-            except ValueError:
-                raise BopFormatError(f"{path}: line {lineno}: R and t must be space-separated numbers") from None
-            if R.size != 9:
-                raise BopFormatError(f"{path}: line {lineno}: R must have 9 values (row-major 3x3), got {R.size}")
-            if t.size != 3:
-                raise BopFormatError(f"{path}: line {lineno}: t must have 3 values (mm), got {t.size}")
-            if not (np.all(np.isfinite(R)) and np.all(np.isfinite(t))):
-                raise BopFormatError(f"{path}: line {lineno}: R and t must be finite")
-            out.append(PoseEstimate(scene_id, im_id, obj_id, score, R.reshape(3, 3), t, time_s))
+                out.append(_results_row(path, lineno, line))
+            except BopFormatError as e:
+                if skipped is None:
+                    raise
+                skipped.append((lineno, str(e)))
     return out
 
 

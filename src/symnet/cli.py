@@ -79,7 +79,7 @@ def cmd_eval(a: argparse.Namespace) -> None:
     from symnet.eval import evaluate, format_scores
 
     scores = evaluate(a.results, dataset_dir=a.dataset, split=a.split, models_dir_name=a.models_dir,
-                      targets_path=a.targets, out=a.out)
+                      targets_path=a.targets, out=a.out, skip_invalid_rows=a.skip_invalid_rows)
     print(format_scores(scores))
 
 
@@ -176,6 +176,9 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--models-dir", default=None)
     s.add_argument("--targets", type=Path, default=None)
     s.add_argument("--out", type=Path, default=None)
+    s.add_argument("--skip-invalid-rows", action="store_true",
+                   help="evaluate the valid rows of a results file with malformed ones (counted, and their "
+                        "line numbers listed in the scores' warnings and on stderr); default: stop at the first")
     s.set_defaults(func=cmd_eval)
 
     s = sub.add_parser("viz", help="pictures")

@@ -613,8 +613,12 @@ def _average_time(path: Path, ests: list[bop.PoseEstimate]) -> float:
 def compute_errors(results_csv: str | os.PathLike, dataset_dir: str | os.PathLike,
                    split: str | None = None, models_dir_name: str | None = None,
                    targets_path: str | os.PathLike | None = None, progress: bool = True,
-                   ) -> dict[str, Any]:
+                   skip_invalid_rows: bool = False) -> dict[str, Any]:
     """Load everything and compute the per-estimate errors of the evaluated estimates.
+
+    A malformed results row raises naming the file and line; with ``skip_invalid_rows`` the
+    malformed rows are skipped instead, counted (``counts['rows_invalid_skipped']``) and their
+    line numbers listed in ``warnings`` and on stderr.
 
     Returns a dict with ``groups`` (one per target), ``estimates`` (list of
     :class:`EstimateErrors`), ``diameters``, ``sym_types``, ``image_widths``, ``with_vsd``,
@@ -630,11 +634,18 @@ def compute_errors(results_csv: str | os.PathLike, dataset_dir: str | os.PathLik
     models_dir = ds.models_dir(models_dir_name, preference=bop.EVAL_MODEL_DIR_NAMES)
     targets_path = Path(targets_path) if targets_path is not None else ds.test_targets_path()
     raw_targets = bop.load_test_targets(targets_path)
-    ests = bop.load_results_csv(results_csv)
+    skipped: list[tuple[int, str]] | None = [] if skip_invalid_rows else None
+    ests = bop.load_results_csv(results_csv, skipped=skipped)
     average_time = _average_time(results_csv, ests)
     info = bop.load_models_info(models_dir / "models_info.json")
     delta = vsd_delta_mm(ds.root.name)
     warnings: list[str] = []
+    if skipped:
+        first = skipped[0][1].split(": ", 1)[-1]  # the message without the file name
+        msg = (f"{results_csv}: skipped {len(skipped)} invalid rows (--skip-invalid-rows), lines "
+               f"{', '.join(str(n) for n, _ in skipped)} (first: {first})")
+        warnings.append(msg)
+        print(f"warning: {msg}", file=sys.stderr)
 
     targets = [_Target(t["scene_id"], t["im_id"], t["obj_id"], t["inst_count"]) for t in raw_targets]
     missing_models = sorted({t.obj_id for t in targets} - set(info))
@@ -763,6 +774,7 @@ def compute_errors(results_csv: str | os.PathLike, dataset_dir: str | os.PathLik
         "average_time": average_time,
         "counts": {
             "rows": len(ests), "rows_evaluated": n_evaluated,
+            "rows_invalid_skipped": len(skipped or ()),
             "rows_beyond_inst_count": n_beyond, "rows_unknown_object": n_unknown_obj,
             "rows_unknown_image": n_unknown_im, "rows_object_not_in_image": n_no_target,
             "targets": sum(t.inst_count for t in targets), "target_entries": len(targets),
@@ -803,18 +815,22 @@ def _obj_result(r: dict[str, Any] | None) -> dict[str, Any] | None:
 
 def evaluate(results_csv: str | os.PathLike, dataset_dir: str | os.PathLike, split: str | None = None,
              models_dir_name: str | None = None, targets_path: str | os.PathLike | None = None,
-             out: str | os.PathLike | None = None, progress: bool = True) -> dict[str, Any]:
+             out: str | os.PathLike | None = None, progress: bool = True,
+             skip_invalid_rows: bool = False) -> dict[str, Any]:
     """BOP 2019 scores of a results CSV on a dataset split (see the module docstring).
 
     Defaults: ``split`` = the dataset's test split (``BopDataset.find_split('test')``),
     models = the first of models_eval, models_cad, models; targets =
     ``DATASET_DIR/test_targets_bop19.json``. Writes ``out`` (SCORES.json) when given.
+    ``skip_invalid_rows``: evaluate the valid rows of a results file with malformed ones (they
+    are counted and listed in ``warnings``; default: the first one raises, naming its line).
     Returns the scores dict: the toolkit's ``bop19_*`` keys (``bop19_average_recall`` and
     ``bop19_average_recall_vsd`` are None without depth), ``recalls`` (per error type,
     tau and threshold), ``paper_vsd_tau20mm_recall_0.3`` and ``adds_recall_0.1d`` (per object
     and by symmetry type), ``counts``, ``warnings``, ``settings``.
     """
-    data = compute_errors(results_csv, dataset_dir, split, models_dir_name, targets_path, progress)
+    data = compute_errors(results_csv, dataset_dir, split, models_dir_name, targets_path, progress,
+                          skip_invalid_rows=skip_invalid_rows)
     scored = score_groups(data["groups"], data["diameters"], data["image_widths"], data["sym_types"],
                           data["with_vsd"])
     scores = {
