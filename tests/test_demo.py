@@ -2,8 +2,9 @@
 
 from __future__ import annotations
 
+import json
+
 import numpy as np
-import pytest
 
 from symnet import bop
 
@@ -43,8 +44,8 @@ def test_report_tables_and_files(tmp_path):
 
 
 def test_demo_end_to_end(tmp_path):
-    pytest.importorskip("symnet.synth")
-    pytest.importorskip("symnet.train")
+    """The whole pipeline at a tiny size: report sections and files, and results that are for
+    the dataset's test targets and were scored."""
     from symnet.demo import run_demo
 
     report = run_demo(tmp_path / "demo", minutes=0.2, seed=0, n_train=3, n_test=2, width=200, height=150,
@@ -63,3 +64,11 @@ def test_demo_end_to_end(tmp_path):
     ests = bop.load_results_csv(report.parent / "results_cpr.csv")
     base = bop.load_results_csv(report.parent / "results_baseline.csv")
     assert len(ests) == len(base) > 0
+    targets = bop.load_test_targets(report.parent / "dataset" / "test_targets_bop19.json")
+    target_keys = {(t["scene_id"], t["im_id"], t["obj_id"]) for t in targets}
+    assert min(t["scene_id"] for t in targets) == 1  # BOP numbering of test scenes
+    for rows, name in ((ests, "cpr"), (base, "baseline")):
+        assert {(e.scene_id, e.im_id, e.obj_id) for e in rows} <= target_keys
+        scores = json.loads((report.parent / f"scores_{name}.json").read_text())
+        assert scores["counts"]["rows"] == len(rows) and scores["counts"]["rows_evaluated"] > 0
+        assert 0.0 <= scores["bop19_average_recall"] <= 1.0

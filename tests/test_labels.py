@@ -375,9 +375,35 @@ def test_code_maps_at_symmetric_poses_agree_for_symcode_not_zebrapose(tless_tabl
     assert sym_same - zeb_same > 0.5
 
 
-def test_table_dataclass_fields_used_here(tless_tables):
-    """The fields labels rely on, per docs/interfaces.md."""
-    t = tless_tables["symcode"][5]
-    for f in ("vertices", "faces", "codes", "bits"):
-        assert f in {x.name for x in dataclasses.fields(t)}
-    assert t.faces.max() < len(t.vertices) and len(t.codes) == len(t.vertices)
+def test_cache_is_redone_for_other_tables_or_label_mode(synth_ds, tmp_path):
+    """The fingerprint in every done marker tells caches apart: a cache made with other code
+    tables or another label mode is redone, never mixed in -- byte for byte what a fresh run
+    writes -- and going back restores the first cache exactly."""
+    root = tmp_path / "ds"
+    shutil.copytree(synth_ds, root)
+    tables = lbl.load_code_tables(root / "symcode")
+    fp = lbl.tables_fingerprint(tables)
+    assert fp == lbl.tables_fingerprint(lbl.load_code_tables(root / "symcode"))
+    assert lbl.tables_fingerprint(tables, "vertex") != fp
+    first = min(tables)  # one object's codes changed (last bit flipped): another cache
+    other = {**tables, first: dataclasses.replace(tables[first], codes=tables[first].codes ^ np.uint32(1))}
+    assert lbl.tables_fingerprint(other) != fp
+
+    out = lbl.cache_labels(root, "train_pbr", progress=False)
+    canonical = _tree_bytes(out)
+    lbl.cache_labels(root, "train_pbr", label_mode="vertex", progress=False)
+    vertex = _tree_bytes(out)
+    markers = [k for k in vertex if k.endswith(".json") and k != "labels_info.json"]
+    assert len(markers) == len(lbl.list_images(root, "train_pbr"))
+    fp_vertex = lbl.tables_fingerprint(tables, "vertex")
+    assert all(lbl.read_marker(out, *map(int, Path(k).with_suffix("").parts))["fingerprint"] == fp_vertex
+               for k in markers)
+    assert vertex != canonical and any(vertex[k] != canonical[k] for k in vertex if k.endswith("_code.png"))
+    assert lbl.read_labels_info(out)["label_mode"] == "vertex"
+    fresh = tmp_path / "fresh"
+    shutil.copytree(synth_ds, fresh)
+    fresh_vertex = _tree_bytes(lbl.cache_labels(fresh, "train_pbr", label_mode="vertex", progress=False))
+    del fresh_vertex["labels_info.json"], vertex["labels_info.json"]  # names its own code folder
+    assert fresh_vertex == vertex
+    lbl.cache_labels(root, "train_pbr", progress=False)
+    assert _tree_bytes(out) == canonical
