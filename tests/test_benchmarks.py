@@ -26,6 +26,13 @@ def test_speed_smoke():
     assert "pose step per RoI: CPR head" in out and "per image, batched RoIs" in out
 
 
+def test_eval_memory_smoke():
+    out = _run(["benchmarks/eval_memory.py", "--smoke"])
+    lines = out.strip().splitlines()
+    assert sum(bool(re.match(r"\s*\d+ images: .* peak +\d+ MiB", ln)) for ln in lines) == 2
+    assert re.fullmatch(r"peak RSS 4 vs 2 images: \d+\.\d{3}x \(.*\)", lines[-1]), lines[-1]
+
+
 def test_ablation_smoke(tless_models_dir, tmp_path):
     if not (tless_models_dir / "obj_000018.ply").is_file():
         pytest.skip("T-LESS models incomplete")

@@ -347,6 +347,30 @@ def test_malformed_row_names_file_and_line(bop_fixture_dir, tmp_path):
     assert main(["eval", str(bad), "--dataset", str(bop_fixture_dir / "tless")]) == 2
 
 
+def test_gt_renders_are_freed_per_image(bop_fixture_dir, monkeypatch):
+    """Bounded memory on a full test set: the VSD GT renders of an image are freed when the
+    image is done, so the cache never holds renders of two images and is empty at the end."""
+    made, held = [], []
+    real_init, real_gt = ev._VsdRenderer.__init__, ev._VsdRenderer.gt_depth
+
+    def init(self, meshes):
+        real_init(self, meshes)
+        made.append(self)
+
+    def gt_depth(self, cache_key, *args):
+        out = real_gt(self, cache_key, *args)
+        held.append({k[:2] for k in self._gt_cache})
+        return out
+
+    monkeypatch.setattr(ev._VsdRenderer, "__init__", init)
+    monkeypatch.setattr(ev._VsdRenderer, "gt_depth", gt_depth)
+    ev.compute_errors(_results(bop_fixture_dir, "noisy"), bop_fixture_dir / "tless", progress=False)
+    images = {(t["scene_id"], t["im_id"]) for t in bop.load_test_targets(bop_fixture_dir / "tless" / "test_targets_bop19.json")}
+    assert len(made) == 1 and made[0]._gt_cache == {}
+    assert len(held) > len(images) and all(len(h) == 1 for h in held)
+    assert set().union(*held) == images
+
+
 def test_skip_invalid_rows_evaluates_the_rest(bop_fixture_dir, tmp_path, capsys):
     """--skip-invalid-rows (third-party files, e.g. ZebraPoseSAT's T-LESS submission with rows
     whose t has one value): the valid rows score exactly as the file without the broken ones;

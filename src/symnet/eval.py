@@ -293,13 +293,16 @@ def _toolkit_render_K(K: np.ndarray) -> np.ndarray:
 class _VsdRenderer:
     """Depth renders for VSD with ``symnet.render`` in the toolkit's pixel convention, one
     renderer for every image, every face drawn (no back-face culling: the toolkit draws them
-    all); GT renders cached per (scene, image, gt_id). ``meshes``: key -> (vertices, faces)."""
+    all); GT renders cached per (scene, image, gt_id) for the current image only: a GT render
+    of another image drops the cache, and :meth:`end_image` frees it (bounded memory however
+    many images are evaluated). ``meshes``: key -> (vertices, faces)."""
 
     def __init__(self, meshes: dict[Any, tuple[np.ndarray, np.ndarray]]):
         self.meshes = dict(meshes)
         self._renderer = None
         self._keys: dict[Any, int] = {}
         self._gt_cache: dict[tuple[int, int, int], np.ndarray] = {}
+        self._gt_image: tuple[int, int] | None = None
 
     def depth(self, key: Any, R: np.ndarray, t: np.ndarray, K: np.ndarray, width: int,
               height: int) -> np.ndarray:
@@ -317,9 +320,17 @@ class _VsdRenderer:
 
     def gt_depth(self, cache_key: tuple[int, int, int], key: Any, R: np.ndarray, t: np.ndarray,
                  K: np.ndarray, width: int, height: int) -> np.ndarray:
+        if tuple(cache_key[:2]) != self._gt_image:  # another image: its renders are not needed again
+            self.end_image()
+            self._gt_image = tuple(cache_key[:2])
         if cache_key not in self._gt_cache:
             self._gt_cache[cache_key] = self.depth(key, R, t, K, width, height)
         return self._gt_cache[cache_key]
+
+    def end_image(self) -> None:
+        """Free the GT renders of the current image."""
+        self._gt_cache.clear()
+        self._gt_image = None
 
 
 _POSE_RENDERER: _VsdRenderer | None = None
@@ -712,7 +723,6 @@ def compute_errors(results_csv: str | os.PathLike, dataset_dir: str | os.PathLik
 
     sizes = {k: _image_size(ds, split, *k) for k in sorted(target_images)}
     renderer = _VsdRenderer({o: (m.vertices, m.faces) for o, m in models.items()}) if with_vsd else None
-    depth_cache: dict[tuple[int, int], np.ndarray] = {}
 
     groups: list[_Group] = []
     est_errors: list[EstimateErrors] = []
@@ -734,7 +744,6 @@ def compute_errors(results_csv: str | os.PathLike, dataset_dir: str | os.PathLik
             if depth_test.shape != (height, width):
                 raise bop.BopFormatError(f"{ds.depth_path(split, scene_id, im_id)}: size "
                                          f"{depth_test.shape[::-1]} differs from the image size")
-            depth_cache[(scene_id, im_id)] = depth_test
         for t in im_targets:
             model = models[t.obj_id]
             gt_ids = [i for i, g in enumerate(gts) if g["obj_id"] == t.obj_id]
@@ -754,6 +763,11 @@ def compute_errors(results_csv: str | os.PathLike, dataset_dir: str | os.PathLik
                 est_errors.append(EstimateErrors(scene_id, im_id, t.obj_id, est_id, e.score, errs))
             groups.append(_Group(t, [r[0] for r in rows], gt_ids, valid, group_errors))
             bar.update(1)
+        # per-image data is freed here (only the per-estimate errors are kept): memory does not
+        # grow with the number of images
+        if renderer is not None:
+            renderer.end_image()
+        del depth_test
     bar.close()
 
     if not ests:
