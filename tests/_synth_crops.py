@@ -26,10 +26,15 @@ class BoxObject:
     """Minimal ``bop.ObjectModel`` stand-in for the loss tables."""
 
     obj_id = 1
+    symmetry_type = "discrete"
 
     def __init__(self):
         self.vertices = surface_points(4.0)[0].astype(np.float32)
         self.info = {"diameter": float(np.linalg.norm(SIDES_MM))}
+
+    @property
+    def diameter(self) -> float:
+        return self.info["diameter"]
 
     def sym_transforms(self, step: float = 0.01):
         return SYM_R.copy(), np.zeros((4, 3))

@@ -244,3 +244,48 @@ def test_cli_takes_overrides_after_options(tmp_path, capsys):
     assert rc == 2 and "unknown key optim.nope" in capsys.readouterr().err
     rc = main(["train", str(tmp_path / "ds"), "--out", str(tmp_path / "run"), "optim.lr=1e-3"])
     assert rc == 2 and "symnet encode" in capsys.readouterr().err
+
+
+def test_bit_errors_and_iou_are_exact_on_constructed_maps():
+    from symnet.train import batch_bit_errors, mask_iou
+
+    g = torch.Generator().manual_seed(0)
+    bits = (torch.rand(3, 4, 8, 8, generator=g) > 0.5).float()
+    mask = torch.zeros(3, 8, 8)
+    mask[:, 2:6, 2:6] = 1
+    logits = (bits * 2 - 1) * 5.0
+    assert torch.equal(batch_bit_errors(logits, bits, mask), torch.zeros(4))
+    flipped = logits.clone()
+    flipped[:, 1] *= -1  # bit 2 always wrong
+    flipped[:, 3, :, :4] *= -1  # bit 4 wrong on the left half: half the masked pixels
+    e = batch_bit_errors(flipped, bits, mask)
+    assert torch.allclose(e, torch.tensor([0.0, 1.0, 0.0, 0.5]))
+    pred = torch.full((3, 1, 8, 8), -1.0)
+    pred[:, :, 2:6, 2:4] = 1.0  # half of the target, nothing outside it
+    assert torch.allclose(mask_iou(pred, mask), torch.full((3,), 0.5))
+
+
+def test_validation_rows_land_in_metrics_csv(tmp_path):
+    import csv
+
+    from symnet.train import validate
+
+    data = tiny_data(8)
+    val = [data.dataset.samples[i] for i in range(6)]
+    cfg = tiny_config(6, val_every=3, log_every=2, ckpt_every=100)
+    res = fit(data, cfg, tmp_path, val_crops=val)
+    rows = list(csv.DictReader(open(tmp_path / "metrics.csv")))
+    val_rows = [r for r in rows if r["val_bit_err_1"]]
+    assert [int(r["step"]) for r in val_rows] == [3, 6]
+    assert [int(r["step"]) for r in rows] == [2, 3, 4, 6]  # log rows plus the validation step 3
+    for r in val_rows:
+        for k in ("val_amodal_iou", "val_bit_err_8", "val_bit_err_1_visib", "val_adds_recall"):
+            assert 0.0 <= float(r[k]) <= 1.0, k
+        assert 0.0 <= float(r["val_rot_err_med_deg"]) <= 180.0
+        assert r["val_adds_recall_discrete"] != "" or r["val_adds_recall_none"] != "" or \
+            r["val_adds_recall_continuous"] != ""
+    assert all(0.0 <= float(r["train_bit_err_1"]) <= 1.0 for r in rows)
+    # the last row's figures are those of the returned model, and validation is repeatable
+    a = validate(res.model, val, data.objects, data.obj_ids)
+    assert a == validate(res.model, val, data.objects, data.obj_ids)
+    assert abs(a["bit_err_1"] - float(val_rows[-1]["val_bit_err_1"])) < 1e-6

@@ -135,6 +135,42 @@ def procedural_background(size: int, rng: np.random.Generator) -> np.ndarray:
 
 
 # --------------------------------------------------------------------------------------
+# Sample
+
+
+def make_sample(img: np.ndarray, code: np.ndarray, amodal: np.ndarray, visib: np.ndarray, R: np.ndarray,
+                t_mm: np.ndarray, K: np.ndarray, center: np.ndarray, side: float, obj_index: int, obj_id: int,
+                table_bits: int, bits: int, s_out: int) -> dict:
+    """The training sample dict (docs/interfaces.md "A training sample") of one crop.
+
+    img (S_in, S_in, 3) float32 [0, 1]; code (S_out, S_out) int (-1 = no code) with
+    ``table_bits`` bits, of which the first ``bits`` (coarsest) become ``code_bits``; amodal,
+    visib (S_out, S_out) bool; R (3, 3), t_mm (3,) the GT pose; K (3, 3) full-image
+    intrinsics; (center (2,) px, side px) the square box in the full image."""
+    has = code >= 0
+    # codes have at most 20 bits: int32 arithmetic is exact and half the memory traffic
+    prefix = (np.where(has, code, 0) >> (table_bits - bits)).astype(np.int32)
+    shifts = np.arange(bits - 1, -1, -1, dtype=np.int32)
+    code_bits = (prefix[None] >> shifts[:, None, None]) & 1  # 0 where there is no code (prefix 0)
+    K_t = torch.as_tensor(K, dtype=torch.float32)
+    t_t = torch.as_tensor(t_mm, dtype=torch.float32)
+    c_t = torch.as_tensor(center, dtype=torch.float32)
+    s_t = torch.tensor(float(side), dtype=torch.float32)
+    site = geometry.site_encode(t_t.double(), K_t.double(), c_t.double(), s_t.double(), s_out).float()
+    return {
+        "image": torch.from_numpy(np.ascontiguousarray(img.transpose(2, 0, 1), dtype=np.float32)),
+        "obj_index": torch.tensor(int(obj_index), dtype=torch.int64),
+        "obj_id": torch.tensor(int(obj_id), dtype=torch.int64),
+        "mask_visib": torch.from_numpy(np.asarray(visib).astype(np.float32)),
+        "mask_amodal": torch.from_numpy(np.asarray(amodal).astype(np.float32)),
+        "code_bits": torch.from_numpy(code_bits.astype(np.float32)),
+        "R": torch.as_tensor(R, dtype=torch.float32),
+        "R_allo": torch.as_tensor(geometry.ego_to_allo_np(R, t_mm), dtype=torch.float32),
+        "t_mm": t_t, "site": site, "box_center": c_t, "box_size": s_t, "K": K_t,
+    }
+
+
+# --------------------------------------------------------------------------------------
 # Index
 
 
@@ -167,35 +203,18 @@ def build_index(dataset_dir: Path, split: str, obj_ids: list[int], visib_fract_m
     rows: dict[str, list] = {k: [] for k in ("scene_id", "im_id", "gt_id", "obj_id", "obj_index", "R",
                                              "t_mm", "K", "bbox_visib", "visib_fract", "image")}
     images = []
-    for scene_id in ds.scene_ids(split):
-        sdir = ds.scene_dir(split, scene_id)
-        if not (sdir / "scene_gt.json").is_file():
-            continue
-        gts = ds.scene_gt(split, scene_id)
-        infos = ds.scene_gt_info(split, scene_id)
-        cams = ds.scene_camera(split, scene_id)
-        has_masks = (sdir / "mask_visib").is_dir()
-        for im_id in sorted(gts):
-            gt = gts[im_id]
-            info = infos.get(im_id)
-            if info is None or len(info) != len(gt):
-                raise bop.BopFormatError(f"{sdir / 'scene_gt_info.json'}: image {im_id}: expected {len(gt)} "
-                                         f"entries like scene_gt.json, got {0 if info is None else len(info)}")
-            if im_id not in cams:
-                raise bop.BopFormatError(f"{sdir / 'scene_camera.json'}: no camera for image {im_id}")
-            img_row = len(images)
-            images.append((scene_id, im_id, [(g["obj_id"], g["cam_R_m2c"], g["cam_t_m2c"]) for g in gt], has_masks))
-            for gt_id, (g, inf) in enumerate(zip(gt, info)):
-                if g["obj_id"] not in obj_pos or float(inf["visib_fract"]) < visib_fract_min:
-                    continue
-                box = np.asarray(inf.get("bbox_visib", [-1, -1, -1, -1]), np.float64)
-                if box[2] <= 0 or box[3] <= 0:
-                    continue
-                for k, v in (("scene_id", scene_id), ("im_id", im_id), ("gt_id", gt_id), ("obj_id", g["obj_id"]),
-                             ("obj_index", obj_pos[g["obj_id"]]), ("R", g["cam_R_m2c"]), ("t_mm", g["cam_t_m2c"]),
-                             ("K", cams[im_id]["cam_K"]), ("bbox_visib", box),
-                             ("visib_fract", float(inf["visib_fract"])), ("image", img_row)):
-                    rows[k].append(v)
+    for gi in bop.iter_gt_images(ds, split):
+        scene_id, im_id = gi.scene_id, gi.im_id
+        has_masks = (ds.scene_dir(split, scene_id) / "mask_visib").is_dir()
+        img_row = len(images)
+        images.append((scene_id, im_id, [(g.obj_id, g.R, g.t_mm) for g in gi.instances], has_masks))
+        for g in gi.instances:
+            if g.obj_id not in obj_pos or g.visib_fract < visib_fract_min or not g.has_visible_box:
+                continue
+            for k, v in (("scene_id", scene_id), ("im_id", im_id), ("gt_id", g.gt_id), ("obj_id", g.obj_id),
+                         ("obj_index", obj_pos[g.obj_id]), ("R", g.R), ("t_mm", g.t_mm), ("K", g.K),
+                         ("bbox_visib", g.bbox_visib), ("visib_fract", g.visib_fract), ("image", img_row)):
+                rows[k].append(v)
     if not rows["obj_id"]:
         raise ValueError(f"{dataset_dir / split}: no training instance of objects {obj_ids} with visib_fract >= "
                          f"{visib_fract_min}")
@@ -343,8 +362,7 @@ class TrainDataset(torch.utils.data.Dataset):
 
     def _occluder_meshes(self) -> dict:
         if self._occluders is None:
-            models = bop.load_object_models(self.ds.models_dir())
-            self._occluders = {i: (m.vertices, m.faces) for i, m in models.items() if i not in self.tables}
+            self._occluders = lbl.load_occluder_meshes(self.ds, self.tables)
         return self._occluders
 
     def _labels(self, row: int, center: np.ndarray, side: float, size: int, R: np.ndarray,
@@ -505,29 +523,9 @@ class TrainDataset(torch.utils.data.Dataset):
         return self._sample(row, img, labels, visib, R, t, center, side)
 
     def _sample(self, row, img, labels: _Labels, visib, R, t, center, side) -> dict:
-        code = labels.code
-        has = code >= 0
-        # codes have at most 20 bits: int32 arithmetic is exact and half the memory traffic
-        prefix = (np.where(has, code, 0) >> (self.table_bits - self.bits)).astype(np.int32)
-        shifts = np.arange(self.bits - 1, -1, -1, dtype=np.int32)
-        bits = (prefix[None] >> shifts[:, None, None]) & 1  # 0 where there is no code (prefix 0)
-        K = torch.as_tensor(self.index.K[row], dtype=torch.float32)
-        t_t = torch.as_tensor(t, dtype=torch.float32)
-        R_t = torch.as_tensor(R, dtype=torch.float32)
-        c_t = torch.as_tensor(center, dtype=torch.float32)
-        s_t = torch.tensor(side, dtype=torch.float32)
-        site = geometry.site_encode(t_t.double(), K.double(), c_t.double(), s_t.double(), self.s_out).float()
-        R_allo = torch.as_tensor(geometry.ego_to_allo_np(R, t), dtype=torch.float32)
-        return {
-            "image": torch.from_numpy(np.ascontiguousarray(img.transpose(2, 0, 1), dtype=np.float32)),
-            "obj_index": torch.tensor(int(self.index.obj_index[row]), dtype=torch.int64),
-            "obj_id": torch.tensor(int(self.index.obj_id[row]), dtype=torch.int64),
-            "mask_visib": torch.from_numpy(visib.astype(np.float32)),
-            "mask_amodal": torch.from_numpy(labels.amodal.astype(np.float32)),
-            "code_bits": torch.from_numpy(bits.astype(np.float32)),
-            "R": R_t, "R_allo": R_allo, "t_mm": t_t, "site": site,
-            "box_center": c_t, "box_size": s_t, "K": K,
-        }
+        return make_sample(img, labels.code, labels.amodal, visib, R, t, self.index.K[row], center, side,
+                           int(self.index.obj_index[row]), int(self.index.obj_id[row]), self.table_bits,
+                           self.bits, self.s_out)
 
     # ---- pre-render ------------------------------------------------------------------------
 
@@ -671,5 +669,5 @@ def build_val_crops(dataset_dir: str | os.PathLike, cfg: Config, *, progress: bo
     return [data.dataset[i] for i in range(n)]
 
 
-__all__ = ["TrainData", "TrainDataset", "build_train_data", "build_val_crops", "build_index", "nearest_crop",
+__all__ = ["TrainData", "TrainDataset", "build_train_data", "build_val_crops", "make_sample", "build_index", "nearest_crop",
            "color_augment", "procedural_background"]

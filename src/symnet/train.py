@@ -257,7 +257,8 @@ def metric_fields(bits: int) -> tuple[str, ...]:
     """Columns of ``metrics.csv`` for ``bits`` code bits (validation columns empty on rows
     without validation)."""
     bit_cols = [f"bit_err_{i + 1}" for i in range(int(bits))]
-    val = ["amodal_iou", "visib_iou", *bit_cols, "rot_err_med_deg", "adds_recall", "adds_recall_none",
+    val = ["amodal_iou", "visib_iou", *bit_cols, *(f"{c}_visib" for c in bit_cols), "rot_err_med_deg",
+           "adds_recall", "adds_recall_none",
            "adds_recall_discrete", "adds_recall_continuous"]
     return ("step", "epoch", *METRIC_KEYS, "train_amodal_iou", *(f"train_{c}" for c in bit_cols), "lr",
             "samples_per_s", "elapsed_s", *(f"val_{c}" for c in val))
@@ -527,7 +528,8 @@ def validate(model: SymNet, crops: list[dict], objects: dict, obj_ids: list[int]
     """Masks, codes and poses of ``model`` on fixed crops (sample dicts of docs/interfaces.md).
 
     Returns ``amodal_iou``, ``visib_iou`` (mean per crop), ``bit_err_i`` (i = 1..d: fraction of
-    wrong bits inside the GT amodal mask, pooled), ``rot_err_med_deg`` (median over crops of the
+    wrong bits inside the GT amodal mask, pooled; the training target), ``bit_err_i_visib`` (the
+    same inside the GT visible mask: what the image shows), ``rot_err_med_deg`` (median over crops of the
     angle to the closest symmetric GT rotation; continuous symmetries at 1 degree) and
     ``adds_recall`` (ADD(-S) < 0.1 d: ADD-S for symmetric objects, ADD otherwise, the functions of
     :mod:`symnet.eval`), plus ``adds_recall_<type>`` per symmetry type present.
@@ -537,18 +539,19 @@ def validate(model: SymNet, crops: list[dict], objects: dict, obj_ids: list[int]
     was_training = model.training
     model.eval()
     ious_a, ious_v, rot_err, ok, types = [], [], [], [], []
-    wrong = None
-    n_in = 0.0
+    wrong, wrong_v = None, None
+    n_in, n_in_v = 0.0, 0.0
     with torch.no_grad():
         for i in range(0, len(crops), batch_size):
             b = _to_device(torch.utils.data.default_collate(crops[i:i + batch_size]), torch.device(device))
             out = model(b["image"], b["obj_index"], b["box_center"], b["box_size"], b["K"])
             ious_a.append(mask_iou(out["mask_amodal_logits"], b["mask_amodal"]).cpu())
             ious_v.append(mask_iou(out["mask_visib_logits"], b["mask_visib"]).cpu())
-            m = b["mask_amodal"][:, None].float()
-            w = (((out["code_logits"] > 0).float() != b["code_bits"]).float() * m).sum(dim=(0, 2, 3)).cpu()
-            wrong = w if wrong is None else wrong + w
-            n_in += float(m.sum())
+            bad = ((out["code_logits"] > 0).float() != b["code_bits"]).float()
+            m, mv = b["mask_amodal"][:, None].float(), b["mask_visib"][:, None].float()
+            w, wv = (bad * m).sum(dim=(0, 2, 3)).cpu(), (bad * mv).sum(dim=(0, 2, 3)).cpu()
+            wrong, wrong_v = (w, wv) if wrong is None else (wrong + w, wrong_v + wv)
+            n_in, n_in_v = n_in + float(m.sum()), n_in_v + float(mv.sum())
             R_p, t_p = out["R"].double().cpu().numpy(), out["t_mm"].double().cpu().numpy()
             for j in range(len(R_p)):
                 obj = objects[obj_ids[int(b["obj_index"][j])]]
@@ -562,6 +565,7 @@ def validate(model: SymNet, crops: list[dict], objects: dict, obj_ids: list[int]
     model.train(was_training)
     res = {"amodal_iou": float(torch.cat(ious_a).mean()), "visib_iou": float(torch.cat(ious_v).mean()),
            **{f"bit_err_{k + 1}": float(v) / max(n_in, 1.0) for k, v in enumerate(wrong.tolist())},
+           **{f"bit_err_{k + 1}_visib": float(v) / max(n_in_v, 1.0) for k, v in enumerate(wrong_v.tolist())},
            "rot_err_med_deg": float(np.median(rot_err)), "adds_recall": float(np.mean(ok))}
     ok_a, types_a = np.asarray(ok), np.asarray(types)
     for t in ("none", "discrete", "continuous"):

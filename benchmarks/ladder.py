@@ -1,0 +1,138 @@
+"""The learning ladder, rung 0-1: objects rendered alone at a fresh random pose for every
+sample, plain grey background, centred, no DZI jitter, no augmentation.
+
+    python benchmarks/ladder.py --dataset DS --objects 5 --steps 600 --out runs/rung0 [key=value ...]
+
+Uses the models and SymCode tables of ``--dataset`` (``symnet synth`` + ``symnet encode``).
+Every training sample is a new render (the dataset never repeats), validation uses 256 fixed
+renders of the same kind with another seed. Prints bit errors, IoU, rotation error and ADD(-S)
+per validation step, like ``benchmarks/learning.py``: if codes are not learned here, the fault is
+in the model, the loss or the optimisation, not in the data (issue 9's ladder).
+"""
+
+from __future__ import annotations
+
+import argparse
+import csv
+import sys
+from pathlib import Path
+from types import SimpleNamespace
+
+import numpy as np
+import torch
+
+
+class AloneRenders(torch.utils.data.Dataset):
+    """Sample k: object ``obj_ids[k % n]`` alone at a random rotation, centred at a random depth.
+
+    The image is rendered directly at the crop's intrinsics (``model.input_size``), the labels
+    at ``model.output_size``; the box is the object's projected bounding box padded by
+    ``data.dzi_pad`` (no jitter)."""
+
+    def __init__(self, root: Path, tables: dict, objects: dict, obj_ids: list[int], cfg, seed: int,
+                 length: int = 200_000, z_range: tuple[float, float] = (500.0, 900.0)):
+        from symnet.synth import camera_matrix
+
+        self.root, self.tables, self.objects, self.obj_ids = root, tables, objects, obj_ids
+        self.cfg, self.seed, self.length, self.z_range = cfg, seed, length, z_range
+        self.K = camera_matrix(640, 480)
+        self.colours = {i: np.random.default_rng([0, 7, i]).uniform(0.25, 0.95, 3) for i in obj_ids}
+        self._r = None
+
+    def __len__(self) -> int:
+        return self.length
+
+    def set_epoch(self, epoch: int) -> None:  # samples are a function of k only
+        pass
+
+    def _renderers(self):
+        if self._r is None:
+            from symnet import labels as lbl
+            from symnet.render import Renderer
+
+            s_in, s_out = self.cfg.model.input_size, self.cfg.model.output_size
+            img_r, lab_r = Renderer(s_in, s_in), Renderer(s_out, s_out)
+            for i in self.obj_ids:
+                img_r.add_model(i, self.objects[i].vertices, self.objects[i].faces)
+            lbl.add_meshes(lab_r, self.tables, label_mode=self.cfg.data.label_mode)
+            self._r = img_r, lab_r
+        return self._r
+
+    def __getitem__(self, k: int) -> dict:
+        from symnet import geometry
+        from symnet import labels as lbl
+        from symnet.data import make_sample
+
+        rng = np.random.default_rng((self.seed, int(k)))
+        obj_index = int(k) % len(self.obj_ids)
+        oid = self.obj_ids[obj_index]
+        obj = self.objects[oid]
+        R = geometry.random_rotation(rng)
+        t = np.array([0.0, 0.0, rng.uniform(*self.z_range)])
+        t[:2] = (np.linalg.inv(self.K) @ np.array([320.0, 240.0, 1.0]))[:2] * t[2]
+        uv = geometry.project_points(obj.vertices, self.K, R, t)
+        lo, hi = uv.min(0), uv.max(0)
+        center, side = geometry.dzi_box(np.array([lo[0], lo[1], *(hi - lo)]), None, pad=self.cfg.data.dzi_pad)
+        s_in, s_out = self.cfg.model.input_size, self.cfg.model.output_size
+        img_r, lab_r = self._renderers()
+        light = np.array([[rng.normal(), rng.normal(), -abs(rng.normal()) - 0.5]])
+        out = img_r.render([(oid, R, t)], geometry.crop_camera(self.K, center, side, s_in), modes=("mask", "rgb"),
+                           light_dirs=light, obj_colors=[self.colours[oid]], ambient=0.3)
+        img = np.full((s_in, s_in, 3), 0.5, np.float32)
+        fg = out.inst_index >= 0
+        img[fg] = out.rgb[fg].astype(np.float32) / 255.0
+        w = lbl.render_windows(lab_r, self.tables, [(oid, R, t)], geometry.crop_camera(self.K, center, side, s_out),
+                               s_out, s_out, targets=[0], visib=True, full=True,
+                               label_mode=self.cfg.data.label_mode)[0]
+        bits = int(next(iter(self.tables.values())).bits)
+        return make_sample(img, w["code"], w["amodal"], w["visib"], R, t, self.K, center, side, obj_index, oid,
+                           bits, int(self.cfg.model.bits), s_out)
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--dataset", type=Path, required=True)
+    ap.add_argument("--objects", default=None, help="comma-separated object ids (default: all with tables)")
+    ap.add_argument("--config", default="cpu_small")
+    ap.add_argument("--steps", type=int, default=600)
+    ap.add_argument("--val-every", type=int, default=200)
+    ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--threads", type=int, default=2)
+    ap.add_argument("--out", type=Path, required=True)
+    ap.add_argument("overrides", nargs="*")
+    a = ap.parse_args(argv)
+    torch.set_num_threads(a.threads)
+    import roma  # noqa: F401  (before any GL context: see docs/interfaces.md)
+
+    from symnet import bop
+    from symnet import labels as lbl
+    from symnet.config import load_config
+    from symnet.train import fit
+
+    cfg = load_config(a.config, a.overrides)
+    cfg.train.max_steps, cfg.train.seed, cfg.train.val_every, cfg.train.max_minutes = a.steps, a.seed, a.val_every, None
+    cfg.data.num_workers = 0  # the renderers live in this process
+    ids = [int(x) for x in a.objects.split(",")] if a.objects else None
+    tables = lbl.load_code_tables(lbl.default_code_dir(a.dataset, cfg.data.scheme), ids, dataset_dir=a.dataset)
+    obj_ids = sorted(tables)
+    objects = bop.load_object_models(bop.find_models_dir(a.dataset), obj_ids)
+    train_ds = AloneRenders(a.dataset, tables, objects, obj_ids, cfg, seed=a.seed)
+    val_ds = AloneRenders(a.dataset, tables, objects, obj_ids, cfg, seed=10_000 + a.seed)
+    val = [val_ds[i] for i in range(256)]
+    data = SimpleNamespace(dataset=train_ds, obj_ids=obj_ids, objects=objects, code_dir=None,
+                           scheme=cfg.data.scheme, bits=int(next(iter(tables.values())).bits))
+    fit(data, cfg, a.out, val_crops=val)
+    bits = cfg.model.bits
+    cols = ["val_amodal_iou", *(f"val_bit_err_{i + 1}" for i in range(bits)),
+            *(f"val_bit_err_{i + 1}_visib" for i in range(3)), "val_rot_err_med_deg", "val_adds_recall"]
+    print(f"# rung objects {obj_ids}, {' '.join(a.overrides) or 'cpu_small'}, seed {a.seed}")
+    print("step  " + " ".join(c.replace("val_", "").replace("bit_err_", "b").replace("_visib", "v") for c in cols))
+    with open(a.out / "metrics.csv", newline="") as f:
+        for r in csv.DictReader(f):
+            if r.get("val_amodal_iou"):
+                print(f"{r['step']:>5} " + " ".join(f"{float(r[c]):.3f}" for c in cols))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,73 @@
+"""Learning experiments: train on a BOP dataset and print validation curves on fixed crops.
+
+    python benchmarks/learning.py --dataset DS --val-dataset DS2 --steps 500 --val-every 250 \
+        --out runs/exp_name [--seed 0] [key=value ...]
+
+Trains ``cpu_small`` (plus the overrides) on ``--dataset`` with validation (per-bit error in the
+GT amodal mask, amodal IoU, median symmetric rotation error, ADD(-S) recall) on crops of
+``--val-dataset``'s test split (GT boxes, no augmentation: crops the training never saw), and
+prints one row per validation step. The figures of BENCHMARKS.md "Learning" come from it.
+"""
+
+from __future__ import annotations
+
+import argparse
+import csv
+import sys
+import time
+from pathlib import Path
+
+import torch
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--dataset", type=Path, required=True)
+    ap.add_argument("--val-dataset", type=Path, default=None, help="default: --dataset")
+    ap.add_argument("--config", default="cpu_small")
+    ap.add_argument("--steps", type=int, default=500)
+    ap.add_argument("--val-every", type=int, default=250)
+    ap.add_argument("--val-crops", type=int, default=256)
+    ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--threads", type=int, default=2)
+    ap.add_argument("--out", type=Path, required=True)
+    ap.add_argument("overrides", nargs="*")
+    a = ap.parse_args(argv)
+    torch.set_num_threads(a.threads)
+    from symnet.config import load_config
+    from symnet.data import build_train_data, build_val_crops
+    from symnet.train import fit
+
+    cfg = load_config(a.config, a.overrides)
+    cfg.train.max_steps, cfg.train.seed, cfg.train.val_every = a.steps, a.seed, a.val_every
+    cfg.train.val_crops, cfg.train.max_minutes = a.val_crops, None
+    t0 = time.perf_counter()
+    data = build_train_data(a.dataset, cfg, progress=False)
+    val = build_val_crops(a.val_dataset or a.dataset, cfg, progress=False)
+    t1 = time.perf_counter()
+    res = fit(data, cfg, a.out, val_crops=val)
+    t2 = time.perf_counter()
+    print(f"# {' '.join(a.overrides) or 'baseline'} seed {a.seed}: data {t1 - t0:.0f} s, train {t2 - t1:.0f} s")
+    bits = cfg.model.bits
+    cols = ["val_amodal_iou", *(f"val_bit_err_{i + 1}" for i in range(bits)),
+            *(f"val_bit_err_{i + 1}_visib" for i in range(3)), "val_rot_err_med_deg", "val_adds_recall"]
+    print("step  " + " ".join(c.replace("val_", "").replace("bit_err_", "b").replace("_visib", "v") for c in cols))
+    with open(a.out / "metrics.csv", newline="") as f:
+        for r in csv.DictReader(f):
+            if r.get("val_amodal_iou"):
+                print(f"{r['step']:>5} " + " ".join(f"{float(r[c]):.3f}" for c in cols))
+    from symnet.train import validate
+
+    print("per object at the end (val crops): obj type n amodal_iou b1 b2 b3 rot_med_deg adds")
+    for k, oid in enumerate(data.obj_ids):
+        sub = [c for c in val if int(c["obj_index"]) == k]
+        if sub:
+            v = validate(res.model, sub, data.objects, data.obj_ids)
+            print(f"  {oid} {data.objects[oid].symmetry_type:>10} {len(sub):>3} {v['amodal_iou']:.3f} "
+                  f"{v['bit_err_1']:.3f} {v['bit_err_2']:.3f} {v['bit_err_3']:.3f} {v['rot_err_med_deg']:.1f} "
+                  f"{v['adds_recall']:.3f}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
