@@ -196,3 +196,60 @@ def test_find_models_dir(tmp_path):
         bop.find_models_dir(tmp_path, "models")
     with pytest.raises(BopFormatError, match="dataset folder not found"):
         bop.BopDataset(tmp_path / "nope")
+
+
+def _copy_scene(src, dst):
+    dst.mkdir(parents=True)
+    for name in ("scene_gt.json", "scene_gt_info.json", "scene_camera.json"):
+        (dst / name).write_text((src / name).read_text())
+
+
+def test_iter_gt_instances_records_and_checks(bop_fixture_dir, tmp_path):
+    ds = bop.BopDataset(bop_fixture_dir / "tless")
+    split = "test_primesense"
+    recs = list(bop.iter_gt_instances(ds, split))
+    n = sum(len(v) for s in ds.scene_ids(split) for v in ds.scene_gt(split, s).values())
+    assert len(recs) == n > 0
+    r = recs[0]
+    gt = ds.scene_gt(split, r.scene_id)[r.im_id][r.gt_id]
+    info = ds.scene_gt_info(split, r.scene_id)[r.im_id][r.gt_id]
+    cam = ds.scene_camera(split, r.scene_id)[r.im_id]
+    assert r.obj_id == gt["obj_id"] and np.array_equal(r.R, gt["cam_R_m2c"]) and np.array_equal(r.t_mm, gt["cam_t_m2c"])
+    assert np.array_equal(r.K, cam["cam_K"]) and r.depth_scale == cam["depth_scale"]
+    assert r.bbox_visib.tolist() == info["bbox_visib"] and r.visib_fract == info["visib_fract"]
+    assert r.px_count_visib == info["px_count_visib"] and r.has_visible_box
+    assert r.mask_visib_path == ds.mask_visib_path(split, r.scene_id, r.im_id, r.gt_id)
+    images = list(bop.iter_gt_images(ds, split))
+    flat = [g for im in images for g in im.instances]
+    assert [(g.scene_id, g.im_id, g.gt_id) for g in flat] == [(g.scene_id, g.im_id, g.gt_id) for g in recs]
+    assert all(g.gt_id == i for im in images for i, g in enumerate(im.instances))
+    # a copy without the info entries' boxes, then with one entry missing, then without the file
+    scene = sorted(ds.scene_ids(split))[0]
+    root = tmp_path / "ds"
+    _copy_scene(ds.scene_dir(split, scene), root / split / f"{scene:06d}")
+    p = root / split / f"{scene:06d}" / "scene_gt_info.json"
+    raw = json.loads(p.read_text())
+    for lst in raw.values():
+        for e in lst:
+            e.pop("bbox_visib")
+    p.write_text(json.dumps(raw))
+    assert all(r.bbox_visib.tolist() == [-1, -1, -1, -1] and not r.has_visible_box
+               for r in bop.iter_gt_instances(root, split))
+    im = next(iter(raw))
+    raw[im] = raw[im][:-1]
+    p.write_text(json.dumps(raw))
+    with pytest.raises(BopFormatError, match=f"image {im}: expected .* entries like scene_gt.json"):
+        list(bop.iter_gt_instances(root, split))
+    p.unlink()
+    with pytest.raises(BopFormatError, match="scene_gt_info.json: file not found"):
+        list(bop.iter_gt_instances(root, split))
+    recs = list(bop.iter_gt_instances(root, split, require_info=False))
+    assert recs and all(r.visib_fract is None and r.px_count_all is None for r in recs)
+
+
+def test_image_size_reads_the_header(bop_fixture_dir):
+    ds = bop.BopDataset(bop_fixture_dir / "tless")
+    r = next(bop.iter_gt_instances(ds, "test_primesense"))
+    w, h = bop.image_size(ds, "test_primesense", r.scene_id, r.im_id)
+    assert bop.load_image(ds.rgb_path("test_primesense", r.scene_id, r.im_id)).shape[:2] == (h, w)
+    assert ds.image_size("test_primesense", r.scene_id, r.im_id) == (w, h)

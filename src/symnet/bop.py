@@ -771,3 +771,135 @@ class BopDataset:
 
     def test_targets_path(self) -> Path:
         return self.root / "test_targets_bop19.json"
+
+    def image_size(self, split: str, scene_id: int, im_id: int) -> tuple[int, int]:
+        """:func:`image_size` of one image of this dataset."""
+        return image_size(self, split, scene_id, im_id)
+
+
+def image_size(ds: BopDataset, split: str, scene_id: int, im_id: int) -> tuple[int, int]:
+    """(width, height) px of an image of a split, read from the file header only: its depth
+    image when it has one, else its RGB / gray image."""
+    from PIL import Image
+
+    p = ds.depth_path(split, scene_id, im_id)
+    if not p.is_file():
+        p = ds.rgb_path(split, scene_id, im_id)
+    try:
+        with Image.open(p) as im:
+            return int(im.size[0]), int(im.size[1])
+    except Exception as e:
+        raise BopFormatError(f"{p}: image does not load ({e})") from None
+
+
+# --------------------------------------------------------------------------------------
+# GT instances
+
+NO_BOX = (-1.0, -1.0, -1.0, -1.0)  # bbox_visib / bbox_obj of an instance without that entry
+
+
+@dataclass(eq=False)
+class GtInstance:
+    """One GT instance of a split: ``scene_gt.json`` + ``scene_gt_info.json`` + its camera.
+
+    R (3, 3) float64 and t_mm (3,) float64: model-to-camera pose; K (3, 3) float64 and
+    depth_scale of the image; bbox_obj, bbox_visib (4,) float64 [x, y, w, h] px
+    (:data:`NO_BOX` when the entry lacks them); visib_fract and the px_count_* are None when the
+    scene has no ``scene_gt_info.json`` (only with ``require_info=False``). mask_path,
+    mask_visib_path: where the dataset's masks of the instance are (they may not exist).
+    """
+
+    scene_id: int
+    im_id: int
+    gt_id: int
+    obj_id: int
+    R: np.ndarray
+    t_mm: np.ndarray
+    K: np.ndarray
+    depth_scale: float
+    bbox_obj: np.ndarray
+    bbox_visib: np.ndarray
+    visib_fract: float | None
+    px_count_all: int | None
+    px_count_valid: int | None
+    px_count_visib: int | None
+    mask_path: Path
+    mask_visib_path: Path
+
+    @property
+    def has_visible_box(self) -> bool:
+        """Whether ``bbox_visib`` is a non-empty box (w > 0 and h > 0)."""
+        return bool(self.bbox_visib[2] > 0 and self.bbox_visib[3] > 0)
+
+
+@dataclass(eq=False)
+class GtImage:
+    """One image of a split with GT: its camera (K (3, 3) float64, depth_scale) and its GT
+    instances in ``scene_gt.json`` order (``instances[i].gt_id == i``)."""
+
+    scene_id: int
+    im_id: int
+    K: np.ndarray
+    depth_scale: float
+    instances: list[GtInstance]
+
+
+def _box(info: dict, key: str) -> np.ndarray:
+    return np.asarray(info.get(key, NO_BOX), dtype=np.float64)
+
+
+def _count(info: dict, key: str) -> int | None:
+    return int(info[key]) if key in info else None
+
+
+def _scene_images(ds: BopDataset, split: str, scene_id: int, require_info: bool) -> Iterator[GtImage]:
+    sdir = ds.scene_dir(split, scene_id)
+    gts = ds.scene_gt(split, scene_id)
+    info_path = sdir / "scene_gt_info.json"
+    infos = ds.scene_gt_info(split, scene_id) if require_info or info_path.is_file() else None
+    cams = ds.scene_camera(split, scene_id)
+    for im_id in sorted(gts):
+        gt = gts[im_id]
+        info = None if infos is None else infos.get(im_id)
+        if infos is not None and (info is None or len(info) != len(gt)):
+            raise BopFormatError(f"{info_path}: image {im_id}: expected {len(gt)} entries like "
+                                 f"scene_gt.json, got {0 if info is None else len(info)}")
+        if im_id not in cams:
+            raise BopFormatError(f"{sdir / 'scene_camera.json'}: no camera for image {im_id}")
+        cam = cams[im_id]
+        out = []
+        for gt_id, g in enumerate(gt):
+            inf = info[gt_id] if info is not None else {}
+            vf = inf.get("visib_fract")
+            out.append(GtInstance(
+                scene_id, im_id, gt_id, g["obj_id"], g["cam_R_m2c"], g["cam_t_m2c"], cam["cam_K"],
+                cam["depth_scale"], _box(inf, "bbox_obj"), _box(inf, "bbox_visib"),
+                None if vf is None else float(vf), _count(inf, "px_count_all"),
+                _count(inf, "px_count_valid"), _count(inf, "px_count_visib"),
+                ds.mask_path(split, scene_id, im_id, gt_id),
+                ds.mask_visib_path(split, scene_id, im_id, gt_id)))
+        yield GtImage(scene_id, im_id, cam["cam_K"], cam["depth_scale"], out)
+
+
+def iter_gt_images(dataset: BopDataset | str | os.PathLike, split: str, *,
+                   scene_ids: Sequence[int] | None = None,
+                   require_info: bool = True) -> Iterator[GtImage]:
+    """A :class:`GtImage` for every image of ``scene_gt.json`` of the split's scenes (or of
+    ``scene_ids``), in (scene, image) order. Scenes without a ``scene_gt.json`` are skipped. A
+    ``scene_gt_info.json`` whose image lists differ in length from ``scene_gt.json``, or an
+    image without a camera, raises :class:`BopFormatError`; so does a missing
+    ``scene_gt_info.json`` unless ``require_info=False`` (the info fields are then None /
+    :data:`NO_BOX`)."""
+    ds = dataset if isinstance(dataset, BopDataset) else BopDataset(dataset)
+    for scene_id in ds.scene_ids(split) if scene_ids is None else scene_ids:
+        if (ds.scene_dir(split, scene_id) / "scene_gt.json").is_file():
+            yield from _scene_images(ds, split, scene_id, require_info)
+
+
+def iter_gt_instances(dataset: BopDataset | str | os.PathLike, split: str, *,
+                      scene_ids: Sequence[int] | None = None,
+                      require_info: bool = True) -> Iterator[GtInstance]:
+    """Every GT instance of a split as a :class:`GtInstance`, in (scene, image, gt_id) order;
+    see :func:`iter_gt_images` for the checks."""
+    for image in iter_gt_images(dataset, split, scene_ids=scene_ids, require_info=require_info):
+        yield from image.instances

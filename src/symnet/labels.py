@@ -172,6 +172,14 @@ def add_meshes(renderer, tables: dict, occluder_meshes: dict | None = None,
         _occluder_key(renderer, obj_id, mesh)
 
 
+def load_occluder_meshes(dataset: bop.BopDataset, tables: dict) -> dict:
+    """``{obj_id: (vertices, faces)}`` of every model of the dataset (its default models
+    folder) that has no code table in ``tables``: the meshes that only occlude."""
+    models_dir = dataset.models_dir()
+    ids = [i for i in sorted(bop.load_models_info(models_dir / "models_info.json")) if i not in tables]
+    return {i: (m.vertices, m.faces) for i, m in bop.load_object_models(models_dir, ids).items()}
+
+
 def _occluder_key(renderer, obj_id: int, mesh) -> int:
     """Renderer key of a plain mesh ``(vertices, faces)`` used only to occlude."""
     key = _LABEL_KEY_BASE - 1 - int(obj_id)
@@ -459,13 +467,6 @@ def shard_images(images: Sequence, shard: tuple[int, int]) -> list:
     return list(images[i::n])
 
 
-def _image_size(ds: bop.BopDataset, split: str, scene_id: int, im_id: int) -> tuple[int, int]:
-    from PIL import Image
-
-    with Image.open(ds.rgb_path(split, scene_id, im_id)) as im:
-        return im.size  # (width, height), header only
-
-
 class _LabelJob:
     """State of one labelling process: dataset, tables, renderer, scene files (cached)."""
 
@@ -493,8 +494,7 @@ class _LabelJob:
 
     def occluder_meshes(self) -> dict:
         if self._occluders is None:
-            models = bop.load_object_models(self.ds.models_dir())
-            self._occluders = {i: (m.vertices, m.faces) for i, m in models.items() if i not in self.tables}
+            self._occluders = load_occluder_meshes(self.ds, self.tables)
         return self._occluders
 
     def done(self, scene_id: int, im_id: int) -> bool:
@@ -512,7 +512,7 @@ class _LabelJob:
             raise bop.BopFormatError(f"{self.ds.scene_dir(self.split, scene_id) / 'scene_camera.json'}: "
                                      f"no camera for image {im_id}")
         K = cams[im_id]["cam_K"]
-        width, height = _image_size(self.ds, self.split, scene_id, im_id)
+        width, height = bop.image_size(self.ds, self.split, scene_id, im_id)
         if self.renderer is None:
             self.renderer = Renderer(width, height, max_fbos=16)
             add_meshes(self.renderer, self.tables, label_mode=self.label_mode)
@@ -646,7 +646,7 @@ def cache_labels(dataset_dir: str | os.PathLike, split: str = "train_pbr", schem
 
 
 __all__ = ["InstanceLabels", "render_labels", "add_meshes", "render_windows", "codes_from_tri", "codes_from_xyz",
-           "cache_labels", "check_label_mode", "LABEL_MODES", "DEFAULT_LABEL_MODE",
+           "cache_labels", "check_label_mode", "load_occluder_meshes", "LABEL_MODES", "DEFAULT_LABEL_MODE",
            "load_code_tables", "tables_fingerprint", "labels_dir", "read_cached_instance",
            "read_marker", "read_labels_info", "list_images", "shard_images", "project_window",
            "default_code_dir", "NO_CODE_PNG", "MASK_BIT_AMODAL", "MASK_BIT_VISIB", "MASK_BIT_CODE"]
