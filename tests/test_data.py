@@ -14,7 +14,8 @@ import torch
 from symnet import bop, geometry
 from symnet import labels as lbl
 from symnet.config import Config, replace
-from symnet.data import build_train_data, color_augment, nearest_crop
+from symnet.data import build_train_data, color_augment
+from symnet.geometry import nearest_crop
 
 W, H = 160, 120
 S_IN, S_OUT, BITS = 64, 32, 8

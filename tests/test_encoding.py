@@ -29,12 +29,12 @@ from symnet.encoding import (
     nn_hamming,
     save_code_table,
 )
+from symnet.geometry import rotation_about_axis
 from symnet.symmetry import (
     SYM_CONTINUOUS,
     SYM_DISCRETE,
     SYM_NFOLD,
     flatten_continuous,
-    rotation_about_axis,
 )
 
 # SYMNET_TEST_OBJECTS="1,5,14,18,19,24,27,30" restricts the per-object tests to a

@@ -16,6 +16,7 @@ import pytest
 
 from symnet import bop
 from symnet import eval as ev
+from symnet.geometry import rotation_about_axis
 
 METHODS = ("exact", "symmetric", "noisy", "mixed", "flipped")
 VSD_TOL = 1e-3
@@ -255,11 +256,15 @@ def test_renders_reproduce_fixture_depth(bop_fixture_dir):
         assert np.mean(dz < 0.06) > 0.9999 and dz.max() < 0.5, (im_id, np.sort(dz)[-5:])
 
 
+def _rot(angle: float, axis: np.ndarray) -> np.ndarray:
+    return rotation_about_axis(angle, axis)[0]
+
+
 def test_error_functions_properties(rng):
     pts = rng.normal(size=(200, 3)) * 30
-    R = bop._rotation_about_axis(0.7, np.array([1.0, 2.0, 0.5]))
+    R = _rot(0.7, np.array([1.0, 2.0, 0.5]))
     t = np.array([10.0, -5.0, 700.0])
-    Rz = bop._rotation_about_axis(np.pi, np.array([0.0, 0.0, 1.0]))
+    Rz = _rot(np.pi, np.array([0.0, 0.0, 1.0]))
     sym_R, sym_t = np.stack([np.eye(3), Rz]), np.zeros((2, 3))
     K = np.array([[1000.0, 0, 320], [0, 1000.0, 240], [0, 0, 1]])
     assert ev.re(R, R) == pytest.approx(0.0, abs=1e-6)
@@ -279,10 +284,10 @@ def test_error_functions_properties(rng):
 def test_mssd_mspd_blocks_give_the_same_value(rng, monkeypatch):
     pts = rng.normal(size=(300, 3)) * 40
     angles = np.linspace(0, 2 * np.pi, 50, endpoint=False)
-    sym_R = np.stack([bop._rotation_about_axis(a, np.array([0.0, 0.0, 1.0])) for a in angles])
+    sym_R = np.stack([_rot(a, np.array([0.0, 0.0, 1.0])) for a in angles])
     sym_t = np.zeros((50, 3))
-    R, t = bop._rotation_about_axis(0.4, np.array([1.0, 0.0, 1.0])), np.array([0.0, 10.0, 650.0])
-    R_e = bop._rotation_about_axis(0.05, np.array([0.0, 1.0, 0.0])) @ R
+    R, t = _rot(0.4, np.array([1.0, 0.0, 1.0])), np.array([0.0, 10.0, 650.0])
+    R_e = _rot(0.05, np.array([0.0, 1.0, 0.0])) @ R
     K = np.array([[900.0, 0, 300], [0, 900.0, 200], [0, 0, 1]])
     whole = (ev.mssd(R_e, t + 2, R, t, pts, sym_R, sym_t), ev.mspd(R_e, t + 2, R, t, K, pts, sym_R, sym_t))
     monkeypatch.setattr(ev, "_CHUNK_ELEMS", 700)  # blocks of 2 symmetries

@@ -122,3 +122,54 @@ def test_rotation_angle(rng):
     R = g.random_rotation(rng)
     Rz = np.array([[0, -1, 0], [1, 0, 0], [0, 0, 1.0]])
     assert abs(g.rotation_angle_deg(R, R @ Rz) - 90.0) < 1e-6
+
+
+def test_transform_and_project_batched(rng):
+    K = _random_K(rng)
+    pts = rng.normal(size=(30, 3)) * 40
+    Rs = g.random_rotation(rng, 5)
+    ts = np.c_[rng.uniform(-50, 50, (5, 2)), rng.uniform(500, 900, 5)]
+    moved = g.transform_points(pts, Rs, ts)
+    assert moved.shape == (5, 30, 3)
+    uv = g.project_points(pts, K, Rs, ts)
+    for k in range(5):
+        assert np.allclose(moved[k], pts @ Rs[k].T + ts[k], atol=1e-9)
+        assert np.array_equal(g.transform_points(pts, Rs[k], ts[k]), pts @ Rs[k].T + ts[k][None])
+        p = moved[k] @ K.T
+        assert np.allclose(uv[k], p[:, :2] / p[:, 2:], atol=1e-9)
+        assert np.array_equal(uv[k], g.project_points(pts, K, Rs[k], ts[k]))
+
+
+def test_rotation_about_axis_is_rodrigues(rng):
+    axis = rng.normal(size=3)
+    angles = np.r_[0.0, 1e-8, rng.uniform(-7, 7, 20)]
+    Rs = g.rotation_about_axis(angles, axis)
+    a = axis / np.linalg.norm(axis)
+    Kx = np.array([[0, -a[2], a[1]], [a[2], 0, -a[0]], [-a[1], a[0], 0]])
+    for th, R in zip(angles, Rs):
+        ref = np.cos(th) * np.eye(3) + np.sin(th) * Kx + (1 - np.cos(th)) * np.outer(a, a)
+        assert np.allclose(R, ref, atol=1e-12)
+    assert np.array_equal(Rs[0], np.eye(3))
+    assert np.allclose(Rs @ a, a, atol=1e-12)  # the axis is fixed
+    assert g.rotation_about_axis(0.3, axis).shape == (1, 3, 3)
+
+
+def test_nearest_crop_keeps_values_and_fills_outside(rng):
+    labels = rng.integers(-1, 2**20, size=(40, 50)).astype(np.int64)
+    # unscaled, centred on a pixel grid: the crop is the array's window
+    crop = g.nearest_crop(labels, np.array([20.5, 15.5]), 16.0, 16, -7)
+    assert np.array_equal(crop, labels[8:24, 13:29])
+    # half the box outside: filled there
+    crop = g.nearest_crop(labels, np.array([0.0, 0.0]), 20.0, 10, -7)
+    assert (crop[:5] == -7).all() and (crop[:, :5] == -7).all()
+    assert np.array_equal(crop[5:, 5:], labels[1:10:2, 1:10:2])  # samples x = 1, 3, .., 9
+    zoomed = g.nearest_crop(labels, np.array([25.0, 20.0]), 33.0, 64)
+    assert zoomed.dtype == labels.dtype and set(np.unique(zoomed)) <= set(np.unique(labels))
+
+
+def test_crop_to_image_px_inverts_crop_affine(rng):
+    centre, side, S = np.array([301.3, 222.7]), 97.0, 64
+    xy = rng.uniform(0, 600, size=(20, 2))
+    A = g.crop_affine(centre, side, S)
+    uv = xy @ A[:, :2].T + A[:, 2]
+    assert np.allclose(g.crop_to_image_px(uv, centre, side, S), xy, atol=1e-9)

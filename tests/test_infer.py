@@ -9,7 +9,6 @@ import pytest
 
 from symnet import bop
 from symnet.geometry import (
-    crop_affine,
     crop_camera,
     dzi_box,
     project_points,
@@ -19,7 +18,6 @@ from symnet.geometry import (
 from symnet.infer import (
     code_lookup,
     correspondences_from_maps,
-    crop_to_image_px,
     decode_code_bits,
     solve_epnp_ransac,
 )
@@ -36,14 +34,6 @@ def test_decode_code_bits_round_trip(rng):
     import torch
 
     assert np.array_equal(decode_code_bits(torch.from_numpy(probs)), codes)
-
-
-def test_crop_to_image_px_inverts_crop_affine(rng):
-    centre, side, S = np.array([301.3, 222.7]), 97.0, 64
-    xy = rng.uniform(0, 600, size=(20, 2))
-    A = crop_affine(centre, side, S)
-    uv = xy @ A[:, :2].T + A[:, 2]
-    assert np.allclose(crop_to_image_px(uv, centre, side, S), xy, atol=1e-9)
 
 
 def _table(values, offsets, points, main, bits):

@@ -144,7 +144,7 @@ def test_masks_nest_and_agree_with_dataset(synth_ds, renderer):
 
 def test_crop_labels_match_full_resolution(synth_ds, renderer):
     """Rendering "directly for a crop" (crop intrinsics) agrees with cropping the full map."""
-    from symnet.data import nearest_crop
+    from symnet.geometry import nearest_crop
 
     tables = lbl.load_code_tables(synth_ds / "symcode")
     _, _, instances, K = _image(synth_ds)

@@ -10,6 +10,7 @@ import numpy as np
 import pytest
 
 from symnet.bop import load_object_models
+from symnet.geometry import rotation_about_axis
 from symnet.symmetry import (
     SYM_CONTINUOUS,
     SYM_DISCRETE,
@@ -21,7 +22,6 @@ from symnet.symmetry import (
     closest_symmetric_pose_for_info,
     densify,
     load_parts,
-    rotation_about_axis,
     validate_parts,
 )
 

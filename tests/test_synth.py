@@ -15,6 +15,7 @@ from scipy.spatial import cKDTree
 
 from symnet import bop, synth
 from symnet.cli import main
+from symnet.geometry import rotation_about_axis
 from symnet.render import Renderer
 
 W, H = 160, 120
@@ -32,7 +33,7 @@ def ds(tmp_path_factory) -> Path:
 
 
 def _rot(axis: str, deg: float) -> np.ndarray:
-    return bop._rotation_about_axis(np.deg2rad(deg), {"x": [1, 0, 0], "y": [0, 1, 0], "z": [0, 0, 1]}[axis])
+    return rotation_about_axis(np.deg2rad(deg), {"x": [1, 0, 0], "y": [0, 1, 0], "z": [0, 0, 1]}[axis])[0]
 
 
 def _mismatch(v: np.ndarray, R: np.ndarray, tree: cKDTree) -> float:

@@ -24,7 +24,6 @@ from __future__ import annotations
 import contextlib
 import io
 import json
-import math
 import os
 import tempfile
 from collections.abc import Iterator, Sequence
@@ -180,22 +179,6 @@ def save_models_info(path: str | os.PathLike, models_info: dict[int, dict]) -> N
     save_json(path, {str(k): v for k, v in sorted(models_info.items())})
 
 
-def _rotation_about_axis(angle: float, axis: np.ndarray) -> np.ndarray:
-    """Rotation matrix (3x3) by ``angle`` radians about the unit vector ``axis`` (Rodrigues)."""
-    axis = np.asarray(axis, dtype=np.float64)
-    axis = axis / np.linalg.norm(axis)
-    x, y, z = axis
-    c, s = math.cos(angle), math.sin(angle)
-    C = 1.0 - c
-    return np.array(
-        [
-            [c + x * x * C, x * y * C - z * s, x * z * C + y * s],
-            [y * x * C + z * s, c + y * y * C, y * z * C - x * s],
-            [z * x * C - y * s, z * y * C + x * s, c + z * z * C],
-        ]
-    )
-
-
 def symmetry_transformations(info: dict, max_sym_disc_step: float = 0.01) -> tuple[np.ndarray, np.ndarray]:
     """Symmetry transformations of an object, as the BOP toolkit discretises them.
 
@@ -216,14 +199,15 @@ def symmetry_transformations(info: dict, max_sym_disc_step: float = 0.01) -> tup
         m = np.asarray(sym, dtype=np.float64).reshape(4, 4)
         disc_R.append(m[:3, :3])
         disc_t.append(m[:3, 3])
+    from symnet.geometry import rotation_about_axis
+
     cont_R, cont_t = [], []
     for sym in info.get("symmetries_continuous", []):
         axis = np.asarray(sym["axis"], dtype=np.float64)
         offset = np.asarray(sym["offset"], dtype=np.float64)
         n = int(np.ceil(np.pi / max_sym_disc_step))
         step = 2.0 * np.pi / n
-        for i in range(n):
-            R = _rotation_about_axis(i * step, axis)
+        for R in rotation_about_axis(np.arange(n) * step, axis):
             cont_R.append(R)
             cont_t.append(offset - R @ offset)
     Rs, ts = [], []

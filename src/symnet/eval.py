@@ -55,6 +55,7 @@ from typing import Any
 import numpy as np
 
 from symnet import bop
+from symnet.geometry import project_points, transform_points
 
 # --------------------------------------------------------------------------------------
 # Settings (the BOP toolkit's eval_bop19_pose.py defaults)
@@ -92,12 +93,6 @@ def th_key(x: float) -> str:
 
 def _f64(a: Any, shape: tuple[int, ...]) -> np.ndarray:
     return np.asarray(a, dtype=np.float64).reshape(shape)
-
-
-def transform_points(pts: np.ndarray, R: np.ndarray, t: np.ndarray) -> np.ndarray:
-    """(N, 3) model points (mm) -> (N, 3) camera points ``R @ x + t`` (mm), float64."""
-    pts = np.asarray(pts, dtype=np.float64)
-    return pts @ _f64(R, (3, 3)).T + _f64(t, (1, 3))
 
 
 def re(R_est: np.ndarray, R_gt: np.ndarray) -> float:
@@ -154,10 +149,9 @@ def _min_max_distance(x_est: np.ndarray, pts: np.ndarray, Rs: np.ndarray, ts: np
     step = max(1, _CHUNK_ELEMS // max(1, len(pts)))
     best_sq = math.inf
     for i in range(0, len(Rs), step):
-        x_gt = np.matmul(pts[None], Rs[i:i + step].transpose(0, 2, 1))  # (k, N, 3)
-        x_gt += ts[i:i + step, None, :]
+        x_gt = transform_points(pts, Rs[i:i + step], ts[i:i + step])  # (k, N, 3)
         if K is not None:
-            x_gt = _project(x_gt, K)
+            x_gt = project_points(x_gt, K)
         x_gt -= x_est[None]
         d_sq = np.einsum("kni,kni->kn", x_gt, x_gt)  # squared: sqrt is monotone, taken once
         best_sq = min(best_sq, float(d_sq.max(axis=1).min()))
@@ -177,12 +171,6 @@ def mssd(R_est: np.ndarray, t_est: np.ndarray, R_gt: np.ndarray, t_gt: np.ndarra
     return _min_max_distance(transform_points(pts, R_est, t_est), pts, Rs, ts, None)
 
 
-def _project(pts_cam: np.ndarray, K: np.ndarray) -> np.ndarray:
-    """(..., N, 3) camera points -> (..., N, 2) pixel coordinates ``(K x)[:2] / (K x)[2]``."""
-    uvw = pts_cam @ _f64(K, (3, 3)).T
-    return uvw[..., :2] / uvw[..., 2:3]
-
-
 def mspd(R_est: np.ndarray, t_est: np.ndarray, R_gt: np.ndarray, t_gt: np.ndarray,
          K: np.ndarray, pts: np.ndarray, sym_R: np.ndarray, sym_t: np.ndarray) -> float:
     """MSPD (px): ``min_S max_x ||proj(R_est x + t_est) - proj(R_gt (S_R x + S_t) + t_gt)||``.
@@ -192,7 +180,7 @@ def mspd(R_est: np.ndarray, t_est: np.ndarray, R_gt: np.ndarray, t_gt: np.ndarra
     """
     pts = np.asarray(pts, dtype=np.float64)
     Rs, ts = _sym_gt_poses(R_gt, t_gt, sym_R, sym_t)
-    uv_est = _project(transform_points(pts, R_est, t_est), K)
+    uv_est = project_points(pts, K, R_est, t_est)
     return _min_max_distance(uv_est, pts, Rs, ts, _f64(K, (3, 3)))
 
 

@@ -1,4 +1,7 @@
-"""Pose geometry: projection, rotation 6D, allocentric/egocentric rotation, SITE, DZI crops.
+"""Pose geometry: rigid transforms, projection, rotations (6D, about an axis, allocentric /
+egocentric), SITE, DZI crops forward and inverse (linear and nearest-neighbour).
+
+The one home of these maps: every other module transforms, projects and crops through them.
 
 Conventions (BOP / OpenCV): ``x_cam = R @ x_model + t`` with t in mm; pixel centres at
 integer coordinates; ``K`` is the 3x3 pinhole matrix.
@@ -25,14 +28,27 @@ import torch
 # Projection
 
 
+def transform_points(points: np.ndarray, R: np.ndarray, t: np.ndarray) -> np.ndarray:
+    """Rigid transform ``R @ x + t`` of (N, 3) points (mm), float64.
+
+    R (3, 3) and t (3,) give (N, 3); a stack R (K, 3, 3) and t (K, 3) gives (K, N, 3), point
+    set n under transform k at ``[k, n]``.
+    """
+    p = np.asarray(points, dtype=np.float64)
+    R = np.asarray(R, dtype=np.float64)
+    t = np.asarray(t, dtype=np.float64).reshape(R.shape[:-2] + (3,))
+    return p @ np.swapaxes(R, -1, -2) + t[..., None, :]
+
+
 def project_points(points: np.ndarray, K: np.ndarray, R: np.ndarray | None = None,
                    t: np.ndarray | None = None) -> np.ndarray:
-    """Project (N, 3) points (model frame if R, t are given, else camera frame, mm) to (N, 2) px."""
+    """Project (..., N, 3) points (model frame if R, t are given, else camera frame, mm) to
+    (..., N, 2) px: ``(K x)[:2] / (K x)[2]``; R, t as in :func:`transform_points`."""
     p = np.asarray(points, dtype=np.float64)
     if R is not None:
-        p = p @ np.asarray(R, dtype=np.float64).T + np.asarray(t, dtype=np.float64).reshape(1, 3)
-    uvw = p @ np.asarray(K, dtype=np.float64).T
-    return uvw[:, :2] / uvw[:, 2:3]
+        p = transform_points(p, R, t)
+    uvw = p @ np.asarray(K, dtype=np.float64).reshape(3, 3).T
+    return uvw[..., :2] / uvw[..., 2:3]
 
 
 def backproject_depth(depth_mm: np.ndarray, K: np.ndarray) -> np.ndarray:
@@ -183,6 +199,43 @@ def crop_image(image: np.ndarray, center: np.ndarray, side: float, out_size: int
     flag = cv2.INTER_NEAREST if interpolation == "nearest" else cv2.INTER_LINEAR
     return cv2.warpAffine(image, A, (out_size, out_size), flags=flag,
                           borderMode=cv2.BORDER_CONSTANT, borderValue=border_value)
+
+
+def rotation_about_axis(angles: np.ndarray | float, axis: np.ndarray) -> np.ndarray:
+    """(K, 3, 3) float64 rotations by ``angles`` (K,) radians (a scalar gives K = 1) about
+    ``axis`` (3,), normalised here; Rodrigues' formula through :func:`roma.rotvec_to_rotmat`."""
+    a = np.asarray(axis, dtype=np.float64).reshape(3)
+    a = a / np.linalg.norm(a)
+    th = np.atleast_1d(np.asarray(angles, dtype=np.float64))
+    rotvec = torch.as_tensor(th[:, None] * a[None, :])
+    return roma.rotvec_to_rotmat(rotvec).numpy()
+
+
+def nearest_crop(array: np.ndarray, center: np.ndarray, side: float, out_size: int,
+                 fill: int | float = 0) -> np.ndarray:
+    """Nearest-neighbour resampling of a square box of ``array`` (H, W[, C], any dtype: codes,
+    masks) to (out, out[, C]); the pixel-centre convention of :func:`crop_affine` (crop pixel
+    ``u`` samples image ``x = (u - (out - 1) / 2) * side / out + cx``); ``fill`` outside."""
+    k = float(side) / out_size
+    grid = (np.arange(out_size) - 0.5 * (out_size - 1)) * k
+    xs = np.floor(grid + float(center[0]) + 0.5).astype(np.int64)
+    ys = np.floor(grid + float(center[1]) + 0.5).astype(np.int64)
+    h, w = array.shape[:2]
+    vx = (xs >= 0) & (xs < w)
+    vy = (ys >= 0) & (ys < h)
+    out = array[np.clip(ys, 0, h - 1)[:, None], np.clip(xs, 0, w - 1)[None, :]]
+    outside = ~(vy[:, None] & vx[None, :])
+    if outside.any():
+        out[outside] = fill
+    return out
+
+
+def crop_to_image_px(uv_crop: np.ndarray, center: np.ndarray, side: float,
+                     out_size: int) -> np.ndarray:
+    """(N, 2) crop pixel coordinates -> (N, 2) image px: the inverse of :func:`crop_affine`."""
+    k = out_size / float(side)
+    c_out = 0.5 * (out_size - 1)
+    return (np.asarray(uv_crop, dtype=np.float64) - c_out) / k + np.asarray(center, dtype=np.float64)
 
 
 def random_rotation(rng: np.random.Generator, n: int | None = None) -> np.ndarray:

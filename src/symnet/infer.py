@@ -40,7 +40,7 @@ import torch
 
 from symnet import bop
 from symnet.config import config_from_dict
-from symnet.geometry import crop_image, dzi_box
+from symnet.geometry import crop_image, crop_to_image_px, dzi_box
 
 FALLBACK_SCORE_FACTOR = 1e-3  # EPnP failure: the CPR pose, ranked below every PnP pose
 SOLVERS = ("cpr", "epnp-ransac")
@@ -190,14 +190,6 @@ def code_lookup(table, bits: int | None = None) -> CodeLookup:
     first = np.searchsorted(short, new_values, side="left")
     new_offsets = np.append(offsets[first], offsets[-1])
     return CodeLookup(bits, new_values, new_main, new_offsets, points)
-
-
-def crop_to_image_px(uv_crop: np.ndarray, box_center: np.ndarray, box_size: float,
-                     out_size: int) -> np.ndarray:
-    """(N, 2) crop pixel coordinates -> (N, 2) original image px (inverse of ``crop_affine``)."""
-    k = out_size / float(box_size)
-    c_out = 0.5 * (out_size - 1)
-    return (np.asarray(uv_crop, dtype=np.float64) - c_out) / k + np.asarray(box_center, dtype=np.float64)
 
 
 def correspondences_from_maps(mask: np.ndarray, codes: np.ndarray, lookup: CodeLookup,
@@ -432,4 +424,4 @@ def predict(checkpoint: str | Path, dataset_dir: str | Path, split: str | None =
 
 
 __all__ = ["predict", "gt_box_detections", "decode_code_bits", "code_lookup", "CodeLookup",
-           "correspondences_from_maps", "crop_to_image_px", "solve_epnp_ransac", "FALLBACK_SCORE_FACTOR"]
+           "correspondences_from_maps", "solve_epnp_ransac", "FALLBACK_SCORE_FACTOR"]

@@ -62,6 +62,7 @@ from pathlib import Path
 import numpy as np
 
 from symnet import bop
+from symnet.geometry import project_points, transform_points
 
 LABELS_FORMAT = 1
 NO_CODE_PNG = 65535  # value of code PNG pixels without a code (validity: mask bit 2)
@@ -244,10 +245,10 @@ def project_window(vertices: np.ndarray, R: np.ndarray, t_mm: np.ndarray, K: np.
     """Window ``(x0, y0, w, h)`` px holding the projection of ``vertices`` (N, 3 mm, model frame)
     at pose ``R, t_mm`` (and ``extra_box`` [x0, y0, x1, y1] if given), grown by 2 px, rounded
     up to a multiple of 32 px and kept inside the ``width x height`` image."""
-    p = np.asarray(vertices, np.float64) @ np.asarray(R, np.float64).T + np.asarray(t_mm, np.float64).reshape(1, 3)
+    p = transform_points(vertices, R, t_mm)
     if np.any(p[:, 2] <= 1e-6):  # behind the camera: the projection is unbounded
         return 0, 0, int(width), int(height)
-    uv = p[:, :2] / p[:, 2:3] @ np.asarray(K, np.float64)[:2, :2].T + np.asarray(K, np.float64)[:2, 2]
+    uv = project_points(p, K)
     lo = np.floor(uv.min(0)) - WINDOW_MARGIN_PX
     hi = np.ceil(uv.max(0)) + WINDOW_MARGIN_PX + 1
     if extra_box is not None:

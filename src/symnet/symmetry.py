@@ -86,6 +86,8 @@ from typing import Any
 import numpy as np
 from scipy.spatial import cKDTree
 
+from symnet.geometry import rotation_about_axis, transform_points
+
 SYM_NONE, SYM_CONTINUOUS, SYM_DISCRETE, SYM_NFOLD = 0, 1, 2, 3
 TYPE_CODES = {"none": SYM_NONE, "continuous": SYM_CONTINUOUS, "discrete": SYM_DISCRETE,
               "nfold": SYM_NFOLD}
@@ -163,16 +165,6 @@ def densify(vertices: np.ndarray, faces: np.ndarray, min_vertices: int = DEFAULT
 
 # --------------------------------------------------------------------------------------
 # Candidates
-
-
-def rotation_about_axis(angles: np.ndarray, axis: np.ndarray) -> np.ndarray:
-    """(K, 3, 3) rotations by ``angles`` (K,) radians about the unit-normalised ``axis`` (3,)."""
-    a = np.asarray(axis, dtype=np.float64)
-    a = a / np.linalg.norm(a)
-    th = np.atleast_1d(np.asarray(angles, dtype=np.float64))
-    Kx = np.array([[0, -a[2], a[1]], [a[2], 0, -a[0]], [-a[1], a[0], 0]])
-    c, s = np.cos(th)[:, None, None], np.sin(th)[:, None, None]
-    return c * np.eye(3) + s * Kx + (1 - c) * np.outer(a, a)
 
 
 @dataclass
@@ -441,18 +433,13 @@ def region_labels(entry: dict, vertices: np.ndarray, original_vertices: np.ndarr
 # Classification and main vertices
 
 
-def _transform(points: np.ndarray, R: np.ndarray, t: np.ndarray) -> np.ndarray:
-    """(N,3) points under (K,3,3), (K,3) -> (K, N, 3)."""
-    return np.einsum("kij,nj->kni", R, points) + t[:, None, :]
-
-
 def candidate_error(points: np.ndarray, tree: cKDTree, cand: Candidate,
                     cap: float = np.inf) -> np.ndarray:
     """e_j,sym (N,) mm: summed distance from each transformed point to its nearest vertex,
     each distance capped at ``cap`` mm."""
     if len(points) == 0:
         return np.zeros(0)
-    moved = _transform(points.astype(np.float64), cand.R, cand.t).reshape(-1, 3)
+    moved = transform_points(points.astype(np.float64), cand.R, cand.t).reshape(-1, 3)
     d, _ = tree.query(moved, workers=-1, distance_upper_bound=cap)
     # Far queries are slow and their exact value does not matter: with cap = K * threshold,
     # any capped distance alone puts the mean over K transforms at or above the threshold.
@@ -552,7 +539,7 @@ def discrete_main(points: np.ndarray, cand: Candidate, tie_tol: float, match_tol
     main_idx = np.arange(n)
     if n == 0:
         return main_idx
-    moved = _transform(p, cand.group_R, cand.group_t)
+    moved = transform_points(p, cand.group_R, cand.group_t)
     best = _argmax_by_score(moved, tie_tol)
     region = np.flatnonzero(best == 0)
     out = np.flatnonzero(best != 0)
