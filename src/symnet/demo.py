@@ -68,11 +68,9 @@ def trivial_baseline(dataset_dir: str | Path, out: str | Path, train_split: str 
     test_split = test_split or ds.find_split("test")
     Rs: dict[int, list[np.ndarray]] = {}
     tz: dict[int, list[float]] = {}
-    for scene_id in ds.scene_ids(train_split):
-        for gts in ds.scene_gt(train_split, scene_id).values():
-            for g in gts:
-                Rs.setdefault(g["obj_id"], []).append(g["cam_R_m2c"])
-                tz.setdefault(g["obj_id"], []).append(float(g["cam_t_m2c"][2]))
+    for g in bop.iter_gt_instances(ds, train_split, require_info=False):
+        Rs.setdefault(g.obj_id, []).append(g.R)
+        tz.setdefault(g.obj_id, []).append(float(g.t_mm[2]))
     mean_R = {o: chordal_mean_rotation(np.stack(v)) for o, v in Rs.items()}
     mean_z = {o: float(np.mean(v)) for o, v in tz.items()}
     dets = gt_box_detections(dataset_dir, test_split)

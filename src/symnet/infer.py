@@ -71,34 +71,20 @@ def gt_box_detections(dataset_dir: str | Path, split: str, obj_ids: list[int] | 
             wanted[(t["scene_id"], t["im_id"])].add(t["obj_id"])
     rng = np.random.default_rng(seed)
     out = []
-    for scene_id in ds.scene_ids(split):
-        gts = ds.scene_gt(split, scene_id)
-        infos = ds.scene_gt_info(split, scene_id)
-        for im_id in sorted(gts):
-            if wanted is not None and (scene_id, im_id) not in wanted:
-                continue
-            info_list = infos.get(im_id)
-            if info_list is None or len(info_list) != len(gts[im_id]):
-                raise bop.BopFormatError(
-                    f"{ds.scene_dir(split, scene_id) / 'scene_gt_info.json'}: image {im_id}: expected "
-                    f"{len(gts[im_id])} instance infos (as in scene_gt.json)")
-            for gt, info in zip(gts[im_id], info_list):
-                oid = gt["obj_id"]
-                if wanted is not None and oid not in wanted[(scene_id, im_id)]:
-                    continue
-                if obj_ids is not None and oid not in obj_ids:
-                    continue
-                box = np.asarray(info.get("bbox_visib", [-1, -1, -1, -1]), dtype=np.float64)
-                if box[2] <= 0 or box[3] <= 0:
-                    continue
-                if box_noise > 0:
-                    x, y, w, h = box
-                    shift = rng.uniform(-box_noise, box_noise, 2) * (w, h)
-                    scale = 1.0 + rng.uniform(-box_noise, box_noise, 2)
-                    cx, cy = x + 0.5 * w + shift[0], y + 0.5 * h + shift[1]
-                    w, h = max(w * scale[0], 1.0), max(h * scale[1], 1.0)
-                    box = np.array([max(cx - 0.5 * w, 0.0), max(cy - 0.5 * h, 0.0), w, h])
-                out.append(bop.Detection(scene_id, im_id, oid, box, 1.0, 0.0))
+    for g in bop.iter_gt_instances(ds, split):
+        if wanted is not None and g.obj_id not in wanted.get((g.scene_id, g.im_id), ()):
+            continue
+        if (obj_ids is not None and g.obj_id not in obj_ids) or not g.has_visible_box:
+            continue
+        box = g.bbox_visib
+        if box_noise > 0:
+            x, y, w, h = box
+            shift = rng.uniform(-box_noise, box_noise, 2) * (w, h)
+            scale = 1.0 + rng.uniform(-box_noise, box_noise, 2)
+            cx, cy = x + 0.5 * w + shift[0], y + 0.5 * h + shift[1]
+            w, h = max(w * scale[0], 1.0), max(h * scale[1], 1.0)
+            box = np.array([max(cx - 0.5 * w, 0.0), max(cy - 0.5 * h, 0.0), w, h])
+        out.append(bop.Detection(g.scene_id, g.im_id, g.obj_id, box, 1.0, 0.0))
     return out
 
 

@@ -19,7 +19,7 @@ from pathlib import Path
 import numpy as np
 
 from symnet import bop
-from symnet.geometry import crop_camera, crop_image, dzi_box
+from symnet.geometry import crop_camera, crop_image, dzi_box, project_points
 
 SYM_CLASS_NAMES = ("none", "continuous", "discrete", "n-fold")
 SYM_CLASS_COLORS = np.array([[0.75, 0.75, 0.75], [0.12, 0.47, 0.71], [0.89, 0.10, 0.11],
@@ -202,23 +202,19 @@ def _plot_model_views(renderer, obj_id: int, tab, path: Path, n_views: int, size
     return _save_fig(fig, path)
 
 
-def _pick_instances(ds: bop.BopDataset, split: str, obj_id: int, n: int) -> list[tuple[int, int, int]]:
-    """Up to ``n`` (scene, image, gt index) of ``obj_id``, the most visible first."""
+def _pick_instances(ds: bop.BopDataset, split: str, obj_id: int, n: int) -> list[bop.GtInstance]:
+    """Up to ``n`` GT instances of ``obj_id``, the most visible first (visible fraction 1 without
+    a ``scene_gt_info.json``)."""
     cands = []
     for scene_id in ds.scene_ids(split):
-        gts = ds.scene_gt(split, scene_id)
-        info_path = ds.scene_dir(split, scene_id) / "scene_gt_info.json"
-        infos = bop.load_scene_gt_info(info_path) if info_path.is_file() else {}
-        for im_id, lst in gts.items():
-            for g, gt in enumerate(lst):
-                if gt["obj_id"] != obj_id:
-                    continue
-                vf = float(infos[im_id][g]["visib_fract"]) if im_id in infos else 1.0
-                cands.append((-vf, scene_id, im_id, g))
+        for g in bop.iter_gt_instances(ds, split, scene_ids=[scene_id], require_info=False):
+            if g.obj_id == obj_id:
+                vf = g.visib_fract if g.visib_fract is not None else 1.0
+                cands.append((-vf, scene_id, g.im_id, g.gt_id, g))
         if len(cands) >= 20 * n:
             break
-    cands.sort()
-    return [(s, i, g) for _, s, i, g in cands[:n]]
+    cands.sort(key=lambda c: c[:4])
+    return [c[4] for c in cands[:n]]
 
 
 def _plot_crops(renderer, dataset_dir: Path, split: str, obj_id: int, tables: dict, path: Path,
@@ -236,16 +232,12 @@ def _plot_crops(renderer, dataset_dir: Path, split: str, obj_id: int, tables: di
                              squeeze=False)
     for a in axes.ravel():
         a.set_axis_off()
-    for p, (scene_id, im_id, g) in enumerate(picks):
+    for p, pick in enumerate(picks):
+        scene_id, im_id, g, K = pick.scene_id, pick.im_id, pick.gt_id, pick.K
         image = bop.load_image(ds.rgb_path(split, scene_id, im_id))
-        K = ds.scene_camera(split, scene_id)[im_id]["cam_K"]
         gts = ds.scene_gt(split, scene_id)[im_id]
-        info_path = ds.scene_dir(split, scene_id) / "scene_gt_info.json"
-        if info_path.is_file():
-            box = bop.load_scene_gt_info(info_path)[im_id][g]["bbox_visib"]
-        else:
-            box = _projected_box(tab.vertices, gts[g]["cam_R_m2c"], gts[g]["cam_t_m2c"], K)
-        centre, side = dzi_box(np.asarray(box, dtype=np.float64), None)
+        box = pick.bbox_visib if pick.visib_fract is not None else _projected_box(tab.vertices, pick.R, pick.t_mm, K)
+        centre, side = dzi_box(box, None)
         crop = crop_image(image, centre, side, size)
         K_crop = crop_camera(K, centre, side, size)
         # every instance of the image with a code table, so occluders hide the crop's object
@@ -275,13 +267,11 @@ def _plot_crops(renderer, dataset_dir: Path, split: str, obj_id: int, tables: di
             ax = axes[r0 + k // 8, 2 + k % 8]
             ax.imshow(img, cmap="gray", vmin=0, vmax=1)
             ax.set_title(f"bit {k + 1}", fontsize=7)
-    axes[0, 0].set_title(f"obj {obj_id} ({scheme})\nscene {picks[0][0]} im {picks[0][1]}", fontsize=7)
+    axes[0, 0].set_title(f"obj {obj_id} ({scheme})\nscene {picks[0].scene_id} im {picks[0].im_id}", fontsize=7)
     return _save_fig(fig, path)
 
 
 def _projected_box(vertices: np.ndarray, R: np.ndarray, t: np.ndarray, K: np.ndarray) -> np.ndarray:
-    from symnet.geometry import project_points
-
     uv = project_points(vertices, K, R, t)
     lo, hi = uv.min(0), uv.max(0)
     return np.array([lo[0], lo[1], hi[0] - lo[0], hi[1] - lo[1]])
