@@ -31,10 +31,10 @@ def main() -> None:
         t0 = time.perf_counter()
         data = ev.compute_errors(fixture / "results" / f"{m}_tless-test.csv", fixture / "tless", progress=False)
         t_err = time.perf_counter() - t0
-        scored = ev.score_groups(data["groups"], data["diameters"], data["image_widths"],
-                                 data["sym_types"], data["with_vsd"])
+        scored = ev.score_groups(data.groups, data.diameters, data.image_widths,
+                                 data.sym_types, data.with_vsd)
         exp = json.loads((fixture / "expected" / f"errors_{m}.json").read_text())["estimates"]
-        mine = {(e.scene_id, e.im_id, e.obj_id, e.est_id): e.errors for e in data["estimates"]}
+        mine = {(e.scene_id, e.im_id, e.obj_id, e.est_id): e.errors for e in data.estimates}
         worst = {"vsd": 0.0, "mssd": 0.0, "mspd": 0.0, "recall": 0.0}
         for e in exp:
             errs = mine[(e["scene_id"], e["im_id"], e["obj_id"], e["est_id"])]
@@ -52,7 +52,7 @@ def main() -> None:
             for th, r in per.items():
                 got = scored["vsd"][tau.split("=")[1]][th.split("=")[1]]["recall"]
                 worst["recall"] = max(worst["recall"], abs(got - r["recall"]))
-        n_pairs = sum(len(e.errors) for e in data["estimates"])
+        n_pairs = sum(len(e.errors) for e in data.estimates)
         print(f"{m:10s} errors {t_err:5.2f} s ({len(data['estimates'])} estimates, {n_pairs} pairs)  "
               f"AR {scored['ar']:.6f}  worst |dVSD| {worst['vsd']:.2e}  |dMSSD| {worst['mssd']:.2e} mm  "
               f"|dMSPD| {worst['mspd']:.2e} px  |d recall| {worst['recall']:.1e}")

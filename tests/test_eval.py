@@ -35,8 +35,8 @@ def computed(bop_fixture_dir):
     out = {}
     for m in METHODS:
         data = ev.compute_errors(_results(bop_fixture_dir, m), bop_fixture_dir / "tless", progress=False)
-        scored = ev.score_groups(data["groups"], data["diameters"], data["image_widths"],
-                                 data["sym_types"], data["with_vsd"])
+        scored = ev.score_groups(data.groups, data.diameters, data.image_widths,
+                                 data.sym_types, data.with_vsd)
         out[m] = (data, scored)
     return out
 
@@ -61,7 +61,7 @@ def test_per_pose_errors_match_toolkit(bop_fixture_dir, computed, method):
     exp = _expected(bop_fixture_dir, "errors", method)
     assert np.allclose(exp["vsd_taus"], ev.VSD_TAUS)
     exp_by = {(e["scene_id"], e["im_id"], e["obj_id"], e["est_id"]): e for e in exp["estimates"]}
-    mine = {(e.scene_id, e.im_id, e.obj_id, e.est_id): e for e in data["estimates"]}
+    mine = {(e.scene_id, e.im_id, e.obj_id, e.est_id): e for e in data.estimates}
     assert set(mine) == set(exp_by), "evaluated estimates (top inst_count per target) differ"
     for key, e in exp_by.items():
         m = mine[key]
@@ -81,11 +81,11 @@ def test_per_pose_errors_match_toolkit(bop_fixture_dir, computed, method):
 def test_every_recall_matches_toolkit(bop_fixture_dir, computed, method):
     data, scored = computed[method]
     exp = _expected(bop_fixture_dir, "scores", method)
-    valid = sorted([g.target.im_id, gid] for g in data["groups"]
+    valid = sorted([g.target.im_id, gid] for g in data.groups
                    for gid, v in zip(g.gt_ids, g.valid) if v)
     assert valid == sorted(exp["valid_gt"])
     any_result = next(iter(exp["scores"]["mssd"].values()))
-    assert data["counts"]["gt_instances"] == any_result["gt_count"]
+    assert data.counts["gt_instances"] == any_result["gt_count"]
 
     def check(mine, ref, where):
         assert abs(mine["recall"] - ref["recall"]) < RECALL_TOL, where
@@ -109,7 +109,7 @@ def test_every_recall_matches_toolkit(bop_fixture_dir, computed, method):
     assert abs(scored["ar_vsd"] - bop19["bop19_average_recall_vsd"]) < RECALL_TOL
     assert abs(scored["ar_mssd"] - bop19["bop19_average_recall_mssd"]) < RECALL_TOL
     assert abs(scored["ar_mspd"] - bop19["bop19_average_recall_mspd"]) < RECALL_TOL
-    assert abs(data["average_time"] - bop19["bop19_average_time_per_image"]) < 1e-9
+    assert abs(data.average_time - bop19["bop19_average_time_per_image"]) < 1e-9
 
 
 @pytest.mark.parametrize("method", ("noisy", "mixed", "flipped"))
@@ -120,13 +120,13 @@ def test_scoring_alone_with_toolkit_vsd_errors(bop_fixture_dir, computed, method
     exp = _expected(bop_fixture_dir, "errors", method)
     exp_by = {(e["scene_id"], e["im_id"], e["obj_id"], e["est_id"]): e for e in exp["estimates"]}
     groups = []
-    for g in data["groups"]:
+    for g in data.groups:
         errs = []
         for est_id, per_gt in zip(g.est_ids, g.errors):
             e = exp_by[(g.target.scene_id, g.target.im_id, g.target.obj_id, est_id)]
             errs.append({gid: dict(v, vsd=e["errors"][str(gid)]["vsd"]) for gid, v in per_gt.items()})
         groups.append(ev._Group(g.target, g.est_ids, g.gt_ids, g.valid, errs))
-    scored = ev.score_groups(groups, data["diameters"], data["image_widths"], data["sym_types"], True)
+    scored = ev.score_groups(groups, data.diameters, data.image_widths, data.sym_types, True)
     ref = _expected(bop_fixture_dir, "scores", method)["scores"]["vsd"]
     for tau, per in ref.items():
         for th, r in per.items():
@@ -176,7 +176,7 @@ def test_flipped_rows_are_far_and_exact_rows_are_zero(bop_fixture_dir, computed)
     an exact row has MSSD and VSD 0."""
     rows = json.loads((bop_fixture_dir / "results" / "rows_annotated.json").read_text())["flipped"]
     data, _ = computed["flipped"]
-    evaluated = {(e.im_id, e.obj_id, e.est_id): e.errors for e in data["estimates"]}
+    evaluated = {(e.im_id, e.obj_id, e.est_id): e.errors for e in data.estimates}
     est_ids: dict[tuple[int, int], int] = {}
     n_flipped = 0
     for r in sorted(rows, key=lambda r: r["csv_line"]):
@@ -190,7 +190,7 @@ def test_flipped_rows_are_far_and_exact_rows_are_zero(bop_fixture_dir, computed)
             assert err["mssd"] < 1e-6 and max(err["vsd"]) == 0.0, r
         else:
             n_flipped += 1
-            assert err["mssd"] >= 0.05 * data["diameters"][r["obj_id"]], r
+            assert err["mssd"] >= 0.05 * data.diameters[r["obj_id"]], r
     assert n_flipped > 0
 
 

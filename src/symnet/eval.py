@@ -383,7 +383,7 @@ class _Target:
     inst_count: int
 
 
-def _pair_errors(est: bop.PoseEstimate, gt: dict, model: bop.ObjectModel, K: np.ndarray,
+def _pair_errors(est: bop.PoseEstimate, gt: bop.GtInstance, model: bop.ObjectModel, K: np.ndarray,
                  vsd_depths: tuple[np.ndarray, np.ndarray, np.ndarray] | None, delta: float,
                  taus: np.ndarray) -> dict[str, Any]:
     """Every error of one estimate against one GT instance (with the toolkit's short-cuts).
@@ -393,7 +393,7 @@ def _pair_errors(est: bop.PoseEstimate, gt: dict, model: bop.ObjectModel, K: np.
     and passes ``()`` when the spheres do not overlap.
     """
     R_e, t_e = est.R, est.t_mm
-    R_g, t_g = gt["cam_R_m2c"], gt["cam_t_m2c"]
+    R_g, t_g = gt.R, gt.t_mm
     pts = model.vertices.astype(np.float64)
     sym_R, sym_t = model.sym_transforms(MAX_SYM_DISC_STEP)
     diam = model.diameter
@@ -416,28 +416,25 @@ def _pair_errors(est: bop.PoseEstimate, gt: dict, model: bop.ObjectModel, K: np.
     return out
 
 
-def _estimate_errors(est: bop.PoseEstimate, scene_id: int, im_id: int, gts: list[dict],
-                     gt_ids: list[int], model: bop.ObjectModel, K: np.ndarray,
-                     depth_test: np.ndarray | None, renderer: _VsdRenderer | None,
+def _estimate_errors(est: bop.PoseEstimate, gts: list[bop.GtInstance], model: bop.ObjectModel,
+                     K: np.ndarray, depth_test: np.ndarray | None, renderer: _VsdRenderer | None,
                      delta: float) -> dict[int, dict[str, Any]]:
-    """``{gt_id: errors}`` of one estimate against the listed GT instances; the estimate is
+    """``{gt_id: errors}`` of one estimate against the GT instances ``gts``; the estimate is
     rendered at most once, and only if some GT's bounding-sphere projection overlaps."""
     errs: dict[int, dict[str, Any]] = {}
     d_est = None
-    for gt_id in gt_ids:
-        g = gts[gt_id]
+    for g in gts:
         vsd_depths: tuple | None = None
         if depth_test is not None and renderer is not None:
-            if not sphere_projections_overlap(est.t_mm, g["cam_t_m2c"], 0.5 * model.diameter):
+            if not sphere_projections_overlap(est.t_mm, g.t_mm, 0.5 * model.diameter):
                 vsd_depths = ()
             else:
                 h, w = depth_test.shape
                 if d_est is None:
                     d_est = renderer.depth(model.obj_id, est.R, est.t_mm, K, w, h)
-                d_gt = renderer.gt_depth((scene_id, im_id, gt_id), model.obj_id, g["cam_R_m2c"],
-                                         g["cam_t_m2c"], K, w, h)
+                d_gt = renderer.gt_depth((g.scene_id, g.im_id, g.gt_id), model.obj_id, g.R, g.t_mm, K, w, h)
                 vsd_depths = (d_est, d_gt, depth_test)
-        errs[gt_id] = _pair_errors(est, g, model, K, vsd_depths, delta, VSD_TAUS)
+        errs[g.gt_id] = _pair_errors(est, g, model, K, vsd_depths, delta, VSD_TAUS)
     return errs
 
 
@@ -577,21 +574,40 @@ def score_groups(groups: list[_Group], diameters: dict[int, float], image_widths
 
 
 # --------------------------------------------------------------------------------------
-# Whole evaluation
+# Loading: results, targets, models, GT (the first part of an evaluation)
 
 
-def _image_size(ds: bop.BopDataset, split: str, scene_id: int, im_id: int) -> tuple[int, int]:
-    """(width, height) px of a test image, from its depth image, else its RGB/gray image."""
-    from PIL import Image
+@dataclass
+class EvalInputs:
+    """Everything an evaluation reads, checked (:func:`load_inputs`): the input of
+    :func:`target_errors`.
 
-    p = ds.depth_path(split, scene_id, im_id)
-    if not p.is_file():
-        p = ds.rgb_path(split, scene_id, im_id)
-    try:
-        with Image.open(p) as im:
-            return int(im.size[0]), int(im.size[1])
-    except Exception as e:
-        raise bop.BopFormatError(f"{p}: image does not load ({e})") from None
+    ``rows_by_key[(scene_id, im_id, obj_id)]``: ``(est_id, estimate)`` of the results rows of
+    that key in file order; ``images``: the GT of every target image; ``sizes``: (width,
+    height) px of every target image; ``row_counts``: rows_* counts of :func:`evaluate`;
+    ``no_depth``: target images without a depth image (VSD is computed only when it is empty).
+    """
+
+    results_csv: Path
+    dataset: bop.BopDataset
+    split: str
+    models_dir: Path
+    targets_path: Path
+    targets: list[_Target]
+    estimates: list[bop.PoseEstimate]
+    average_time: float
+    models: dict[int, bop.ObjectModel]
+    images: dict[tuple[int, int], bop.GtImage]
+    sizes: dict[tuple[int, int], tuple[int, int]]
+    rows_by_key: dict[tuple[int, int, int], list[tuple[int, bop.PoseEstimate]]]
+    row_counts: dict[str, int]
+    no_depth: list[tuple[int, int]]
+    delta: float
+    warnings: list[str]
+
+    @property
+    def with_vsd(self) -> bool:
+        return not self.no_depth
 
 
 def _average_time(path: Path, ests: list[bop.PoseEstimate]) -> float:
@@ -609,190 +625,261 @@ def _average_time(path: Path, ests: list[bop.PoseEstimate]) -> float:
     return float(np.mean(list(times.values()))) if times else -1.0
 
 
-def compute_errors(results_csv: str | os.PathLike, dataset_dir: str | os.PathLike,
-                   split: str | None = None, models_dir_name: str | None = None,
-                   targets_path: str | os.PathLike | None = None, progress: bool = True,
-                   skip_invalid_rows: bool = False) -> dict[str, Any]:
-    """Load everything and compute the per-estimate errors of the evaluated estimates.
-
-    A malformed results row raises naming the file and line; with ``skip_invalid_rows`` the
-    malformed rows are skipped instead, counted (``counts['rows_invalid_skipped']``) and their
-    line numbers listed in ``warnings`` and on stderr.
-
-    Returns a dict with ``groups`` (one per target), ``estimates`` (list of
-    :class:`EstimateErrors`), ``diameters``, ``sym_types``, ``image_widths``, ``with_vsd``,
-    ``no_depth`` (list of images without depth), ``warnings``, ``counts``, ``settings``,
-    ``estimates_all`` (every results row).
-    """
-    from tqdm import tqdm
-
-    results_csv = Path(results_csv)
-    ds = bop.BopDataset(dataset_dir)
-    split = split or ds.find_split("test")
-    split_dir = ds.split_dir(split)
-    models_dir = ds.models_dir(models_dir_name, preference=bop.EVAL_MODEL_DIR_NAMES)
-    targets_path = Path(targets_path) if targets_path is not None else ds.test_targets_path()
-    raw_targets = bop.load_test_targets(targets_path)
+def _load_results(results_csv: Path, skip_invalid_rows: bool,
+                  warnings: list[str]) -> tuple[list[bop.PoseEstimate], int, float]:
+    """``(rows, number of invalid rows skipped, average time per image)``."""
     skipped: list[tuple[int, str]] | None = [] if skip_invalid_rows else None
     ests = bop.load_results_csv(results_csv, skipped=skipped)
     average_time = _average_time(results_csv, ests)
-    info = bop.load_models_info(models_dir / "models_info.json")
-    delta = vsd_delta_mm(ds.root.name)
-    warnings: list[str] = []
     if skipped:
         first = skipped[0][1].split(": ", 1)[-1]  # the message without the file name
         msg = (f"{results_csv}: skipped {len(skipped)} invalid rows (--skip-invalid-rows), lines "
                f"{', '.join(str(n) for n, _ in skipped)} (first: {first})")
         warnings.append(msg)
         print(f"warning: {msg}", file=sys.stderr)
+    return ests, len(skipped or ()), average_time
 
-    targets = [_Target(t["scene_id"], t["im_id"], t["obj_id"], t["inst_count"]) for t in raw_targets]
+
+def _load_models(models_dir: Path, targets: list[_Target],
+                 targets_path: Path) -> tuple[set[int], dict[int, bop.ObjectModel]]:
+    """``(ids in models_info.json, the models of the target objects)``."""
+    info = bop.load_models_info(models_dir / "models_info.json")
     missing_models = sorted({t.obj_id for t in targets} - set(info))
     if missing_models:
         raise bop.BopFormatError(f"{targets_path}: targets for objects {missing_models} that "
                                  f"{models_dir / 'models_info.json'} does not have")
-    models = bop.load_object_models(models_dir, sorted({t.obj_id for t in targets}))
+    return set(info), bop.load_object_models(models_dir, sorted({t.obj_id for t in targets}))
 
+
+def _load_gt_images(ds: bop.BopDataset, split: str, targets: list[_Target],
+                    targets_path: Path) -> dict[tuple[int, int], bop.GtImage]:
+    """The GT of every target image (:func:`symnet.bop.iter_gt_images` of the target scenes)."""
     scene_ids = sorted({t.scene_id for t in targets})
-    scene_gt, scene_gt_info, scene_cam = {}, {}, {}
     known_scenes = set(ds.scene_ids(split))
     for s in scene_ids:
         if s not in known_scenes:
-            raise bop.BopFormatError(f"{targets_path}: targets for scene {s}, which {split_dir} does not have")
-        scene_gt[s] = ds.scene_gt(split, s)
-        scene_gt_info[s] = ds.scene_gt_info(split, s)
-        scene_cam[s] = ds.scene_camera(split, s)
+            raise bop.BopFormatError(f"{targets_path}: targets for scene {s}, which "
+                                     f"{ds.split_dir(split)} does not have")
+    images = {(g.scene_id, g.im_id): g for g in bop.iter_gt_images(ds, split, scene_ids=scene_ids)}
     for t in targets:
-        for name, d in (("scene_gt.json", scene_gt), ("scene_gt_info.json", scene_gt_info),
-                        ("scene_camera.json", scene_cam)):
-            if t.im_id not in d[t.scene_id]:
-                raise bop.BopFormatError(
-                    f"{ds.scene_dir(split, t.scene_id) / name}: no image {t.im_id}, "
-                    f"which {targets_path} names as a target")
+        if (t.scene_id, t.im_id) not in images:
+            raise bop.BopFormatError(
+                f"{ds.scene_dir(split, t.scene_id) / 'scene_gt.json'}: no image {t.im_id}, "
+                f"which {targets_path} names as a target")
+    return images
 
-    # Results rows: est_id = index among rows of the same (scene, image, object), file order.
+
+def _index_rows(ests: list[bop.PoseEstimate], targets: list[_Target], known_objects: set[int],
+                where: tuple[Path, Path, Path], warnings: list[str]) -> tuple[dict, dict[str, int]]:
+    """Results rows by (scene, image, object) with est_id = index among the rows of the same key
+    in file order; counts (and warns about) the rows that are for no target.
+    ``where``: (results file, models folder, targets file), named in the warnings."""
+    results_csv, models_dir, targets_path = where
     rows_by_key: dict[tuple[int, int, int], list[tuple[int, bop.PoseEstimate]]] = defaultdict(list)
-    n_unknown_obj = n_unknown_im = 0
     for e in ests:
         key = (e.scene_id, e.im_id, e.obj_id)
         rows_by_key[key].append((len(rows_by_key[key]), e))
     target_keys = {(t.scene_id, t.im_id, t.obj_id) for t in targets}
     target_images = {(t.scene_id, t.im_id) for t in targets}
-    n_no_target = 0
-    for key, rows in rows_by_key.items():
-        if key in target_keys:
-            continue
-        if key[2] not in info:
-            n_unknown_obj += len(rows)
-        elif (key[0], key[1]) not in target_images:
-            n_unknown_im += len(rows)
-        else:
-            n_no_target += len(rows)  # a known object not annotated in this image
-    if n_unknown_obj:
-        objs = sorted({k[2] for k in rows_by_key if k[2] not in info})
-        warnings.append(f"{results_csv}: {n_unknown_obj} rows for objects not in "
-                        f"{models_dir.name}/models_info.json ({objs}); not evaluated")
-    if n_unknown_im:
-        ims = sorted({(k[0], k[1]) for k in rows_by_key
-                      if k[2] in info and (k[0], k[1]) not in target_images})
-        warnings.append(f"{results_csv}: {n_unknown_im} rows for images without targets in "
+    unknown_obj = [k for k in rows_by_key if k not in target_keys and k[2] not in known_objects]
+    unknown_im = [k for k in rows_by_key if k not in target_keys and k[2] in known_objects
+                  and (k[0], k[1]) not in target_images]
+    n_obj = sum(len(rows_by_key[k]) for k in unknown_obj)
+    n_im = sum(len(rows_by_key[k]) for k in unknown_im)
+    n_other = sum(len(v) for k, v in rows_by_key.items() if k not in target_keys) - n_obj - n_im
+    if n_obj:
+        warnings.append(f"{results_csv}: {n_obj} rows for objects not in "
+                        f"{models_dir.name}/models_info.json ({sorted({k[2] for k in unknown_obj})}); "
+                        "not evaluated")
+    if n_im:
+        ims = sorted({(k[0], k[1]) for k in unknown_im})
+        warnings.append(f"{results_csv}: {n_im} rows for images without targets in "
                         f"{targets_path.name} (scene, image: {ims[:5]}{' ...' if len(ims) > 5 else ''}); "
                         "not evaluated")
+    # rows_object_not_in_image: a known object not annotated in a target image
+    return rows_by_key, {"rows_unknown_object": n_obj, "rows_unknown_image": n_im,
+                         "rows_object_not_in_image": n_other}
 
-    # Depth for VSD: the whole split needs it, otherwise VSD is reported as unavailable.
-    no_depth = [(t.scene_id, t.im_id) for t in targets
-                if not ds.depth_path(split, t.scene_id, t.im_id).is_file()]
-    no_depth = sorted(set(no_depth))
-    with_vsd = not no_depth
-    if not with_vsd:
-        warnings.append(f"{split_dir}: no depth images for {len(no_depth)} target images "
+
+def _images_without_depth(ds: bop.BopDataset, split: str, targets: list[_Target],
+                          warnings: list[str]) -> list[tuple[int, int]]:
+    """Target images without a depth image; VSD needs all of them (else it is not reported)."""
+    no_depth = sorted({(t.scene_id, t.im_id) for t in targets
+                       if not ds.depth_path(split, t.scene_id, t.im_id).is_file()})
+    if no_depth:
+        warnings.append(f"{ds.split_dir(split)}: no depth images for {len(no_depth)} target images "
                         f"(e.g. scene {no_depth[0][0]} image {no_depth[0][1]}): VSD cannot be "
                         "computed; AR_VSD and AR are not reported, MSSD and MSPD are")
+    return no_depth
 
-    sizes = {k: _image_size(ds, split, *k) for k in sorted(target_images)}
-    renderer = _VsdRenderer({o: (m.vertices, m.faces) for o, m in models.items()}) if with_vsd else None
 
+def load_inputs(results_csv: str | os.PathLike, dataset_dir: str | os.PathLike,
+                split: str | None = None, models_dir_name: str | None = None,
+                targets_path: str | os.PathLike | None = None,
+                skip_invalid_rows: bool = False) -> EvalInputs:
+    """Read and check the results, targets, models and GT of an evaluation (defaults as in
+    :func:`evaluate`); a malformed results row raises naming the file and line unless
+    ``skip_invalid_rows`` (then counted and listed in ``warnings`` and on stderr)."""
+    results_csv = Path(results_csv)
+    ds = bop.BopDataset(dataset_dir)
+    split = split or ds.find_split("test")
+    ds.split_dir(split)
+    models_dir = ds.models_dir(models_dir_name, preference=bop.EVAL_MODEL_DIR_NAMES)
+    targets_path = Path(targets_path) if targets_path is not None else ds.test_targets_path()
+    raw_targets = bop.load_test_targets(targets_path)
+    warnings: list[str] = []
+    ests, n_skipped, average_time = _load_results(results_csv, skip_invalid_rows, warnings)
+    targets = [_Target(t["scene_id"], t["im_id"], t["obj_id"], t["inst_count"]) for t in raw_targets]
+    known_objects, models = _load_models(models_dir, targets, targets_path)
+    images = _load_gt_images(ds, split, targets, targets_path)
+    rows_by_key, row_counts = _index_rows(ests, targets, known_objects,
+                                          (results_csv, models_dir, targets_path), warnings)
+    row_counts["rows_invalid_skipped"] = n_skipped
+    no_depth = _images_without_depth(ds, split, targets, warnings)
+    sizes = {k: bop.image_size(ds, split, *k) for k in sorted({(t.scene_id, t.im_id) for t in targets})}
+    return EvalInputs(results_csv, ds, split, models_dir, targets_path, targets, ests, average_time,
+                      models, images, sizes, rows_by_key, row_counts, no_depth,
+                      vsd_delta_mm(ds.root.name), warnings)
+
+
+# --------------------------------------------------------------------------------------
+# Per-target errors (the second part)
+
+
+def _test_depth(inputs: EvalInputs, key: tuple[int, int]) -> np.ndarray:
+    """(H, W) float32 depth (mm) of a target image, checked against the image size."""
+    path = inputs.dataset.depth_path(inputs.split, *key)
+    depth = bop.load_depth(path, inputs.images[key].depth_scale)
+    width, height = inputs.sizes[key]
+    if depth.shape != (height, width):
+        raise bop.BopFormatError(f"{path}: size {depth.shape[::-1]} differs from the image size")
+    return depth
+
+
+def _target_group(inputs: EvalInputs, t: _Target, depth_test: np.ndarray | None,
+                  renderer: _VsdRenderer | None) -> tuple[_Group, list[EstimateErrors]]:
+    """Errors of the ``inst_count`` best-scored estimates of one target against every GT
+    instance of its object in the image."""
+    image = inputs.images[(t.scene_id, t.im_id)]
+    model = inputs.models[t.obj_id]
+    gts = [g for g in image.instances if g.obj_id == t.obj_id]
+    valid = _valid_gt_mask([g.visib_fract for g in gts], t.inst_count)
+    rows = inputs.rows_by_key.get((t.scene_id, t.im_id, t.obj_id), [])
+    # Highest scores first; Python's sort is stable, so ties keep file order.
+    rows = sorted(rows, key=lambda r: -r[1].score)[: t.inst_count]
+    errors = [_estimate_errors(e, gts, model, image.K, depth_test, renderer, inputs.delta)
+              for _, e in rows]
+    group = _Group(t, [est_id for est_id, _ in rows], [g.gt_id for g in gts], valid, errors)
+    return group, [EstimateErrors(t.scene_id, t.im_id, t.obj_id, est_id, e.score, errs)
+                   for (est_id, e), errs in zip(rows, errors)]
+
+
+def target_errors(inputs: EvalInputs, progress: bool = True) -> tuple[list[_Group], list[EstimateErrors]]:
+    """Per target, the errors of its evaluated estimates (image by image: one test depth and
+    the GT renders of one image in memory at a time). Returns ``(groups, estimate errors)``."""
+    from tqdm import tqdm
+
+    renderer = None
+    if inputs.with_vsd:
+        renderer = _VsdRenderer({o: (m.vertices, m.faces) for o, m in inputs.models.items()})
+    by_image: dict[tuple[int, int], list[_Target]] = defaultdict(list)
+    for t in inputs.targets:
+        by_image[(t.scene_id, t.im_id)].append(t)
     groups: list[_Group] = []
     est_errors: list[EstimateErrors] = []
-    n_evaluated = n_beyond = 0
-    by_image: dict[tuple[int, int], list[_Target]] = defaultdict(list)
-    for t in targets:
-        by_image[(t.scene_id, t.im_id)].append(t)
-    bar = tqdm(total=len(targets), desc="eval targets", unit="target", disable=not progress,
+    bar = tqdm(total=len(inputs.targets), desc="eval targets", unit="target", disable=not progress,
                file=sys.stderr, leave=False)
-    for (scene_id, im_id), im_targets in sorted(by_image.items()):
-        cam = scene_cam[scene_id][im_id]
-        K = cam["cam_K"]
-        gts = scene_gt[scene_id][im_id]
-        gt_infos = scene_gt_info[scene_id][im_id]
-        width, height = sizes[(scene_id, im_id)]
-        depth_test = None
-        if with_vsd:
-            depth_test = bop.load_depth(ds.depth_path(split, scene_id, im_id), cam["depth_scale"])
-            if depth_test.shape != (height, width):
-                raise bop.BopFormatError(f"{ds.depth_path(split, scene_id, im_id)}: size "
-                                         f"{depth_test.shape[::-1]} differs from the image size")
+    for key, im_targets in sorted(by_image.items()):
+        depth_test = _test_depth(inputs, key) if inputs.with_vsd else None
         for t in im_targets:
-            model = models[t.obj_id]
-            gt_ids = [i for i, g in enumerate(gts) if g["obj_id"] == t.obj_id]
-            visib = [float(gt_infos[i]["visib_fract"]) for i in gt_ids]
-            valid = _valid_gt_mask(visib, t.inst_count)
-            rows = rows_by_key.get((scene_id, im_id, t.obj_id), [])
-            # Highest scores first; Python's sort is stable, so ties keep file order.
-            rows = sorted(rows, key=lambda r: -r[1].score)
-            n_beyond += max(0, len(rows) - t.inst_count)
-            rows = rows[: t.inst_count]
-            n_evaluated += len(rows)
-            group_errors = []
-            for est_id, e in rows:
-                errs = _estimate_errors(e, scene_id, im_id, gts, gt_ids, model, K, depth_test,
-                                        renderer, delta)
-                group_errors.append(errs)
-                est_errors.append(EstimateErrors(scene_id, im_id, t.obj_id, est_id, e.score, errs))
-            groups.append(_Group(t, [r[0] for r in rows], gt_ids, valid, group_errors))
+            group, errs = _target_group(inputs, t, depth_test, renderer)
+            groups.append(group)
+            est_errors += errs
             bar.update(1)
-        # per-image data is freed here (only the per-estimate errors are kept): memory does not
-        # grow with the number of images
-        if renderer is not None:
+        if renderer is not None:  # the image's renders are freed: memory does not grow with images
             renderer.end_image()
         del depth_test
     bar.close()
+    return groups, est_errors
 
-    if not ests:
-        warnings.append(f"{results_csv}: no result rows; every recall is 0")
-    elif n_evaluated == 0:
-        warnings.append(f"{results_csv}: none of its {len(ests)} rows is for a target of "
-                        f"{targets_path} (wrong dataset or split?); every recall is 0")
-    n_gt = sum(len(scene_gt[s][i]) for s, i in target_images)
+
+@dataclass
+class ErrorData:
+    """The per-target errors of an evaluation (:func:`compute_errors`): the input of
+    :func:`score_groups` plus what the scores report beside the recalls.
+
+    ``groups``: one :class:`_Group` per target; ``estimates``: every evaluated estimate's
+    :class:`EstimateErrors`; ``image_widths[(scene_id, im_id)]`` px; ``no_depth``: target images
+    without depth; ``counts``, ``warnings``, ``settings``, ``average_time``: as in the scores.
+    """
+
+    groups: list[_Group]
+    estimates: list[EstimateErrors]
+    diameters: dict[int, float]
+    sym_types: dict[int, str]
+    image_widths: dict[tuple[int, int], int]
+    with_vsd: bool
+    no_depth: list[tuple[int, int]]
+    warnings: list[str]
+    average_time: float
+    counts: dict[str, int]
+    settings: dict[str, Any]
+
+
+def _counts(inputs: EvalInputs, groups: list[_Group]) -> dict[str, int]:
+    ests = inputs.estimates
+    n_beyond = sum(max(0, len(inputs.rows_by_key.get((t.scene_id, t.im_id, t.obj_id), [])) - t.inst_count)
+                   for t in inputs.targets)
+    rc = inputs.row_counts
     return {
-        "groups": groups,
-        "estimates": est_errors,
-        "diameters": {o: m.diameter for o, m in models.items()},
-        "sym_types": {o: m.symmetry_type for o, m in models.items()},
-        "image_widths": {k: v[0] for k, v in sizes.items()},
-        "with_vsd": with_vsd,
-        "no_depth": no_depth,
-        "warnings": warnings,
-        "average_time": average_time,
-        "counts": {
-            "rows": len(ests), "rows_evaluated": n_evaluated,
-            "rows_invalid_skipped": len(skipped or ()),
-            "rows_beyond_inst_count": n_beyond, "rows_unknown_object": n_unknown_obj,
-            "rows_unknown_image": n_unknown_im, "rows_object_not_in_image": n_no_target,
-            "targets": sum(t.inst_count for t in targets), "target_entries": len(targets),
-            "gt_instances": n_gt,
-        },
-        "settings": {
-            "results": str(results_csv), "dataset": str(ds.root), "split": split,
-            "models_dir": str(models_dir), "targets": str(targets_path),
-            "vsd_delta_mm": delta, "vsd_taus": [float(x) for x in VSD_TAUS],
-            "vsd_normalized_by_diameter": True, "vsd_cost": "step",
-            "max_sym_disc_step": MAX_SYM_DISC_STEP, "n_top": -1, "visib_gt_min": -1,
-            "image_widths_px": sorted({v[0] for v in sizes.values()}),
-            "paper_vsd_tau_mm": PAPER_VSD_TAU_MM, "paper_vsd_threshold": PAPER_VSD_THRESHOLD,
-            "adds_threshold_diameter": ADDS_THRESHOLD,
-        },
+        "rows": len(ests), "rows_evaluated": sum(len(g.est_ids) for g in groups),
+        "rows_invalid_skipped": rc["rows_invalid_skipped"],
+        "rows_beyond_inst_count": n_beyond, "rows_unknown_object": rc["rows_unknown_object"],
+        "rows_unknown_image": rc["rows_unknown_image"],
+        "rows_object_not_in_image": rc["rows_object_not_in_image"],
+        "targets": sum(t.inst_count for t in inputs.targets), "target_entries": len(inputs.targets),
+        "gt_instances": sum(len(inputs.images[k].instances) for k in inputs.sizes),
     }
+
+
+def _settings(inputs: EvalInputs) -> dict[str, Any]:
+    return {
+        "results": str(inputs.results_csv), "dataset": str(inputs.dataset.root), "split": inputs.split,
+        "models_dir": str(inputs.models_dir), "targets": str(inputs.targets_path),
+        "vsd_delta_mm": inputs.delta, "vsd_taus": [float(x) for x in VSD_TAUS],
+        "vsd_normalized_by_diameter": True, "vsd_cost": "step",
+        "max_sym_disc_step": MAX_SYM_DISC_STEP, "n_top": -1, "visib_gt_min": -1,
+        "image_widths_px": sorted({v[0] for v in inputs.sizes.values()}),
+        "paper_vsd_tau_mm": PAPER_VSD_TAU_MM, "paper_vsd_threshold": PAPER_VSD_THRESHOLD,
+        "adds_threshold_diameter": ADDS_THRESHOLD,
+    }
+
+
+def compute_errors(results_csv: str | os.PathLike, dataset_dir: str | os.PathLike,
+                   split: str | None = None, models_dir_name: str | None = None,
+                   targets_path: str | os.PathLike | None = None, progress: bool = True,
+                   skip_invalid_rows: bool = False) -> ErrorData:
+    """:func:`load_inputs` then :func:`target_errors`: the per-estimate errors of the evaluated
+    estimates, as an :class:`ErrorData` (arguments as in :func:`evaluate`)."""
+    inputs = load_inputs(results_csv, dataset_dir, split, models_dir_name, targets_path,
+                         skip_invalid_rows)
+    groups, est_errors = target_errors(inputs, progress)
+    counts = _counts(inputs, groups)
+    warnings = list(inputs.warnings)
+    if not inputs.estimates:
+        warnings.append(f"{inputs.results_csv}: no result rows; every recall is 0")
+    elif counts["rows_evaluated"] == 0:
+        warnings.append(f"{inputs.results_csv}: none of its {len(inputs.estimates)} rows is for a target of "
+                        f"{inputs.targets_path} (wrong dataset or split?); every recall is 0")
+    return ErrorData(
+        groups, est_errors, {o: m.diameter for o, m in inputs.models.items()},
+        {o: m.symmetry_type for o, m in inputs.models.items()},
+        {k: v[0] for k, v in inputs.sizes.items()}, inputs.with_vsd, inputs.no_depth, warnings,
+        inputs.average_time, counts, _settings(inputs))
+
+
+# --------------------------------------------------------------------------------------
+# Recalls and scores (the third part)
 
 
 def _json_recalls(scored: dict[str, Any]) -> dict[str, Any]:
@@ -833,21 +920,20 @@ def evaluate(results_csv: str | os.PathLike, dataset_dir: str | os.PathLike, spl
     """
     data = compute_errors(results_csv, dataset_dir, split, models_dir_name, targets_path, progress,
                           skip_invalid_rows=skip_invalid_rows)
-    scored = score_groups(data["groups"], data["diameters"], data["image_widths"], data["sym_types"],
-                          data["with_vsd"])
+    scored = score_groups(data.groups, data.diameters, data.image_widths, data.sym_types, data.with_vsd)
     scores = {
         "bop19_average_recall": scored["ar"],
         "bop19_average_recall_vsd": scored["ar_vsd"],
         "bop19_average_recall_mssd": scored["ar_mssd"],
         "bop19_average_recall_mspd": scored["ar_mspd"],
-        "bop19_average_time_per_image": data["average_time"],
+        "bop19_average_time_per_image": data.average_time,
         "paper_vsd_tau20mm_recall_0.3": _obj_result(scored["vsd_paper"]),
         "adds_recall_0.1d": _obj_result(scored["add_s"]),
         "recalls": _json_recalls(scored),
-        "symmetry_types": {str(o): s for o, s in sorted(data["sym_types"].items())},
-        "counts": data["counts"],
-        "warnings": data["warnings"],
-        "settings": data["settings"],
+        "symmetry_types": {str(o): s for o, s in sorted(data.sym_types.items())},
+        "counts": data.counts,
+        "warnings": data.warnings,
+        "settings": data.settings,
     }
     if out is not None:
         with bop.atomic_write(out) as f:
