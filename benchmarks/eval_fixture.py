@@ -53,7 +53,7 @@ def main() -> None:
                 got = scored["vsd"][tau.split("=")[1]][th.split("=")[1]]["recall"]
                 worst["recall"] = max(worst["recall"], abs(got - r["recall"]))
         n_pairs = sum(len(e.errors) for e in data.estimates)
-        print(f"{m:10s} errors {t_err:5.2f} s ({len(data['estimates'])} estimates, {n_pairs} pairs)  "
+        print(f"{m:10s} errors {t_err:5.2f} s ({len(data.estimates)} estimates, {n_pairs} pairs)  "
               f"AR {scored['ar']:.6f}  worst |dVSD| {worst['vsd']:.2e}  |dMSSD| {worst['mssd']:.2e} mm  "
               f"|dMSPD| {worst['mspd']:.2e} px  |d recall| {worst['recall']:.1e}")
         for k in worst:
