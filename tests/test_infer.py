@@ -265,3 +265,96 @@ def test_epnp_ransac_with_symcode_of_the_asymmetric_builtin_object(rng):
         assert ok
         err_deg, err_mm = rotation_angle_deg(R_est, R), np.linalg.norm(t_est - t)
         assert err_deg < 1.5 and err_mm < 3.0, (trial, err_deg, err_mm)
+
+
+def test_predictor_predict_is_what_predict_writes(tiny_run, tmp_path):
+    from symnet.infer import Predictor, gt_box_detections, predict
+
+    out = predict(tiny_run.ckpt, tiny_run.data, split=tiny_run.split, gt_boxes=True, out=tmp_path / "r.csv",
+                  progress=False)
+    rows = bop.load_results_csv(out)
+    ds = bop.BopDataset(tiny_run.data)
+    dets = gt_box_detections(tiny_run.data, tiny_run.split)
+    predictor = Predictor.from_checkpoint(tiny_run.ckpt, "cpu")
+    scene_id, im_id = dets[0].scene_id, dets[0].im_id
+    im_dets = [d for d in dets if (d.scene_id, d.im_id) == (scene_id, im_id)]
+    image = bop.load_image(ds.rgb_path(tiny_run.split, scene_id, im_id))
+    K = ds.scene_camera(tiny_run.split, scene_id)[im_id]["cam_K"]
+    poses = predictor.predict(image, K, im_dets)
+    ref = [r for r in rows if (r.scene_id, r.im_id) == (scene_id, im_id)]
+    assert len(poses) == len(ref) == len(im_dets)
+    for p, r, d in zip(poses, ref, im_dets):
+        assert (p.obj_id, p.score) == (d.obj_id, d.score) and p.time_s > 0
+        assert np.allclose(p.R, r.R, atol=1e-12) and np.allclose(p.t_mm, r.t_mm, atol=1e-9)
+    with pytest.raises(ValueError, match="does not know objects \\[977\\]"):
+        predictor.predict(image, K, [bop.Detection(scene_id, im_id, 977, np.array([1.0, 1, 9, 9]))])
+
+
+def test_cli_predict_own_images_with_boxes_or_detections(tiny_run, tmp_path, capsys):
+    import json
+    import shutil
+
+    from symnet.cli import main
+    from symnet.infer import Predictor, gt_box_detections
+
+    ds = bop.BopDataset(tiny_run.data)
+    dets = gt_box_detections(tiny_run.data, tiny_run.split)
+    keys = sorted({(d.scene_id, d.im_id) for d in dets})[:2]
+    scene_id = keys[0][0]
+    K = ds.scene_camera(tiny_run.split, scene_id)[keys[0][1]]["cam_K"]
+    images = tmp_path / "photos"
+    images.mkdir()
+    boxes: dict = {}
+    for name, key in zip(("b_photo.png", "a_photo.png"), keys):  # sorted: a -> id 0, b -> id 1
+        shutil.copy(ds.rgb_path(tiny_run.split, *key), images / name)
+        boxes[name] = [{"obj_id": d.obj_id, "bbox": d.bbox_xywh.tolist(), "score": 0.5}
+                       for d in dets if (d.scene_id, d.im_id) == key]
+    (tmp_path / "boxes.json").write_text(json.dumps(boxes))
+    (tmp_path / "K.json").write_text(json.dumps({"fx": K[0, 0], "fy": K[1, 1], "cx": K[0, 2], "cy": K[1, 2],
+                                                  "width": 640, "height": 480}))
+    out = tmp_path / "mine.csv"
+    rc = main(["predict", str(tiny_run.ckpt), "--images", str(images), "--camera", str(tmp_path / "K.json"),
+               "--boxes", str(tmp_path / "boxes.json"), "--out", str(out)])
+    assert rc == 0, capsys.readouterr().err
+    rows = bop.load_results_csv(out)
+    assert sorted({(r.scene_id, r.im_id) for r in rows}) == [(0, 0), (0, 1)]
+    assert len(rows) == sum(len(v) for v in boxes.values()) and all(r.score == 0.5 for r in rows)
+    predictor = Predictor.from_checkpoint(tiny_run.ckpt)
+    a = [bop.Detection(0, 0, b["obj_id"], np.array(b["bbox"]), 0.5) for b in boxes["a_photo.png"]]
+    poses = predictor.predict(bop.load_image(images / "a_photo.png"), K, a)
+    for p, r in zip(poses, [r for r in rows if r.im_id == 0]):
+        assert np.allclose(p.R, r.R, atol=1e-12) and np.allclose(p.t_mm, r.t_mm, atol=1e-9)
+    # a BOP detections file and K as cam_K: the same poses
+    bop.save_detections(tmp_path / "dets.json", a)
+    (tmp_path / "K2.json").write_text(json.dumps({"cam_K": K.reshape(-1).tolist()}))
+    rc = main(["predict", str(tiny_run.ckpt), "--images", str(images), "--camera", str(tmp_path / "K2.json"),
+               "--detections", str(tmp_path / "dets.json"), "--out", str(tmp_path / "d.csv")])
+    assert rc == 0
+    rows_d = bop.load_results_csv(tmp_path / "d.csv")
+    assert [(r.im_id, r.obj_id) for r in rows_d] == [(0, d.obj_id) for d in a]
+    assert all(np.allclose(x.R, y.R, atol=1e-12) for x, y in zip(rows_d, poses))
+    # clear one-line errors: a box for an image not in the folder; --boxes with --dataset
+    (tmp_path / "bad.json").write_text(json.dumps({"nope.png": boxes["a_photo.png"]}))
+    rc = main(["predict", str(tiny_run.ckpt), "--images", str(images), "--camera", str(tmp_path / "K.json"),
+               "--boxes", str(tmp_path / "bad.json"), "--out", str(tmp_path / "x.csv")])
+    err = capsys.readouterr().err
+    assert rc == 2 and "'nope.png' is not in the image folder" in err and "Traceback" not in err
+    rc = main(["predict", str(tiny_run.ckpt), "--dataset", str(tiny_run.data), "--boxes", str(tmp_path / "boxes.json"),
+               "--out", str(tmp_path / "x.csv")])
+    assert rc == 2 and "--boxes and --camera are for --images" in capsys.readouterr().err
+
+
+def test_list_images_ids_and_load_camera_errors(tmp_path):
+    from symnet.infer import list_images, load_camera
+
+    for name in ("000007.png", "000003.jpg", "notes.txt"):
+        (tmp_path / name).write_bytes(b"")
+    assert {i: p.name for i, p in list_images(tmp_path).items()} == {3: "000003.jpg", 7: "000007.png"}
+    (tmp_path / "x.png").write_bytes(b"")
+    assert {i: p.name for i, p in list_images(tmp_path).items()} == {0: "000003.jpg", 1: "000007.png", 2: "x.png"}
+    cam = tmp_path / "K.json"
+    cam.write_text('{"cam_K": [1, 0, 2, 0, 3, 4, 0, 0, 1]}')
+    assert load_camera(cam).tolist() == [[1, 0, 2], [0, 3, 4], [0, 0, 1]]
+    cam.write_text('{"f": 1}')
+    with pytest.raises(bop.BopFormatError, match="cam_K"):
+        load_camera(cam)

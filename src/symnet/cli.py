@@ -67,11 +67,22 @@ def cmd_train(a: argparse.Namespace) -> None:
 
 
 def cmd_predict(a: argparse.Namespace) -> None:
-    from symnet.infer import predict
+    from symnet.infer import predict, predict_images
 
-    out = predict(a.checkpoint, dataset_dir=a.dataset, split=a.split, detections=a.detections,
-                  gt_boxes=a.gt_boxes, box_noise=a.box_noise, out=a.out, solver=a.solver,
-                  batch=a.batch, device=a.device)
+    if a.images is not None:
+        if a.camera is None or a.gt_boxes or a.split is not None:
+            raise ValueError("--images needs --camera K.json and --detections or --boxes "
+                             "(--gt-boxes and --split are for --dataset)")
+        out = predict_images(a.checkpoint, a.images, a.camera, detections=a.detections, boxes=a.boxes,
+                             out=a.out, solver=a.solver, batch=a.batch, device=a.device,
+                             code_dir=a.code_dir)
+    else:
+        if a.boxes is not None or a.camera is not None:
+            raise ValueError("--boxes and --camera are for --images DIR; with --dataset give "
+                             "--detections or --gt-boxes")
+        out = predict(a.checkpoint, dataset_dir=a.dataset, split=a.split, detections=a.detections,
+                      gt_boxes=a.gt_boxes, box_noise=a.box_noise, out=a.out, solver=a.solver,
+                      batch=a.batch, device=a.device, code_dir=a.code_dir)
     print(f"results written to {out}")
 
 
@@ -157,12 +168,20 @@ def build_parser() -> argparse.ArgumentParser:
 
     s = sub.add_parser("predict", help="poses for detections as a BOP results CSV (symnet.infer.predict)")
     s.add_argument("checkpoint", type=Path)
-    s.add_argument("--dataset", type=Path, required=True)
-    s.add_argument("--split", default=None)
     g = s.add_mutually_exclusive_group(required=True)
-    g.add_argument("--detections", type=Path)
-    g.add_argument("--gt-boxes", action="store_true")
+    g.add_argument("--dataset", type=Path, help="a BOP dataset folder")
+    g.add_argument("--images", type=Path, help="a folder of your own RGB images (with --camera)")
+    s.add_argument("--split", default=None)
+    s.add_argument("--camera", type=Path, default=None,
+                   help='with --images: K of every image, {"cam_K": [9 numbers]} or {"fx", "fy", "cx", "cy"}')
+    g = s.add_mutually_exclusive_group(required=True)
+    g.add_argument("--detections", type=Path, help="BOP detections JSON")
+    g.add_argument("--gt-boxes", action="store_true", help="with --dataset: the GT visible boxes")
+    g.add_argument("--boxes", type=Path,
+                   help='with --images: {"NAME.png": [{"obj_id", "bbox": [x, y, w, h], "score"}]}')
     s.add_argument("--box-noise", type=float, default=0.0)
+    s.add_argument("--code-dir", type=Path, default=None,
+                   help="code tables for --solver epnp-ransac (default: the checkpoint's)")
     s.add_argument("--out", type=Path, required=True)
     s.add_argument("--solver", choices=["cpr", "epnp-ransac"], default="cpr")
     s.add_argument("--batch", type=int, default=32)

@@ -1,5 +1,11 @@
 """Inference: detections (or GT boxes) in, a BOP 2019 results CSV out (``symnet predict``).
 
+:class:`Predictor` is the part that does the work: :meth:`Predictor.from_checkpoint` loads a
+checkpoint once and :meth:`Predictor.predict` turns one image (an RGB array), its K and its
+detections into :class:`~symnet.bop.PoseEstimate` s, with no file I/O. :func:`predict` walks a
+BOP split with it; :func:`predict_images` a folder of a user's own images with one camera
+(``symnet predict --images DIR --camera K.json --boxes BOXES.json``).
+
 For every image, each detection is cropped to the square zoomed-in box the network was trained
 on (:func:`symnet.geometry.dzi_box` without jitter), all crops of the image go through the
 network as one batch, and the pose comes from one of two solvers:
@@ -39,7 +45,7 @@ import numpy as np
 import torch
 
 from symnet import bop
-from symnet.config import config_from_dict
+from symnet.bop import BopFormatError
 from symnet.geometry import crop_image, crop_to_image_px, dzi_box
 
 FALLBACK_SCORE_FACTOR = 1e-3  # EPnP failure: the CPR pose, ranked below every PnP pose
@@ -250,56 +256,249 @@ def solve_epnp_ransac(pts_2d: np.ndarray, pts_3d: np.ndarray, K: np.ndarray,
 # predict
 
 
-def _resolve_code_dir(meta: dict, dataset_dir: Path) -> Path | None:
-    cands = []
+def _resolve_code_dir(meta: dict, dataset_dir: Path | None, code_dir: Path | None = None) -> Path | None:
+    """The code-table folder of a checkpoint: ``code_dir`` if given, else the checkpoint's
+    ``code_dir`` (as is, or inside ``dataset_dir``), else ``dataset_dir/<scheme>``."""
+    cands = [Path(code_dir)] if code_dir is not None else []
     if meta.get("code_dir"):
         p = Path(meta["code_dir"])
-        cands += [p, dataset_dir / p] if not p.is_absolute() else [p]
-    cands.append(dataset_dir / str(meta.get("scheme") or "symcode"))
+        cands += [p, dataset_dir / p] if not p.is_absolute() and dataset_dir is not None else [p]
+    if dataset_dir is not None:
+        cands.append(dataset_dir / str(meta.get("scheme") or "symcode"))
     for c in cands:
         if c.is_dir():
             return c
     return None
 
 
-def _device(device: str) -> torch.device:
-    if device.startswith("cuda") and not torch.cuda.is_available():
+def _device(device: str | torch.device) -> torch.device:
+    if str(device).startswith("cuda") and not torch.cuda.is_available():
         raise ValueError(f"device {device!r} requested but CUDA is not available")
     return torch.device(device)
+
+
+@dataclass
+class ImagePrediction:
+    """What :meth:`Predictor.predict_image` returns for one image: one estimate per detection
+    (same order), the number of EPnP failures that kept the CPR pose, and the pose time (s)."""
+
+    estimates: list[bop.PoseEstimate]
+    fallbacks: int
+    pose_s: float
+
+
+class Predictor:
+    """A checkpoint loaded once, turning (image, K, detections) into poses.
+
+    :meth:`from_checkpoint` loads the network (eval mode on ``device``); :meth:`predict` is pure
+    (arrays in, poses out: no file is read but the code tables ``epnp-ransac`` needs, loaded once
+    per object, and nothing is written or printed).
+    """
+
+    def __init__(self, model: torch.nn.Module, meta: dict, device: torch.device, *, solver: str = "cpr",
+                 batch: int = 32, members: bool = False, code_dir: Path | None = None,
+                 source: str = "checkpoint"):
+        if solver not in SOLVERS:
+            raise ValueError(f"solver must be one of {SOLVERS}, got {solver!r}")
+        if batch < 1:
+            raise ValueError(f"batch must be >= 1, got {batch}")
+        self.model, self.meta, self.device = model, meta, device
+        self.cfg = meta["cfg"]
+        self.solver, self.batch, self.members = solver, int(batch), members
+        self.code_dir, self.source = code_dir, source
+        self.obj_ids = [int(o) for o in meta["obj_ids"]]
+        self._obj_index = {o: i for i, o in enumerate(self.obj_ids)}
+        self._lookups: dict[int, CodeLookup] = {}
+
+    @classmethod
+    def from_checkpoint(cls, path: str | Path, device: str | torch.device = "cpu", *, solver: str = "cpr",
+                        batch: int = 32, members: bool = False, code_dir: str | Path | None = None,
+                        dataset_dir: str | Path | None = None) -> Predictor:
+        """Load ``path`` (a ``symnet train`` checkpoint) once. ``solver``: ``cpr`` | ``epnp-ransac``
+        (``members``: every member of each code's correspondence set instead of its main vertex);
+        ``epnp-ransac`` needs the code tables: ``code_dir``, else the checkpoint's, else
+        ``dataset_dir/<scheme>``."""
+        from symnet.train import load_checkpoint
+
+        path = Path(path)
+        if not path.is_file():
+            raise FileNotFoundError(f"{path}: checkpoint not found")
+        dev = _device(device)
+        model, meta = load_checkpoint(path, dev)
+        found = None
+        if solver == "epnp-ransac":
+            ds_dir = Path(dataset_dir) if dataset_dir is not None else None
+            found = _resolve_code_dir(meta, ds_dir, Path(code_dir) if code_dir is not None else None)
+            if found is None:
+                nor = f", nor {ds_dir / str(meta.get('scheme') or 'symcode')}" if ds_dir is not None else ""
+                raise FileNotFoundError(f"{path}: code tables not found (code_dir {meta.get('code_dir')!r}"
+                                        f"{nor}); --solver epnp-ransac needs them")
+        return cls(model, meta, dev, solver=solver, batch=batch, members=members, code_dir=found,
+                   source=str(path))
+
+    def known_detections(self, dets: list[bop.Detection], source: str) -> list[bop.Detection]:
+        """``dets`` of the objects the checkpoint knows; the others are dropped with one warning
+        (none left raises ValueError)."""
+        unknown = sorted({d.obj_id for d in dets} - set(self.obj_ids))
+        if not unknown:
+            return dets
+        kept = [d for d in dets if d.obj_id in self._obj_index]
+        if not kept:
+            raise ValueError(f"{self.source}: the checkpoint knows objects {self.obj_ids}, but the detections "
+                             f"({source}) are only for objects {unknown}")
+        warnings.warn(f"{source}: {len(dets) - len(kept)} detections of objects {unknown} skipped "
+                      f"(the checkpoint knows only {self.obj_ids})", stacklevel=3)
+        return kept
+
+    def load_lookups(self, obj_ids: list[int]) -> None:
+        """Load the code tables ``epnp-ransac`` needs for ``obj_ids`` (once per object)."""
+        if self.solver != "epnp-ransac":
+            return
+        from symnet.encoding import load_code_table
+
+        bits = int(self.meta.get("bits") or self.cfg.model.bits)
+        for o in sorted(set(obj_ids) - set(self._lookups)):
+            self._lookups[o] = code_lookup(load_code_table(self.code_dir / f"obj_{o:06d}.npz"), bits)
+
+    def _network(self, image: np.ndarray, K: np.ndarray, chunk: list[bop.Detection]):
+        """One batch of crops through the network: (boxes, prediction dict)."""
+        boxes = [dzi_box(d.bbox_xywh, None, pad=self.cfg.data.dzi_pad) for d in chunk]
+        S_in, dev = self.cfg.model.input_size, self.device
+        crops = np.stack([crop_image(image, c, s, S_in) for c, s in boxes])
+        x = torch.from_numpy(crops).to(dev).permute(0, 3, 1, 2).float().div_(255.0)
+        centers = torch.tensor(np.stack([c for c, _ in boxes]), dtype=torch.float32, device=dev)
+        sizes = torch.tensor([s for _, s in boxes], dtype=torch.float32, device=dev)
+        Ks = torch.tensor(K, dtype=torch.float32, device=dev).expand(len(chunk), 3, 3).contiguous()
+        oi = torch.tensor([self._obj_index[d.obj_id] for d in chunk], dtype=torch.int64, device=dev)
+        return boxes, self.model(x, oi, centers, sizes, Ks)
+
+    def _epnp_poses(self, pred: dict, boxes: list, K: np.ndarray, chunk: list[bop.Detection],
+                    R_cpr: np.ndarray, t_cpr: np.ndarray) -> tuple[list, int]:
+        """EPnP-RANSAC poses of one batch; a crop where it fails keeps the CPR pose (score x
+        FALLBACK_SCORE_FACTOR). Returns ``([(R, t, score)], number of fallbacks)``."""
+        mask = (pred["mask_visib_logits"][:, 0] > 0).cpu().numpy()
+        codes = decode_code_bits(torch.sigmoid(pred["code_logits"]))
+        poses, n_fallback = [], 0
+        for i, d in enumerate(chunk):
+            p2, p3 = correspondences_from_maps(mask[i], codes[i], self._lookups[d.obj_id],
+                                               boxes[i][0], boxes[i][1], members=self.members)
+            # inlier threshold: 2 output-map pixels in the image (a map pixel covers
+            # box_size / S_out image pixels), at least EPNP_MIN_REPROJ_PX
+            reproj = max(EPNP_MIN_REPROJ_PX, EPNP_REPROJ_MAP_PX * boxes[i][1] / mask.shape[-1])
+            ok, R, t, _ = solve_epnp_ransac(p2, p3, K, reproj_error_px=reproj)
+            if ok:
+                poses.append((R, t, d.score))
+            else:
+                n_fallback += 1
+                poses.append((R_cpr[i], t_cpr[i], d.score * FALLBACK_SCORE_FACTOR))
+        return poses, n_fallback
+
+    def predict_image(self, image: np.ndarray, K: np.ndarray, detections: list[bop.Detection]) -> ImagePrediction:
+        """:meth:`predict` with the number of EPnP fallbacks and the pose time."""
+        unknown = sorted({d.obj_id for d in detections if d.obj_id not in self._obj_index})
+        if unknown:
+            raise ValueError(f"{self.source}: the checkpoint does not know objects {unknown} "
+                             f"(it knows {self.obj_ids})")
+        self.load_lookups([d.obj_id for d in detections])
+        if self.device.type == "cuda":
+            torch.cuda.synchronize(self.device)
+        t0 = time.perf_counter()
+        poses: list[tuple[np.ndarray, np.ndarray, float]] = []
+        n_fallback = 0
+        with torch.inference_mode():
+            for b0 in range(0, len(detections), self.batch):
+                chunk = detections[b0:b0 + self.batch]
+                boxes, pred = self._network(image, K, chunk)
+                R_cpr = pred["R"].double().cpu().numpy()
+                t_cpr = pred["t_mm"].double().cpu().numpy()
+                if self.solver == "cpr":
+                    poses += [(R_cpr[i], t_cpr[i], d.score) for i, d in enumerate(chunk)]
+                    continue
+                epnp, n = self._epnp_poses(pred, boxes, K, chunk, R_cpr, t_cpr)
+                poses += epnp
+                n_fallback += n
+        if self.device.type == "cuda":
+            torch.cuda.synchronize(self.device)
+        pose_s = time.perf_counter() - t0
+        im_time = (max(d.time_s for d in detections) + pose_s) if detections else pose_s
+        ests = [bop.PoseEstimate(d.scene_id, d.im_id, d.obj_id, float(score), R, t, im_time)
+                for d, (R, t, score) in zip(detections, poses)]
+        return ImagePrediction(ests, n_fallback, pose_s)
+
+    def predict(self, image: np.ndarray, K: np.ndarray, detections: list[bop.Detection]) -> list[bop.PoseEstimate]:
+        """Poses of the ``detections`` of one image, one :class:`~symnet.bop.PoseEstimate` each (same
+        order, ids and score from the detection; time = the image's detector time + pose time).
+
+        image (H, W, 3) uint8 RGB; K (3, 3) its intrinsics; every detection (box [x, y, w, h] px) is
+        cropped to the training's zoomed-in box and all crops go through the network in batches of
+        ``batch``. Objects the checkpoint does not know raise ValueError.
+        """
+        return self.predict_image(image, K, detections).estimates
+
+
+def _run(predictor: Predictor, items, n_images: int, out: str | Path, progress: bool,
+         stats: dict | None) -> Path:
+    """Predict every ``(detections, image loader, K)`` of ``items`` and write the CSV ``out``."""
+    from tqdm import tqdm
+
+    estimates: list[bop.PoseEstimate] = []
+    n_fallback = n_crops = 0
+    pose_s_total = 0.0
+    bar = tqdm(items, total=n_images, unit="img", desc=f"predict ({predictor.solver})",
+               disable=not progress, mininterval=1.0, file=sys.stderr)
+    for im_dets, load_image, K in bar:
+        res = predictor.predict_image(load_image(), K, im_dets)
+        estimates += res.estimates
+        n_fallback += res.fallbacks
+        pose_s_total += res.pose_s
+        n_crops += len(im_dets)
+    bar.close()
+    out = Path(out)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    bop.save_results_csv(out, estimates)
+    if stats is not None:
+        stats.update(images=n_images, crops=n_crops, fallbacks=n_fallback, pose_s=pose_s_total)
+    if predictor.solver == "epnp-ransac":
+        print(f"epnp-ransac: {n_fallback} of {n_crops} crops fell back to the CPR pose "
+              f"(score x {FALLBACK_SCORE_FACTOR:g})", file=sys.stderr)
+    return out
+
+
+def _check_args(solver: str, batch: int, n_sources: int, what: str) -> None:
+    if solver not in SOLVERS:
+        raise ValueError(f"solver must be one of {SOLVERS}, got {solver!r}")
+    if batch < 1:
+        raise ValueError(f"batch must be >= 1, got {batch}")
+    if n_sources != 1:
+        raise ValueError(f"give exactly one of {what}")
 
 
 def predict(checkpoint: str | Path, dataset_dir: str | Path, split: str | None = None,
             detections: str | Path | None = None, gt_boxes: bool = False, box_noise: float = 0.0,
             out: str | Path = "results.csv", solver: str = "cpr", batch: int = 32,
             device: str = "cpu", members: bool = False, box_seed: int = 0,
-            progress: bool = True, stats: dict | None = None) -> Path:
+            progress: bool = True, stats: dict | None = None, code_dir: str | Path | None = None) -> Path:
     """Pose estimates for detections (or GT boxes) of a BOP split -> BOP results CSV ``out``.
 
     ``detections``: BOP default-detections JSON; or ``gt_boxes=True`` (see
     :func:`gt_box_detections`, jitter ``box_noise``, seed ``box_seed``). ``split`` defaults to
     the dataset's test split. Detections of objects the checkpoint does not know are dropped
     with one warning; none left raises. ``solver``: ``cpr`` | ``epnp-ransac`` (``members``:
-    use every member of each code's correspondence set instead of its main vertex).
+    use every member of each code's correspondence set instead of its main vertex; ``code_dir``:
+    its code tables when not the checkpoint's nor ``DATASET/<scheme>``). The checkpoint is
+    loaded once (:class:`Predictor`) and called image by image.
     Returns the path of the CSV written; ``stats`` (a dict, if given) receives ``images``,
     ``crops``, ``fallbacks`` (EPnP failures given the CPR pose), ``pose_s`` (summed pose time).
     """
-    from symnet.train import load_checkpoint
-
-    if solver not in SOLVERS:
-        raise ValueError(f"solver must be one of {SOLVERS}, got {solver!r}")
-    if batch < 1:
-        raise ValueError(f"batch must be >= 1, got {batch}")
-    if (detections is None) == (not gt_boxes):
-        raise ValueError("give exactly one of detections=FILE or gt_boxes=True")
+    _check_args(solver, batch, int(detections is not None) + int(bool(gt_boxes)),
+                "detections=FILE or gt_boxes=True")
     dataset_dir = Path(dataset_dir)
     ds = bop.BopDataset(dataset_dir)
     split = split or ds.find_split("test")
     ds.split_dir(split)
-    checkpoint = Path(checkpoint)
-    if not checkpoint.is_file():
+    if not Path(checkpoint).is_file():
         raise FileNotFoundError(f"{checkpoint}: checkpoint not found")
-    dev = _device(device)
-
+    _device(device)
     if gt_boxes:
         dets = gt_box_detections(dataset_dir, split, box_noise=box_noise, seed=box_seed)
         source = f"GT boxes of {dataset_dir / split}"
@@ -310,104 +509,109 @@ def predict(checkpoint: str | Path, dataset_dir: str | Path, split: str | None =
         source = str(detections)
         if not dets:
             raise ValueError(f"{detections}: the detections file is empty (no detections to estimate poses for)")
-
-    model, meta = load_checkpoint(checkpoint, dev)
-    model.eval()
-    cfg = config_from_dict(meta["config"], source=str(checkpoint))
-    known = [int(o) for o in meta["obj_ids"]]
-    obj_index = {o: i for i, o in enumerate(known)}
-    unknown = sorted({d.obj_id for d in dets} - set(known))
-    if unknown:
-        kept = [d for d in dets if d.obj_id in obj_index]
-        if not kept:
-            raise ValueError(f"{checkpoint}: the checkpoint knows objects {known}, but the detections "
-                             f"({source}) are only for objects {unknown}")
-        warnings.warn(f"{source}: {len(dets) - len(kept)} detections of objects {unknown} skipped "
-                      f"(the checkpoint knows only {known})", stacklevel=2)
-        dets = kept
-
+    predictor = Predictor.from_checkpoint(checkpoint, device, solver=solver, batch=batch, members=members,
+                                          code_dir=code_dir, dataset_dir=dataset_dir)
+    dets = predictor.known_detections(dets, source)
     groups = _group_detections(dets)
     cams = _image_cameras(ds, split, list(groups), source)
+    predictor.load_lookups([d.obj_id for d in dets])
+    items = ((im_dets, lambda k=key: bop.load_image(ds.rgb_path(split, *k)), cams[key])
+             for key, im_dets in groups.items())
+    return _run(predictor, items, len(groups), out, progress, stats)
 
-    lookups: dict[int, CodeLookup] = {}
-    if solver == "epnp-ransac":
-        from symnet.encoding import load_code_table
 
-        code_dir = _resolve_code_dir(meta, dataset_dir)
-        if code_dir is None:
-            raise FileNotFoundError(f"{checkpoint}: code tables not found (code_dir {meta.get('code_dir')!r}, "
-                                    f"nor {dataset_dir / str(meta.get('scheme') or 'symcode')}); "
-                                    f"--solver epnp-ransac needs them")
-        used = sorted({d.obj_id for d in dets})
-        for o in used:
-            lookups[o] = code_lookup(load_code_table(code_dir / f"obj_{o:06d}.npz"), int(meta.get("bits") or cfg.model.bits))
+# --------------------------------------------------------------------------------------
+# A user's own images
 
-    S_in = cfg.model.input_size
-    pad = cfg.data.dzi_pad
-    estimates: list[bop.PoseEstimate] = []
-    n_fallback = 0
-    n_crops = 0
-    pose_s_total = 0.0
-    from tqdm import tqdm
 
-    bar = tqdm(groups.items(), total=len(groups), unit="img", desc=f"predict ({solver})",
-               disable=not progress, mininterval=1.0, file=sys.stderr)
-    with torch.inference_mode():
-        for (scene_id, im_id), im_dets in bar:
-            image = bop.load_image(ds.rgb_path(split, scene_id, im_id))
-            K = cams[(scene_id, im_id)]
-            if dev.type == "cuda":
-                torch.cuda.synchronize(dev)
-            t0 = time.perf_counter()
-            poses: list[tuple[np.ndarray, np.ndarray, float]] = []
-            for b0 in range(0, len(im_dets), batch):
-                chunk = im_dets[b0:b0 + batch]
-                boxes = [dzi_box(d.bbox_xywh, None, pad=pad) for d in chunk]
-                crops = np.stack([crop_image(image, c, s, S_in) for c, s in boxes])
-                x = torch.from_numpy(crops).to(dev).permute(0, 3, 1, 2).float().div_(255.0)
-                centers = torch.tensor(np.stack([c for c, _ in boxes]), dtype=torch.float32, device=dev)
-                sizes = torch.tensor([s for _, s in boxes], dtype=torch.float32, device=dev)
-                Ks = torch.tensor(K, dtype=torch.float32, device=dev).expand(len(chunk), 3, 3).contiguous()
-                oi = torch.tensor([obj_index[d.obj_id] for d in chunk], dtype=torch.int64, device=dev)
-                pred = model(x, oi, centers, sizes, Ks)
-                R_cpr = pred["R"].double().cpu().numpy()
-                t_cpr = pred["t_mm"].double().cpu().numpy()
-                if solver == "cpr":
-                    poses += [(R_cpr[i], t_cpr[i], d.score) for i, d in enumerate(chunk)]
-                    continue
-                mask = (pred["mask_visib_logits"][:, 0] > 0).cpu().numpy()
-                codes = decode_code_bits(torch.sigmoid(pred["code_logits"]))
-                for i, d in enumerate(chunk):
-                    p2, p3 = correspondences_from_maps(mask[i], codes[i], lookups[d.obj_id],
-                                                       boxes[i][0], boxes[i][1], members=members)
-                    # inlier threshold: 2 output-map pixels in the image (a map pixel covers
-                    # box_size / S_out image pixels), at least EPNP_MIN_REPROJ_PX
-                    reproj = max(EPNP_MIN_REPROJ_PX, EPNP_REPROJ_MAP_PX * boxes[i][1] / mask.shape[-1])
-                    ok, R, t, _ = solve_epnp_ransac(p2, p3, K, reproj_error_px=reproj)
-                    if ok:
-                        poses.append((R, t, d.score))
-                    else:
-                        n_fallback += 1
-                        poses.append((R_cpr[i], t_cpr[i], d.score * FALLBACK_SCORE_FACTOR))
-            if dev.type == "cuda":
-                torch.cuda.synchronize(dev)
-            pose_time = time.perf_counter() - t0
-            pose_s_total += pose_time
-            im_time = max(d.time_s for d in im_dets) + pose_time
-            n_crops += len(im_dets)
-            for d, (R, t, score) in zip(im_dets, poses):
-                estimates.append(bop.PoseEstimate(scene_id, im_id, d.obj_id, float(score), R, t, im_time))
-    bar.close()
-    out = Path(out)
-    out.parent.mkdir(parents=True, exist_ok=True)
-    bop.save_results_csv(out, estimates)
-    if stats is not None:
-        stats.update(images=len(groups), crops=n_crops, fallbacks=n_fallback, pose_s=pose_s_total)
-    if solver == "epnp-ransac":
-        print(f"epnp-ransac: {n_fallback} of {n_crops} crops fell back to the CPR pose "
-              f"(score x {FALLBACK_SCORE_FACTOR:g})", file=sys.stderr)
+IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg", ".bmp", ".tif", ".tiff")
+
+
+def load_camera(path: str | Path) -> np.ndarray:
+    """K (3, 3) float64 from a camera JSON: ``{"cam_K": [9 numbers, row-major]}`` or BOP's
+    ``camera.json`` ``{"fx", "fy", "cx", "cy", ...}`` (px)."""
+    path = Path(path)
+    raw = bop._load_json(path)
+    if isinstance(raw, dict) and "cam_K" in raw:
+        return bop._array(path, "camera", raw["cam_K"], 9, "cam_K").reshape(3, 3)
+    if isinstance(raw, dict) and all(k in raw for k in ("fx", "fy", "cx", "cy")):
+        fx, fy, cx, cy = bop._array(path, "camera", [raw[k] for k in ("fx", "fy", "cx", "cy")], 4, "fx, fy, cx, cy")
+        return np.array([[fx, 0.0, cx], [0.0, fy, cy], [0.0, 0.0, 1.0]])
+    raise BopFormatError(f"{path}: expected {{\"cam_K\": [9 numbers]}} or {{\"fx\", \"fy\", \"cx\", \"cy\"}}")
+
+
+def list_images(images_dir: str | Path) -> dict[int, Path]:
+    """``{im_id: path}`` of the images of a folder (sorted by name): ``im_id`` is the file stem
+    when every stem is an integer (BOP style ``000123.png``), else the position (0, 1, ...)."""
+    images_dir = Path(images_dir)
+    if not images_dir.is_dir():
+        raise BopFormatError(f"{images_dir}: image folder not found")
+    paths = sorted(p for p in images_dir.iterdir() if p.suffix.lower() in IMAGE_SUFFIXES)
+    if not paths:
+        raise BopFormatError(f"{images_dir}: no images ({', '.join(IMAGE_SUFFIXES)})")
+    if all(p.stem.isdigit() for p in paths) and len({int(p.stem) for p in paths}) == len(paths):
+        return {int(p.stem): p for p in paths}
+    return dict(enumerate(paths))
+
+
+def load_boxes(path: str | Path, images: dict[int, Path], scene_id: int = 0) -> list[bop.Detection]:
+    """Detections from a boxes JSON keyed by image file name:
+    ``{"NAME.png": [{"obj_id": int, "bbox": [x, y, w, h] px, "score": float (default 1)}, ...]}``."""
+    path = Path(path)
+    raw = bop._load_json(path)
+    if not isinstance(raw, dict):
+        raise BopFormatError(f"{path}: expected a JSON object {{image file name: [boxes]}}")
+    ids = {p.name: i for i, p in images.items()}
+    out = []
+    for name, boxes in raw.items():
+        if name not in ids:
+            raise BopFormatError(f"{path}: image {name!r} is not in the image folder")
+        if not isinstance(boxes, list):
+            raise BopFormatError(f"{path}: image {name!r}: expected a list of boxes")
+        for i, b in enumerate(boxes):
+            where = f"image {name!r}, box {i}"
+            bbox = bop._array(path, where, bop._get(path, where, b, "bbox"), 4, "bbox")
+            if bbox[2] <= 0 or bbox[3] <= 0:
+                raise BopFormatError(f"{path}: {where}: bbox [x, y, w, h] must have positive w and h")
+            out.append(bop.Detection(scene_id, ids[name], int(bop._get(path, where, b, "obj_id")), bbox,
+                                     float(b.get("score", 1.0)), 0.0))
     return out
 
 
-__all__ = ["predict", "gt_box_detections", "decode_code_bits", "code_lookup", "CodeLookup",
+def predict_images(checkpoint: str | Path, images_dir: str | Path, camera: str | Path,
+                   detections: str | Path | None = None, boxes: str | Path | None = None,
+                   out: str | Path = "results.csv", solver: str = "cpr", batch: int = 32,
+                   device: str = "cpu", members: bool = False, code_dir: str | Path | None = None,
+                   scene_id: int = 0, progress: bool = True, stats: dict | None = None) -> Path:
+    """Poses in a user's own images (not a BOP dataset) -> BOP results CSV ``out``.
+
+    ``images_dir``: RGB images (ids: :func:`list_images`); ``camera``: one K for all of them
+    (:func:`load_camera`); the objects' boxes from ``detections`` (BOP detections JSON with
+    ``scene_id`` = ``scene_id`` and ``image_id`` = the image's id) or ``boxes`` (:func:`load_boxes`,
+    keyed by file name). The CSV rows have ``scene_id`` and the image ids. ``code_dir``: the code
+    tables for ``epnp-ransac`` when the checkpoint's are elsewhere. Other arguments as in :func:`predict`.
+    """
+    _check_args(solver, batch, int(detections is not None) + int(boxes is not None),
+                "detections=FILE or boxes=FILE")
+    images = list_images(images_dir)
+    K = load_camera(camera)
+    if boxes is not None:
+        dets, source = load_boxes(boxes, images, scene_id), str(boxes)
+    else:
+        dets, source = bop.load_detections(detections), str(detections)
+    if not dets:
+        raise ValueError(f"{source}: no detections to estimate poses for")
+    missing = sorted({(d.scene_id, d.im_id) for d in dets if d.scene_id != scene_id or d.im_id not in images})
+    if missing:
+        raise BopFormatError(f"{source}: detections for (scene, image) {missing[:5]}, which {images_dir} "
+                             f"does not have (scene {scene_id}, images {sorted(images)[:5]} ...)")
+    predictor = Predictor.from_checkpoint(checkpoint, device, solver=solver, batch=batch, members=members,
+                                          code_dir=code_dir)
+    groups = _group_detections(predictor.known_detections(dets, source))
+    items = ((im_dets, lambda k=key: bop.load_image(images[k[1]]), K) for key, im_dets in groups.items())
+    return _run(predictor, items, len(groups), out, progress, stats)
+
+
+__all__ = ["predict", "predict_images", "Predictor", "ImagePrediction", "gt_box_detections", "load_camera",
+           "list_images", "load_boxes", "decode_code_bits", "code_lookup", "CodeLookup",
            "correspondences_from_maps", "solve_epnp_ransac", "FALLBACK_SCORE_FACTOR"]
