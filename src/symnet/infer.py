@@ -277,6 +277,13 @@ def _device(device: str | torch.device) -> torch.device:
     return torch.device(device)
 
 
+def _check_solver(solver: str, batch: int) -> None:
+    if solver not in SOLVERS:
+        raise ValueError(f"solver must be one of {SOLVERS}, got {solver!r}")
+    if batch < 1:
+        raise ValueError(f"batch must be >= 1, got {batch}")
+
+
 @dataclass
 class ImagePrediction:
     """What :meth:`Predictor.predict_image` returns for one image: one estimate per detection
@@ -298,10 +305,7 @@ class Predictor:
     def __init__(self, model: torch.nn.Module, meta: dict, device: torch.device, *, solver: str = "cpr",
                  batch: int = 32, members: bool = False, code_dir: Path | None = None,
                  source: str = "checkpoint"):
-        if solver not in SOLVERS:
-            raise ValueError(f"solver must be one of {SOLVERS}, got {solver!r}")
-        if batch < 1:
-            raise ValueError(f"batch must be >= 1, got {batch}")
+        _check_solver(solver, batch)
         self.model, self.meta, self.device = model, meta, device
         self.cfg = meta["cfg"]
         self.solver, self.batch, self.members = solver, int(batch), members
@@ -465,10 +469,7 @@ def _run(predictor: Predictor, items, n_images: int, out: str | Path, progress: 
 
 
 def _check_args(solver: str, batch: int, n_sources: int, what: str) -> None:
-    if solver not in SOLVERS:
-        raise ValueError(f"solver must be one of {SOLVERS}, got {solver!r}")
-    if batch < 1:
-        raise ValueError(f"batch must be >= 1, got {batch}")
+    _check_solver(solver, batch)
     if n_sources != 1:
         raise ValueError(f"give exactly one of {what}")
 
