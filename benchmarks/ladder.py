@@ -121,7 +121,7 @@ def main(argv: list[str] | None = None) -> int:
     val = [val_ds[i] for i in range(256)]
     data = SimpleNamespace(dataset=train_ds, obj_ids=obj_ids, objects=objects, code_dir=None,
                            scheme=cfg.data.scheme, bits=int(next(iter(tables.values())).bits))
-    fit(data, cfg, a.out, val_crops=val)
+    res = fit(data, cfg, a.out, val_crops=val)
     bits = cfg.model.bits
     cols = ["val_amodal_iou", *(f"val_bit_err_{i + 1}" for i in range(bits)),
             *(f"val_bit_err_{i + 1}_visib" for i in range(3)), "val_rot_err_med_deg", "val_adds_recall"]
@@ -131,6 +131,10 @@ def main(argv: list[str] | None = None) -> int:
         for r in csv.DictReader(f):
             if r.get("val_amodal_iou"):
                 print(f"{r['step']:>5} " + " ".join(f"{float(r[c]):.3f}" for c in cols))
+    sys.path.insert(0, str(Path(__file__).resolve().parent))
+    from learning import print_per_object
+
+    print_per_object(res.model, val, objects, obj_ids)
     return 0
 
 

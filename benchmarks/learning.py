@@ -20,6 +20,20 @@ from pathlib import Path
 import torch
 
 
+def print_per_object(model, val: list[dict], objects: dict, obj_ids: list[int]) -> None:
+    """Validation figures of ``model`` per object on the crops ``val``."""
+    from symnet.train import validate
+
+    print("per object (val crops): obj type n amodal_iou b1 b2 b3 b1v rot_med_deg adds")
+    for k, oid in enumerate(obj_ids):
+        sub = [c for c in val if int(c["obj_index"]) == k]
+        if sub:
+            v = validate(model, sub, objects, obj_ids)
+            print(f"  {oid} {objects[oid].symmetry_type:>10} {len(sub):>3} {v['amodal_iou']:.3f} "
+                  f"{v['bit_err_1']:.3f} {v['bit_err_2']:.3f} {v['bit_err_3']:.3f} {v['bit_err_1_visib']:.3f} "
+                  f"{v['rot_err_med_deg']:.1f} {v['adds_recall']:.3f}")
+
+
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--dataset", type=Path, required=True)
@@ -56,16 +70,7 @@ def main(argv: list[str] | None = None) -> int:
         for r in csv.DictReader(f):
             if r.get("val_amodal_iou"):
                 print(f"{r['step']:>5} " + " ".join(f"{float(r[c]):.3f}" for c in cols))
-    from symnet.train import validate
-
-    print("per object at the end (val crops): obj type n amodal_iou b1 b2 b3 rot_med_deg adds")
-    for k, oid in enumerate(data.obj_ids):
-        sub = [c for c in val if int(c["obj_index"]) == k]
-        if sub:
-            v = validate(res.model, sub, data.objects, data.obj_ids)
-            print(f"  {oid} {data.objects[oid].symmetry_type:>10} {len(sub):>3} {v['amodal_iou']:.3f} "
-                  f"{v['bit_err_1']:.3f} {v['bit_err_2']:.3f} {v['bit_err_3']:.3f} {v['rot_err_med_deg']:.1f} "
-                  f"{v['adds_recall']:.3f}")
+    print_per_object(res.model, val, data.objects, data.obj_ids)
     return 0
 
 

@@ -245,3 +245,11 @@ def test_cli(tmp_path, capsys):
     assert (out / "test" / "000001" / "rgb" / "000000.png").is_file()
     rc = main(["synth", str(tmp_path / "bad"), "--objects", "9", "--train-images", "1"])
     assert rc == 2 and "unknown built-in object id 9" in capsys.readouterr().err
+
+
+def test_object_colour_is_a_property_of_the_object_not_of_the_seed():
+    from symnet.synth import object_colour
+
+    a, b = object_colour(5), object_colour(5)
+    assert np.array_equal(a, b) and a.shape == (3,) and ((0.25 <= a) & (a <= 0.95)).all()
+    assert not np.allclose(object_colour(1), object_colour(2))

@@ -61,29 +61,10 @@ import torch
 from symnet import bop, geometry
 from symnet import labels as lbl
 from symnet.config import Config, replace
+from symnet.geometry import nearest_crop
 
 # --------------------------------------------------------------------------------------
 # Crops
-
-
-def nearest_crop(array: np.ndarray, center: np.ndarray, side: float, out_size: int,
-                 fill: int | float = 0) -> np.ndarray:
-    """Nearest-neighbour resampling of a square box of ``array`` (H, W[, C], any dtype) to
-    (out, out[, C]); same pixel-centre convention as :func:`symnet.geometry.crop_affine`
-    (crop pixel ``u`` samples image ``x = (u - (out - 1) / 2) * side / out + cx``); ``fill``
-    outside the array."""
-    k = float(side) / out_size
-    grid = (np.arange(out_size) - 0.5 * (out_size - 1)) * k
-    xs = np.floor(grid + float(center[0]) + 0.5).astype(np.int64)
-    ys = np.floor(grid + float(center[1]) + 0.5).astype(np.int64)
-    h, w = array.shape[:2]
-    vx = (xs >= 0) & (xs < w)
-    vy = (ys >= 0) & (ys < h)
-    out = array[np.clip(ys, 0, h - 1)[:, None], np.clip(xs, 0, w - 1)[None, :]]
-    outside = ~(vy[:, None] & vx[None, :])
-    if outside.any():
-        out[outside] = fill
-    return out
 
 
 def _linear_crop(image: np.ndarray, center: np.ndarray, side: float, out_size: int) -> np.ndarray:

@@ -31,7 +31,7 @@ Scenes: 3-8 instances per image (objects drawn with repetition), poses uniformly
 rotation, depth t_z in 500-900 mm, spread around a cluster centre so that they occlude each
 other and some are truncated by the image border; bounding spheres never intersect (no
 interpenetration). T-LESS-like camera (720 x 540, fx ~ 1075, principal point as T-LESS; scaled
-with the image size), one to three random lights, per-object colours jittered per image,
+with the image size), one to three random lights, per-object colours (a function of the object id, the same in every dataset) jittered per image,
 procedural noise/stripe backgrounds, sensor-like pixel noise. Background depth is 0 (no
 measurement). Depth PNGs are uint16 with ``depth_scale`` 0.1 (mm = value * 0.1).
 
@@ -407,10 +407,14 @@ def gt_info_and_masks(renderer: Renderer, instances: list[tuple[int, np.ndarray,
     return infos, amodal, visib
 
 
-def _object_colours(seed: int, obj_ids: Sequence[int]) -> dict[int, np.ndarray]:
-    """A base RGB in [0.25, 0.95] per object (fixed for the dataset)."""
-    rng = np.random.default_rng([seed, 7])
-    return {i: rng.uniform(0.25, 0.95, size=3) for i in obj_ids}
+def object_colour(obj_id: int) -> np.ndarray:
+    """(3,) base RGB in [0.25, 0.95] of an object: a function of its id only.
+
+    An object's colour is a property of the object, like its shape: datasets made with other
+    seeds (a fresh test set) show the same objects, not recoloured ones. (Before, the colour
+    was drawn from the dataset seed, so a network that used colour to tell objects apart failed
+    on every other seed's images: amodal IoU 0.04 for object 5 on a seed-4242 test set.)"""
+    return np.random.default_rng([int(obj_id), 7]).uniform(0.25, 0.95, size=3)
 
 
 def render_image(renderer: Renderer, rng: np.random.Generator, obj_ids: Sequence[int],
@@ -530,7 +534,7 @@ def make_dataset(out_dir: str | os.PathLike, models_dir: str | os.PathLike | Non
     renderer = Renderer(width, height)
     for i, m in models.items():
         renderer.add_model(i, m.vertices, m.faces)
-    colours = _object_colours(seed, ids)
+    colours = {int(i): object_colour(i) for i in ids}
     _write_split(root, "train_pbr", 0, n_train, renderer, ids, models, colours, K, width, height, seed)
     # BOP numbers test scenes from 1 (the toolkit hard-codes e.g. T-LESS's test scene ids);
     # train_pbr scenes from 0, as BOP's PBR splits do
