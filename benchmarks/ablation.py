@@ -77,8 +77,14 @@ def _log(msg: str, t0: float) -> None:
     print(f"[ablation {time.perf_counter() - t0:7.1f} s] {msg}", flush=True)
 
 
-def run_ablation(out: Path, budget: Budget, models_dir: Path, obj_ids: list[int], seed: int = 0) -> dict:
-    """Run every stage; return ``{variant: {solver: scores dict}}`` plus the timings."""
+def run_ablation(out: Path, budget: Budget, models_dir: Path, obj_ids: list[int], seed: int = 0,
+                 seeds: list[int] | None = None, variants: list[str] | None = None) -> dict:
+    """Run every stage; return ``{variant: {solver: scores dict}}`` (one training seed) or, with
+    several ``seeds``, ``{variant: {solver: [scores dict per seed]}}``, plus the timings. The
+    dataset and the code tables are made once with ``seed``; ``seeds`` are the training seeds
+    (default ``[seed]``); ``variants``: names of :data:`VARIANTS` (default all)."""
+    seeds = [seed] if seeds is None else list(seeds)
+    variants = list(VARIANTS) if variants is None else list(variants)
     from symnet.encoding import encode_dataset
     from symnet.eval import evaluate
     from symnet.infer import predict
@@ -102,29 +108,58 @@ def run_ablation(out: Path, budget: Budget, models_dir: Path, obj_ids: list[int]
         timings[f"encode_{scheme}_s"] = time.perf_counter() - t
     _log("code tables ready", t0)
 
-    results: dict[str, dict[str, dict]] = {}
-    for name, (scheme, sat) in VARIANTS.items():
-        run_dir = out / f"run_{name}"
-        overrides = [f"data.scheme={scheme}", f"data.sym_aware_labels={str(sat).lower()}",
-                     f"model.bits={budget.bits}", f"train.device={budget.device}", *budget.extra]
-        t = time.perf_counter()
-        train(dataset, config=budget.config, out_dir=run_dir, max_steps=budget.steps, seed=seed,
-              resume=(run_dir / "checkpoints" / "last.pt").is_file(), overrides=overrides)
-        timings[f"train_{name}_s"] = time.perf_counter() - t
-        timings[f"steps_{name}"] = _last_step(run_dir / "metrics.csv")
-        _log(f"trained {name} ({timings[f'steps_{name}']:.0f} steps)", t0)
-        ckpt = run_dir / "checkpoints" / "last.pt"
-        results[name] = {}
-        for solver in ("cpr", "epnp-ransac"):
-            csv_path = out / f"{name.lower()}-{solver.replace('-', '')}_synth-test.csv"
-            predict(ckpt, dataset, split="test", gt_boxes=True, out=csv_path, solver=solver,
-                    batch=32, device=budget.device, progress=False)
-            scores = evaluate(csv_path, dataset, split="test", out=csv_path.with_suffix(".scores.json"),
-                              progress=False)
-            results[name][solver] = scores
-            _log(f"{name} + {solver}: AR {_f(scores['bop19_average_recall'])}", t0)
+    results: dict[str, dict[str, list[dict]]] = {}
+    for name in variants:
+        scheme, sat = VARIANTS[name]
+        results[name] = {"cpr": [], "epnp-ransac": []}
+        for train_seed in seeds:
+            tag = name if len(seeds) == 1 else f"{name}_s{train_seed}"
+            run_dir = out / f"run_{tag}"
+            overrides = [f"data.scheme={scheme}", f"data.sym_aware_labels={str(sat).lower()}",
+                         f"model.bits={budget.bits}", f"train.device={budget.device}", *budget.extra]
+            t = time.perf_counter()
+            train(dataset, config=budget.config, out_dir=run_dir, max_steps=budget.steps, seed=train_seed,
+                  resume=(run_dir / "checkpoints" / "last.pt").is_file(), overrides=overrides)
+            timings[f"train_{tag}_s"] = time.perf_counter() - t
+            timings[f"steps_{tag}"] = _last_step(run_dir / "metrics.csv")
+            _log(f"trained {tag} ({timings[f'steps_{tag}']:.0f} steps)", t0)
+            ckpt = run_dir / "checkpoints" / "last.pt"
+            for solver in ("cpr", "epnp-ransac"):
+                csv_path = out / f"{tag.lower()}-{solver.replace('-', '')}_synth-test.csv"
+                predict(ckpt, dataset, split="test", gt_boxes=True, out=csv_path, solver=solver,
+                        batch=32, device=budget.device, progress=False)
+                scores = evaluate(csv_path, dataset, split="test", out=csv_path.with_suffix(".scores.json"),
+                                  progress=False)
+                results[name][solver].append(scores)
+                _log(f"{tag} + {solver}: AR {_f(scores['bop19_average_recall'])}", t0)
     timings["total_s"] = time.perf_counter() - t0
+    if len(seeds) == 1:
+        results = {n: {sv: runs[0] for sv, runs in d.items()} for n, d in results.items()}
     return {"results": results, "timings": timings}
+
+
+def _mean_std(values: list[float | None]) -> str:
+    vals = [v for v in values if v is not None]
+    if not vals:
+        return "n/a"
+    import numpy as np
+
+    return f"{np.mean(vals):.3f} ± {np.std(vals):.3f}"
+
+
+def format_seed_table(results: dict[str, dict[str, list[dict]]]) -> str:
+    """Mean ± std over training seeds: AR, ADD(-S) < 0.1 d by symmetry type."""
+    head = "| codes | solver | seeds | AR | ADD(-S) | ADD(-S) none | ADD(-S) cont. | ADD(-S) discr. |"
+    lines = [head, "|" + "|".join(["---"] * (head.count("|") - 1)) + "|"]
+    for name, by_solver in results.items():
+        for solver, runs in by_solver.items():
+            adds = [r.get("adds_recall_0.1d") or {} for r in runs]
+            by = [a.get("by_symmetry", {}) for a in adds]
+            lines.append(f"| {name} | {solver} | {len(runs)} | {_mean_std([r['bop19_average_recall'] for r in runs])} | "
+                         f"{_mean_std([a.get('recall') for a in adds])} | "
+                         + " | ".join(_mean_std([b.get(t) for b in by]) for t in ("none", "continuous", "discrete"))
+                         + " |")
+    return "\n".join(lines)
 
 
 def _last_step(metrics_csv: Path) -> float:
@@ -169,8 +204,16 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--models", type=Path, default=DEFAULT_MODELS)
     p.add_argument("--objects", default=None,
                    help="T-LESS object ids (default 1,4,5,11,27,18; smoke: 1,5,18, one per symmetry type)")
-    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--seed", type=int, default=0, help="seed of the dataset and code tables (and of the training)")
+    p.add_argument("--seeds", default=None,
+                   help="training seeds, e.g. 0,1,2: one training per seed and variant, mean ± std printed")
+    p.add_argument("--variants", default=None, help=f"subset of {','.join(VARIANTS)} (default all)")
     a = p.parse_args(argv)
+    seeds = [int(x) for x in a.seeds.split(",")] if a.seeds else None
+    variants = a.variants.split(",") if a.variants else None
+    if variants and any(v not in VARIANTS for v in variants):
+        print(f"ablation: --variants must be among {', '.join(VARIANTS)}, got {a.variants}", file=sys.stderr)
+        return 2
     budget_name = "smoke" if a.smoke else a.budget
     budget = BUDGETS[budget_name]
     if not (a.models / "models_info.json").is_file():
@@ -179,16 +222,19 @@ def main(argv: list[str] | None = None) -> int:
     objects = a.objects or ("1,5,18" if budget_name == "smoke" else "1,4,5,11,27,18")
     obj_ids = [int(x) for x in objects.split(",") if x]
     out = a.out or ROOT / "out" / f"ablation_{budget_name}"
-    res = run_ablation(out, budget, a.models, obj_ids, a.seed)
-    table = format_table(res["results"])
+    res = run_ablation(out, budget, a.models, obj_ids, a.seed, seeds=seeds, variants=variants)
+    multi = seeds is not None and len(seeds) > 1
+    table = format_seed_table(res["results"]) if multi else format_table(res["results"])
     summary = {"budget": budget_name, "budget_settings": budget.__dict__, "objects": obj_ids,
                "timings": res["timings"],
-               "results": {n: {s: {k: v for k, v in sc.items() if k != "recalls"} for s, sc in d.items()}
+               "results": {n: {s: ([{k: v for k, v in r.items() if k != "recalls"} for r in sc] if multi else
+                                   {k: v for k, v in sc.items() if k != "recalls"}) for s, sc in d.items()}
                            for n, d in res["results"].items()}}
     (out / "ablation.json").write_text(json.dumps(summary, indent=2, default=str) + "\n")
     (out / "ablation.md").write_text(table + "\n")
     print("timings: " + ", ".join(f"{k} {v:.1f}" for k, v in res["timings"].items()))
-    print(f"budget {budget_name}: {budget.steps} steps, seed {a.seed}, objects {obj_ids}")
+    print(f"budget {budget_name}: {budget.steps} steps, data seed {a.seed}, training seeds {seeds or [a.seed]}, "
+          f"objects {obj_ids}")
     print(table)
     return 0
 

@@ -43,3 +43,17 @@ def test_ablation_smoke(tless_models_dir, tmp_path):
     rows = [r for r in table[2:] if r.startswith("| ")]
     assert {r.split("|")[1].strip() for r in rows} == {"SymCode", "ZebraPose", "ZebraPoseSAT"}
     assert (tmp_path / "abl" / "ablation.json").is_file()
+
+
+def test_ablation_smoke_with_seeds(tless_models_dir, tmp_path):
+    if not (tless_models_dir / "obj_000018.ply").is_file():
+        pytest.skip("T-LESS models incomplete")
+    out = _run(["benchmarks/ablation.py", "--smoke", "--out", str(tmp_path / "abl"), "--seeds", "0,1",
+                "--variants", "SymCode", "--models", str(tless_models_dir)], timeout=600)
+    table = out.strip().splitlines()[-4:]
+    assert table[0].startswith("| codes | solver | seeds | AR |")
+    rows = [r.split("|") for r in table[2:]]
+    assert [(r[1].strip(), r[2].strip(), r[3].strip()) for r in rows] == [("SymCode", "cpr", "2"),
+                                                                          ("SymCode", "epnp-ransac", "2")]
+    assert all(re.fullmatch(r" \d\.\d{3} ± \d\.\d{3} ", r[4]) for r in rows)
+    assert (tmp_path / "abl" / "run_SymCode_s0").is_dir() and (tmp_path / "abl" / "run_SymCode_s1").is_dir()
