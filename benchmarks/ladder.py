@@ -85,8 +85,11 @@ class AloneRenders(torch.utils.data.Dataset):
                                s_out, s_out, targets=[0], visib=True, full=True,
                                label_mode=self.cfg.data.label_mode)[0]
         bits = int(next(iter(self.tables.values())).bits)
+        from symnet.data import code_centre_lut
+
+        lut = code_centre_lut(self.tables[oid]) if self.cfg.model.xyz_head else None
         return make_sample(img, w["code"], w["amodal"], w["visib"], R, t, self.K, center, side, obj_index, oid,
-                           bits, int(self.cfg.model.bits), s_out)
+                           bits, int(self.cfg.model.bits), s_out, lut)
 
 
 def main(argv: list[str] | None = None) -> int:

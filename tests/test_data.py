@@ -288,3 +288,23 @@ def test_dataloader_with_two_spawn_workers(synth_ds):
     ref = [ds[i] for i in range(4)]
     for k in ("image", "code_bits", "mask_visib", "site"):
         assert torch.equal(batches[0][k], torch.stack([r[k] for r in ref]))
+
+
+def test_code_xyz_target_is_the_code_cell_centre():
+    from types import SimpleNamespace
+
+    from symnet.data import code_centre_lut, make_sample
+
+    verts = np.array([[0, 0, 0], [10, 0, 0], [0, 20, 0], [0, 0, 40]], np.float32)
+    table = SimpleNamespace(vertices=verts, code_values=np.array([3, 7, 9]),
+                            code_main_points=np.array([[0, 0, 0], [10, 20, 40], [5, 10, 20]], np.float32))
+    values, centres = code_centre_lut(table)
+    assert np.allclose(centres, [[-0.125, -0.25, -0.5], [0.125, 0.25, 0.5], [0.0, 0.0, 0.0]])
+    code = np.array([[3, 7], [-1, 9]])
+    s = make_sample(np.zeros((4, 4, 3), np.float32), code, code >= 0, code >= 0, np.eye(3), np.array([0, 0, 500.0]),
+                    np.diag([500.0, 500.0, 1.0]), np.array([2.0, 2.0]), 4.0, 0, 1, 4, 4, 2, (values, centres))
+    xyz = s["code_xyz"].numpy()
+    assert xyz.shape == (3, 2, 2)
+    assert np.allclose(xyz[:, 0, 1], centres[1]) and np.allclose(xyz[:, 1, 1], 0) and np.allclose(xyz[:, 1, 0], 0)
+    assert "code_xyz" not in make_sample(np.zeros((4, 4, 3), np.float32), code, code >= 0, code >= 0, np.eye(3),
+                                         np.array([0, 0, 500.0]), np.eye(3), np.array([2.0, 2.0]), 4.0, 0, 1, 4, 4, 2)

@@ -30,6 +30,7 @@ class ModelConfig:
     cpr_fc: int = 256
     cpr_coords: bool = True  # add 2D pixel coordinates to the CPR input
     channels_last: bool = True
+    xyz_head: bool = False  # 3 more output channels per object: the code-cell centre of each pixel (loss.xyz_weight)
 
 
 @dataclass
@@ -65,6 +66,9 @@ class LossConfig:
     trans_weight: float = 1.0
     pm_weight: float = 1.0  # symmetry-aware point matching (ADD-S style)
     pm_points: int = 512
+    # auxiliary (not in the paper): L1 between model.xyz_head's maps and the centre of each pixel's
+    # code cell (code_main_points, in object extents) inside the GT amodal mask; 0 = off
+    xyz_weight: float = 0.0
     sym_disc_step: float = 0.05  # discretisation of continuous symmetries for the losses (rad)
 
 
@@ -219,6 +223,9 @@ def validate_config(cfg: Config, source: str = "config") -> None:
     if m.input_size % 32 or m.output_size <= 0 or m.input_size % m.output_size:
         raise ValueError(f"{source}: model.input_size must be a multiple of 32 and of model.output_size "
                          f"(got {m.input_size}, {m.output_size})")
+    if cfg.loss.xyz_weight > 0 and not m.xyz_head:
+        raise ValueError(f"{source}: loss.xyz_weight = {cfg.loss.xyz_weight} needs model.xyz_head=true "
+                         f"(the maps it supervises)")
 
 
 def apply_overrides(cfg: Config, overrides: list[str]) -> Config:

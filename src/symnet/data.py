@@ -121,13 +121,16 @@ def procedural_background(size: int, rng: np.random.Generator) -> np.ndarray:
 
 def make_sample(img: np.ndarray, code: np.ndarray, amodal: np.ndarray, visib: np.ndarray, R: np.ndarray,
                 t_mm: np.ndarray, K: np.ndarray, center: np.ndarray, side: float, obj_index: int, obj_id: int,
-                table_bits: int, bits: int, s_out: int) -> dict:
+                table_bits: int, bits: int, s_out: int,
+                xyz_lut: tuple[np.ndarray, np.ndarray] | None = None) -> dict:
     """The training sample dict (docs/interfaces.md "A training sample") of one crop.
 
     img (S_in, S_in, 3) float32 [0, 1]; code (S_out, S_out) int (-1 = no code) with
     ``table_bits`` bits, of which the first ``bits`` (coarsest) become ``code_bits``; amodal,
     visib (S_out, S_out) bool; R (3, 3), t_mm (3,) the GT pose; K (3, 3) full-image
-    intrinsics; (center (2,) px, side px) the square box in the full image."""
+    intrinsics; (center (2,) px, side px) the square box in the full image. ``xyz_lut``
+    (:func:`code_centre_lut` of the object's table) adds ``code_xyz`` (3, S_out, S_out): the
+    centre of each pixel's code cell, 0 where there is no code."""
     has = code >= 0
     # codes have at most 20 bits: int32 arithmetic is exact and half the memory traffic
     prefix = (np.where(has, code, 0) >> (table_bits - bits)).astype(np.int32)
@@ -138,7 +141,7 @@ def make_sample(img: np.ndarray, code: np.ndarray, amodal: np.ndarray, visib: np
     c_t = torch.as_tensor(center, dtype=torch.float32)
     s_t = torch.tensor(float(side), dtype=torch.float32)
     site = geometry.site_encode(t_t.double(), K_t.double(), c_t.double(), s_t.double(), s_out).float()
-    return {
+    sample = {
         "image": torch.from_numpy(np.ascontiguousarray(img.transpose(2, 0, 1), dtype=np.float32)),
         "obj_index": torch.tensor(int(obj_index), dtype=torch.int64),
         "obj_id": torch.tensor(int(obj_id), dtype=torch.int64),
@@ -149,6 +152,23 @@ def make_sample(img: np.ndarray, code: np.ndarray, amodal: np.ndarray, visib: np
         "R_allo": torch.as_tensor(geometry.ego_to_allo_np(R, t_mm), dtype=torch.float32),
         "t_mm": t_t, "site": site, "box_center": c_t, "box_size": s_t, "K": K_t,
     }
+    if xyz_lut is not None:
+        values, centres = xyz_lut
+        idx = np.clip(np.searchsorted(values, np.where(has, code, 0)), 0, len(values) - 1)
+        valid = has & (values[idx] == code)
+        xyz = np.where(valid[..., None], centres[idx], 0.0).astype(np.float32)
+        sample["code_xyz"] = torch.from_numpy(np.ascontiguousarray(xyz.transpose(2, 0, 1)))
+    return sample
+
+
+def code_centre_lut(table) -> tuple[np.ndarray, np.ndarray]:
+    """(code values (C,) int64 sorted, centres (C, 3) float32): the mean main vertex of each code
+    of a ``CodeTable``, centred on the model's bounding box and divided by its largest side
+    (so within [-0.5, 0.5]); the target of ``model.xyz_head``."""
+    v = np.asarray(table.vertices, np.float64)
+    lo, hi = v.min(0), v.max(0)
+    centres = (np.asarray(table.code_main_points, np.float64) - (lo + hi) / 2) / max(float((hi - lo).max()), 1e-9)
+    return np.asarray(table.code_values, np.int64), centres.astype(np.float32)
 
 
 # --------------------------------------------------------------------------------------
@@ -259,6 +279,7 @@ class TrainDataset(torch.utils.data.Dataset):
         self.epoch = 0
         self.ds = bop.BopDataset(root)
         self._fingerprint = lbl.tables_fingerprint(tables, cfg.data.label_mode)
+        self._xyz_luts = {int(o): code_centre_lut(t) for o, t in tables.items()} if cfg.model.xyz_head else {}
         self._mem = None  # pre-rendered base crops
         self._mem_rows: np.ndarray | None = None
         self._init_process_state()
@@ -504,9 +525,10 @@ class TrainDataset(torch.utils.data.Dataset):
         return self._sample(row, img, labels, visib, R, t, center, side)
 
     def _sample(self, row, img, labels: _Labels, visib, R, t, center, side) -> dict:
+        oid = int(self.index.obj_id[row])
         return make_sample(img, labels.code, labels.amodal, visib, R, t, self.index.K[row], center, side,
-                           int(self.index.obj_index[row]), int(self.index.obj_id[row]), self.table_bits,
-                           self.bits, self.s_out)
+                           int(self.index.obj_index[row]), oid, self.table_bits, self.bits, self.s_out,
+                           self._xyz_luts.get(oid))
 
     # ---- pre-render ------------------------------------------------------------------------
 
@@ -650,5 +672,6 @@ def build_val_crops(dataset_dir: str | os.PathLike, cfg: Config, *, progress: bo
     return [data.dataset[i] for i in range(n)]
 
 
-__all__ = ["TrainData", "TrainDataset", "build_train_data", "build_val_crops", "make_sample", "build_index", "nearest_crop",
+__all__ = ["TrainData", "TrainDataset", "build_train_data", "build_val_crops", "make_sample",
+           "code_centre_lut", "build_index", "nearest_crop",
            "color_augment", "procedural_background"]

@@ -17,6 +17,10 @@ the four terms without weights):
   over the object's discrete symmetries and its continuous ones discretised at
   ``sym_disc_step`` rad. SITE z is compared in the head's units (``site_z / z_scale``).
   Weights ``rot_weight``, ``trans_weight``.
+- ``L_xyz`` (auxiliary, not in the paper; ``xyz_weight``, default 0): L1 between the
+  ``model.xyz_head`` maps and the centre of each pixel's code cell (``code_main_points`` of the
+  table, centred and divided by the object's extent), averaged over the GT amodal mask and the
+  three channels. A smooth target for the same surface partition the bits encode.
 - ``L_ADD-S`` (PoseCNN's ShapeMatch-Loss): symmetry-aware point matching, the minimum over the
   symmetric GT poses of the mean distance between model points under the predicted and the GT
   rotation, points (and symmetry offsets) divided by the object's extent so that every object
@@ -166,10 +170,14 @@ class SymNetLoss(nn.Module):
         l_trans = ((site_p - site_t) * scale).abs().mean()
         l_pm = self.point_matching(R_allo_pred, R_allo_gt, obj).mean()
 
+        l_xyz = logits.new_zeros(())
+        if c.xyz_weight > 0:
+            l_xyz = ((out["xyz"].float() - batch["code_xyz"].float()).abs() * amo).sum() / (3.0 * amo.sum().clamp_min(1.0))
+
         loss = (c.mask_weight * l_mask + c.code_weight * l_code + c.rot_weight * l_rot
-                + c.trans_weight * l_trans + c.pm_weight * l_pm)
+                + c.trans_weight * l_trans + c.pm_weight * l_pm + c.xyz_weight * l_xyz)
         return {"loss": loss, "mask": l_mask.detach(), "code": l_code.detach(), "rot": l_rot.detach(),
-                "trans": l_trans.detach(), "pm": l_pm.detach()}
+                "trans": l_trans.detach(), "pm": l_pm.detach(), "xyz": l_xyz.detach()}
 
 
 def build_loss(cfg: LossConfig, objects: list, z_scale: float) -> SymNetLoss:

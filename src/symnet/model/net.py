@@ -262,7 +262,7 @@ class SymNet(nn.Module):
         self.obj_ids = [int(i) for i in obj_ids]
         self.n_objects = len(self.obj_ids)
         self.bits = cfg.bits
-        self.out_per_obj = 2 + cfg.bits
+        self.out_per_obj = 2 + cfg.bits + (3 if cfg.xyz_head else 0)
         self.register_buffer("mean", torch.tensor(IMAGENET_MEAN).view(1, 3, 1, 1), persistent=False)
         self.register_buffer("std", torch.tensor(IMAGENET_STD).view(1, 3, 1, 1), persistent=False)
         self.encoder = Encoder(cfg)
@@ -315,13 +315,15 @@ class SymNet(nn.Module):
         image (B,3,S,S) float RGB in [0,1]; obj_index (B,) int64; box_center (B,2) px and
         box_size (B,) px: the square DZI box in the full image; K (B,3,3) full-image intrinsics.
         Returns ``mask_visib_logits``, ``mask_amodal_logits`` (B,1,So,So), ``code_logits``
-        (B,d,So,So), ``r6d`` (B,6) allocentric, ``site`` (B,3) (dx, dy in box sides; z =
+        (B,d,So,So), with ``model.xyz_head`` ``xyz`` (B,3,So,So) (code-cell centres in object
+        extents, an auxiliary output), ``r6d`` (B,6) allocentric, ``site`` (B,3) (dx, dy in box sides; z =
         t_z * box_size / So in mm), ``R`` (B,3,3) egocentric, ``t_mm`` (B,3), all float32.
         """
         if self.cfg.channels_last and image.device.type in ("cpu", "cuda"):
             image = image.contiguous(memory_format=torch.channels_last)
         dense = self.dense(image, obj_index)
-        r6d, site_raw = self.cpr(self.cpr_input(dense), obj_index)
+        n_maps = 2 + self.bits  # the xyz maps (model.xyz_head) are an auxiliary target, not CPR input
+        r6d, site_raw = self.cpr(self.cpr_input(dense[:, :n_maps]), obj_index)
         r6d = r6d.float()
         site_raw = site_raw.float()
         site = torch.cat([site_raw[:, :2], site_raw[:, 2:] * self.z_scale], dim=1)
@@ -331,9 +333,12 @@ class SymNet(nn.Module):
             R_allo = rot6d_to_matrix(r6d)
             R = allo_to_ego(R_allo, t_mm)
         dense = dense.float()
-        return {"mask_visib_logits": dense[:, 0:1], "mask_amodal_logits": dense[:, 1:2],
-                "code_logits": dense[:, 2:], "r6d": r6d, "site": site, "R_allo": R_allo, "R": R,
-                "t_mm": t_mm}
+        out = {"mask_visib_logits": dense[:, 0:1], "mask_amodal_logits": dense[:, 1:2],
+               "code_logits": dense[:, 2:n_maps], "r6d": r6d, "site": site, "R_allo": R_allo, "R": R,
+               "t_mm": t_mm}
+        if self.cfg.xyz_head:
+            out["xyz"] = dense[:, n_maps:]
+        return out
 
 
 def build_model(cfg: ModelConfig, obj_ids: list[int]) -> SymNet:
