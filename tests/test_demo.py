@@ -51,16 +51,21 @@ def test_demo_end_to_end(tmp_path):
     report = run_demo(tmp_path / "demo", minutes=0.2, seed=0, n_train=3, n_test=2, width=200, height=150,
                       overrides=["model.input_size=64", "model.output_size=16", "model.backbone=resnet18",
                                  "model.backbone_layers=2", "model.bits=8", "train.batch_size=4",
-                                 "train.log_every=1", "data.pre_render=0"], max_overlays=1,
+                                 "train.log_every=1", "data.pre_render=0", "train.val_every=1",
+                                 "train.val_crops=4"], max_overlays=1,
                       encode_min_vertices=3000)
     html = report.read_text()
-    for section in ("Scores", "trivial baseline", "SymNet (CPR)", "Loss curves", "Code maps",
+    for section in ("Scores", "trivial baseline", "SymNet (CPR)", "Training curves", "Code maps",
                     "Estimated poses"):
         assert section in html, section
     assert (report.parent / "report.md").is_file()
-    for sub in ("figures/loss_curves.png", "figures/overlay", "figures/code"):
+    for sub in ("figures/loss_curves.png", "figures/bit_errors.png", "figures/overlay", "figures/code"):
         assert (report.parent / sub).exists(), sub
     assert list((report.parent / "figures" / "overlay").glob("*.png"))
+    import csv
+
+    rows = list(csv.DictReader(open(report.parent / "run" / "metrics.csv")))
+    assert rows and all(r["val_bit_err_1"] != "" for r in rows)  # validated at every step here
     ests = bop.load_results_csv(report.parent / "results_cpr.csv")
     base = bop.load_results_csv(report.parent / "results_baseline.csv")
     assert len(ests) == len(base) > 0

@@ -114,14 +114,14 @@ def read_metrics(path: str | Path) -> dict[str, np.ndarray]:
 
 
 def plot_loss_curves(metrics_csv: str | Path, out_png: str | Path) -> Path | None:
-    """Plot every loss column of a metrics CSV (all but step, epoch, lr, samples_per_s,
-    elapsed_s) against ``step`` (log y); None if there is none."""
+    """Plot the loss columns of a metrics CSV (``symnet.train.METRIC_KEYS``) against ``step``
+    (log y); None if there is none."""
+    from symnet.train import METRIC_KEYS
     from symnet.viz import _plt, _save_fig
 
     m = read_metrics(metrics_csv)
     step = m.get("step")
-    not_losses = {"step", "epoch", "lr", "samples_per_s", "elapsed_s"}
-    losses = [k for k in m if k not in not_losses and np.isfinite(m[k]).any()]
+    losses = [k for k in METRIC_KEYS if k in m and np.isfinite(m[k]).any() and (m[k] > 0).any()]
     if step is None or not losses:
         return None
     plt = _plt()
@@ -134,6 +134,42 @@ def plot_loss_curves(metrics_csv: str | Path, out_png: str | Path) -> Path | Non
     ax.set_ylabel("loss")
     ax.grid(alpha=0.3)
     ax.legend(fontsize=7, ncol=2)
+    return _save_fig(fig, Path(out_png))
+
+
+def plot_bit_curves(metrics_csv: str | Path, out_png: str | Path) -> Path | None:
+    """Per-bit code error vs step, one line per bit: validation (``val_bit_err_i``, solid, with
+    markers) and training batches (``train_bit_err_i``, faint), chance (0.5) dashed; and the
+    validation amodal IoU. None when the CSV has no bit columns."""
+    from symnet.viz import _plt, _save_fig
+
+    m = read_metrics(metrics_csv)
+    step = m.get("step")
+    bits = sorted(int(k.rsplit("_", 1)[1]) for k in m if k.startswith("train_bit_err_") and k[14:].isdigit())
+    if step is None or not bits:
+        return None
+    plt = _plt()
+    fig, ax = plt.subplots(figsize=(7, 4))
+    colours = plt.get_cmap("viridis")(np.linspace(0, 0.9, len(bits)))
+    for b, c in zip(bits, colours):
+        tr = m[f"train_bit_err_{b}"]
+        ok = np.isfinite(tr)
+        ax.plot(step[ok], tr[ok], color=c, lw=0.8, alpha=0.35)
+        v = m.get(f"val_bit_err_{b}")
+        if v is not None and np.isfinite(v).any():
+            ok = np.isfinite(v)
+            ax.plot(step[ok], v[ok], color=c, lw=1.6, marker="o", ms=3, label=f"bit {b}")
+    iou = m.get("val_amodal_iou")
+    if iou is not None and np.isfinite(iou).any():
+        ok = np.isfinite(iou)
+        ax.plot(step[ok], 1.0 - iou[ok], color="red", lw=1.2, ls=":", label="1 - amodal IoU (val)")
+    ax.axhline(0.5, color="grey", ls="--", lw=0.8)
+    ax.set_ylim(0.0, 0.6)
+    ax.set_xlabel("step")
+    ax.set_ylabel("bit error in the GT amodal mask")
+    ax.set_title("code bits: validation (solid) and training batches (faint)", fontsize=9)
+    ax.grid(alpha=0.3)
+    ax.legend(fontsize=7, ncol=3)
     return _save_fig(fig, Path(out_png))
 
 
@@ -207,7 +243,8 @@ def write_report(out_dir: Path, facts: dict, named_scores: list[tuple[str, dict]
          (sh, sr)),
         ("Per object", "", (oh, orows)),
     ]
-    fig_sections = [("Loss curves", "loss"), ("Code maps (models coloured by code and symmetry class; "
+    fig_sections = [("Training curves (losses; per-bit code errors and IoU on validation crops of the test "
+                     "split)", "loss"), ("Code maps (models coloured by code and symmetry class; "
                      "per-bit code maps of training crops)", "code"),
                     ("Estimated poses over test images (left) and GT (right)", "overlay")]
     md = ["# symnet demo report", "", _md_table(["", ""], fact_rows), ""]
@@ -270,7 +307,7 @@ def run_demo(out_dir: str | Path = "demo_out", minutes: float | None = None, see
     dataset; ``config``/``overrides`` the training (``section.key=value``);
     ``encode_min_vertices`` the mesh densification of ``symnet encode`` (default: its own).
     """
-    from symnet.data import build_train_data
+    from symnet.data import build_train_data, build_val_crops
     from symnet.encoding import encode_dataset
     from symnet.eval import evaluate
     from symnet.infer import predict
@@ -302,6 +339,8 @@ def run_demo(out_dir: str | Path = "demo_out", minutes: float | None = None, see
     _log("training crops", t0)
     cfg.train.seed = int(seed)
     data = build_train_data(data_dir, cfg, progress=False)
+    # validation crops: the test split's GT boxes (what the report's bit-error curves show)
+    val = build_val_crops(data_dir, cfg, progress=False) if cfg.train.val_every > 0 else None
     if minutes is None:
         elapsed_min = (time.perf_counter() - t0) / 60.0
         minutes = max(MIN_TRAIN_MINUTES, total_minutes - elapsed_min - POST_TRAIN_RESERVE_MIN)
@@ -309,7 +348,7 @@ def run_demo(out_dir: str | Path = "demo_out", minutes: float | None = None, see
     _log(f"training {config} for {minutes:.2f} min", t0)
     t_train = time.perf_counter()
     run_dir = out_dir / "run"
-    fit_result = fit(data, cfg, run_dir)
+    fit_result = fit(data, cfg, run_dir, val_crops=val)
     del data
     train_s = time.perf_counter() - t_train
     ckpt = run_dir / "checkpoints" / "last.pt"
@@ -336,9 +375,10 @@ def run_demo(out_dir: str | Path = "demo_out", minutes: float | None = None, see
     figures: dict[str, list[Path]] = {"loss": [], "code": [], "overlay": []}
     metrics = run_dir / "metrics.csv"
     if metrics.is_file():
-        p = plot_loss_curves(metrics, fig_dir / "loss_curves.png")
-        if p is not None:
-            figures["loss"].append(p)
+        for plot, name in ((plot_loss_curves, "loss_curves.png"), (plot_bit_curves, "bit_errors.png")):
+            p = plot(metrics, fig_dir / name)
+            if p is not None:
+                figures["loss"].append(p)
     code_fig = viz_code(data_dir, fig_dir / "code", n_crops=1)
     figures["code"] = sorted(code_fig.glob("models_*.png")) + sorted(code_fig.glob("crops_*.png"))
     ov = viz_overlay(out_dir / "results_cpr.csv", data_dir, out_dir=fig_dir / "overlay", max_images=max_overlays)
@@ -369,5 +409,6 @@ def run_demo(out_dir: str | Path = "demo_out", minutes: float | None = None, see
     return report
 
 
-__all__ = ["run_demo", "trivial_baseline", "chordal_mean_rotation", "plot_loss_curves", "read_metrics",
+__all__ = ["run_demo", "trivial_baseline", "chordal_mean_rotation", "plot_loss_curves", "plot_bit_curves",
+           "read_metrics",
            "write_report", "score_rows", "DEMO_TOTAL_MINUTES"]

@@ -57,3 +57,6 @@ train:
   compile: false
   device: cpu
   metrics: csv
+  val_every: 500         # ~2 s per validation on 2 cores: the demo report's bit-error curves
+  val_split: test
+  val_crops: 256

@@ -59,3 +59,6 @@ train:
   compile: true
   device: auto
   metrics: csv
+  val_every: 5000        # per-bit errors, IoU, rotation error, ADD(-S) on 256 crops of the test split
+  val_split: test
+  val_crops: 256
