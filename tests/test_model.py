@@ -171,3 +171,24 @@ def test_dataset_helper_matches_the_sample_contract():
     assert s["image"].shape == (3, 64, 64) and 0 <= s["image"].min() and s["image"].max() <= 1
     assert s["code_bits"].shape == (BITS, 32, 32)
     assert (s["code_bits"] * (1 - s["mask_amodal"])).sum() == 0
+
+
+def test_decoder_coords_are_pixel_centres_and_reach_every_fuse():
+    from symnet.config import ModelConfig
+    from symnet.model.net import SymNet, pixel_coords
+
+    c = pixel_coords(torch.zeros(2, 5, 3, 4))
+    assert c.shape == (2, 2, 3, 4)
+    assert torch.allclose(c[0, 0, 0], torch.tensor([-1.0, -1 / 3, 1 / 3, 1.0]))
+    assert torch.allclose(c[1, 1, :, 0], torch.tensor([-1.0, 0.0, 1.0]))
+    cfg = dict(backbone="resnet18", backbone_layers=3, input_size=64, output_size=32, bits=4,
+               decoder_channels=32, cpr_channels=32, cpr_fc=32, channels_last=False)
+    plain, coords = SymNet(ModelConfig(**cfg), [1]), SymNet(ModelConfig(**cfg, decoder_coords=True), [1])
+    for f0, f1 in zip(plain.decoder.fuse, coords.decoder.fuse):
+        assert f1[0].in_channels == f0[0].in_channels + 2
+    # a constant image gives position-dependent maps only through the coordinates
+    torch.manual_seed(0)
+    coords.eval()
+    with torch.no_grad():
+        y = coords.dense(torch.full((1, 3, 64, 64), 0.5), torch.zeros(1, dtype=torch.long))
+    assert y.shape == (1, 2 + 4, 32, 32) and (y[0, :, 16, 2] - y[0, :, 16, 29]).abs().max() > 1e-4

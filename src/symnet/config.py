@@ -29,6 +29,7 @@ class ModelConfig:
     cpr_channels: int = 128
     cpr_fc: int = 256
     cpr_coords: bool = True  # add 2D pixel coordinates to the CPR input
+    decoder_coords: bool = False  # CoordConv: crop pixel coordinates appended to every decoder fuse input
     channels_last: bool = True
     xyz_head: bool = False  # 3 more output channels per object: the code-cell centre of each pixel (loss.xyz_weight)
 

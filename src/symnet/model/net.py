@@ -154,8 +154,11 @@ class Decoder(nn.Module):
     Output: (B, out_channels, S/out_stride, S/out_stride).
     """
 
-    def __init__(self, enc_channels: list[int], enc_strides: list[int], out_stride: int, base: int):
+    def __init__(self, enc_channels: list[int], enc_strides: list[int], out_stride: int, base: int,
+                 coords: bool = False):
         super().__init__()
+        self.coords = coords
+        k = 2 if coords else 0  # CoordConv: crop pixel coordinates appended to every fuse input
         if out_stride not in (1, 2, 4, 8):
             raise ValueError(f"input_size / output_size must be 1, 2, 4 or 8, got {out_stride}")
         deep = len(enc_channels) - 1
@@ -166,7 +169,7 @@ class Decoder(nn.Module):
         fuse = []
         for i in self.skip_ids:
             w = _decoder_width(enc_strides[i], base)
-            fuse.append(_conv_bn_relu(cur + enc_channels[i], w))
+            fuse.append(_conv_bn_relu(cur + enc_channels[i] + k, w))
             cur = w
         self.fuse = nn.ModuleList(fuse)
         last_stride = enc_strides[self.skip_ids[-1]] if self.skip_ids else enc_strides[deep]
@@ -175,7 +178,7 @@ class Decoder(nn.Module):
         while s > out_stride:
             s //= 2
             w = _decoder_width(s, base)
-            extra.append(_conv_bn_relu(cur, w))
+            extra.append(_conv_bn_relu(cur + k, w))
             cur = w
         self.extra = nn.ModuleList(extra)
         self.out_channels = cur
@@ -186,10 +189,25 @@ class Decoder(nn.Module):
             skip = feats[i]
             if x.shape[-1] != skip.shape[-1]:
                 x = F.interpolate(x, size=skip.shape[-2:], mode="bilinear", align_corners=False)
-            x = fuse(torch.cat([x, skip], dim=1))
+            x = fuse(torch.cat([x, skip, *self._coords(skip)], dim=1))
         for block in self.extra:
-            x = block(F.interpolate(x, scale_factor=2.0, mode="bilinear", align_corners=False))
+            x = F.interpolate(x, scale_factor=2.0, mode="bilinear", align_corners=False)
+            x = block(torch.cat([x, *self._coords(x)], dim=1))
         return x
+
+    def _coords(self, like: torch.Tensor) -> list[torch.Tensor]:
+        """[(B,2,H,W) u, v in [-1, 1]] for the map ``like`` when coordinates are on, else []."""
+        return [pixel_coords(like)] if self.coords else []
+
+
+def pixel_coords(like: torch.Tensor) -> torch.Tensor:
+    """(B, 2, H, W) crop pixel coordinates (u, v) in [-1, 1] (pixel centres at the ends) for a
+    map ``like`` (B, C, H, W); same dtype and device."""
+    b, _, h, w = like.shape
+    v = torch.linspace(-1.0, 1.0, h, device=like.device, dtype=like.dtype)
+    u = torch.linspace(-1.0, 1.0, w, device=like.device, dtype=like.dtype)
+    vv, uu = torch.meshgrid(v, u, indexing="ij")
+    return torch.stack([uu, vv]).unsqueeze(0).expand(b, -1, -1, -1)
 
 
 # --------------------------------------------------------------------------------------
@@ -267,7 +285,8 @@ class SymNet(nn.Module):
         self.register_buffer("std", torch.tensor(IMAGENET_STD).view(1, 3, 1, 1), persistent=False)
         self.encoder = Encoder(cfg)
         out_stride = cfg.input_size // cfg.output_size
-        self.decoder = Decoder(self.encoder.channels, self.encoder.strides, out_stride, cfg.decoder_channels)
+        self.decoder = Decoder(self.encoder.channels, self.encoder.strides, out_stride, cfg.decoder_channels,
+                               coords=cfg.decoder_coords)
         c = self.decoder.out_channels
         n_head = self.out_per_obj * (self.n_objects if cfg.obj_conditioning == "channels" else 1)
         self.head = nn.Sequential(_conv_bn_relu(c, c), nn.Conv2d(c, n_head, 1))
@@ -300,12 +319,7 @@ class SymNet(nn.Module):
         """CPR input: sigmoid of the 2 mask + d code logits (+ crop pixel coordinates in [-1, 1])."""
         x = torch.sigmoid(dense_logits)
         if self.cfg.cpr_coords:
-            b, _, h, w = x.shape
-            v = torch.linspace(-1.0, 1.0, h, device=x.device, dtype=x.dtype)
-            u = torch.linspace(-1.0, 1.0, w, device=x.device, dtype=x.dtype)
-            vv, uu = torch.meshgrid(v, u, indexing="ij")
-            coords = torch.stack([uu, vv]).unsqueeze(0).expand(b, -1, -1, -1)
-            x = torch.cat([x, coords], dim=1)
+            x = torch.cat([x, pixel_coords(x)], dim=1)
         return x
 
     def forward(self, image: torch.Tensor, obj_index: torch.Tensor, box_center: torch.Tensor,
