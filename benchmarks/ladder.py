@@ -13,7 +13,6 @@ in the model, the loss or the optimisation, not in the data (issue 9's ladder).
 from __future__ import annotations
 
 import argparse
-import csv
 import sys
 from pathlib import Path
 from types import SimpleNamespace
@@ -93,16 +92,12 @@ class AloneRenders(torch.utils.data.Dataset):
 
 
 def main(argv: list[str] | None = None) -> int:
+    sys.path.insert(0, str(Path(__file__).resolve().parent))
+    from learning import add_common_args, print_curves, print_per_object
+
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("--dataset", type=Path, required=True)
+    add_common_args(ap, steps=600, val_every=200)
     ap.add_argument("--objects", default=None, help="comma-separated object ids (default: all with tables)")
-    ap.add_argument("--config", default="cpu_small")
-    ap.add_argument("--steps", type=int, default=600)
-    ap.add_argument("--val-every", type=int, default=200)
-    ap.add_argument("--seed", type=int, default=0)
-    ap.add_argument("--threads", type=int, default=2)
-    ap.add_argument("--out", type=Path, required=True)
-    ap.add_argument("overrides", nargs="*")
     a = ap.parse_args(argv)
     torch.set_num_threads(a.threads)
     import roma  # noqa: F401  (before any GL context: see docs/interfaces.md)
@@ -125,18 +120,8 @@ def main(argv: list[str] | None = None) -> int:
     data = SimpleNamespace(dataset=train_ds, obj_ids=obj_ids, objects=objects, code_dir=None,
                            scheme=cfg.data.scheme, bits=int(next(iter(tables.values())).bits))
     res = fit(data, cfg, a.out, val_crops=val)
-    bits = cfg.model.bits
-    cols = ["val_amodal_iou", *(f"val_bit_err_{i + 1}" for i in range(bits)),
-            *(f"val_bit_err_{i + 1}_visib" for i in range(3)), "val_rot_err_med_deg", "val_adds_recall"]
     print(f"# rung objects {obj_ids}, {' '.join(a.overrides) or 'cpu_small'}, seed {a.seed}")
-    print("step  " + " ".join(c.replace("val_", "").replace("bit_err_", "b").replace("_visib", "v") for c in cols))
-    with open(a.out / "metrics.csv", newline="") as f:
-        for r in csv.DictReader(f):
-            if r.get("val_amodal_iou"):
-                print(f"{r['step']:>5} " + " ".join(f"{float(r[c]):.3f}" for c in cols))
-    sys.path.insert(0, str(Path(__file__).resolve().parent))
-    from learning import print_per_object
-
+    print_curves(a.out / "metrics.csv", cfg.model.bits)
     print_per_object(res.model, val, objects, obj_ids)
     return 0
 

@@ -34,18 +34,36 @@ def print_per_object(model, val: list[dict], objects: dict, obj_ids: list[int]) 
                   f"{v['rot_err_med_deg']:.1f} {v['adds_recall']:.3f}")
 
 
-def main(argv: list[str] | None = None) -> int:
-    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+def add_common_args(ap: argparse.ArgumentParser, steps: int, val_every: int) -> None:
+    """The options both learning benchmarks take."""
     ap.add_argument("--dataset", type=Path, required=True)
-    ap.add_argument("--val-dataset", type=Path, default=None, help="default: --dataset")
     ap.add_argument("--config", default="cpu_small")
-    ap.add_argument("--steps", type=int, default=500)
-    ap.add_argument("--val-every", type=int, default=250)
-    ap.add_argument("--val-crops", type=int, default=256)
+    ap.add_argument("--steps", type=int, default=steps)
+    ap.add_argument("--val-every", type=int, default=val_every)
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--threads", type=int, default=2)
     ap.add_argument("--out", type=Path, required=True)
     ap.add_argument("overrides", nargs="*")
+
+
+def print_curves(metrics_csv: Path, bits: int) -> None:
+    """One row per validation step of a run's metrics.csv: IoU, every bit (amodal mask), bits
+    1-3 in the visible mask, rotation error median, ADD(-S) recall."""
+    cols = ["val_amodal_iou", *(f"val_bit_err_{i + 1}" for i in range(bits)),
+            *(f"val_bit_err_{i + 1}_visib" for i in range(min(3, bits))), "val_rot_err_med_deg",
+            "val_adds_recall"]
+    print("step  " + " ".join(c.replace("val_", "").replace("bit_err_", "b").replace("_visib", "v") for c in cols))
+    with open(metrics_csv, newline="") as f:
+        for r in csv.DictReader(f):
+            if r.get("val_amodal_iou"):
+                print(f"{r['step']:>5} " + " ".join(f"{float(r[c]):.3f}" for c in cols))
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    add_common_args(ap, steps=500, val_every=250)
+    ap.add_argument("--val-dataset", type=Path, default=None, help="default: --dataset")
+    ap.add_argument("--val-crops", type=int, default=256)
     a = ap.parse_args(argv)
     torch.set_num_threads(a.threads)
     from symnet.config import load_config
@@ -62,14 +80,7 @@ def main(argv: list[str] | None = None) -> int:
     res = fit(data, cfg, a.out, val_crops=val)
     t2 = time.perf_counter()
     print(f"# {' '.join(a.overrides) or 'baseline'} seed {a.seed}: data {t1 - t0:.0f} s, train {t2 - t1:.0f} s")
-    bits = cfg.model.bits
-    cols = ["val_amodal_iou", *(f"val_bit_err_{i + 1}" for i in range(bits)),
-            *(f"val_bit_err_{i + 1}_visib" for i in range(3)), "val_rot_err_med_deg", "val_adds_recall"]
-    print("step  " + " ".join(c.replace("val_", "").replace("bit_err_", "b").replace("_visib", "v") for c in cols))
-    with open(a.out / "metrics.csv", newline="") as f:
-        for r in csv.DictReader(f):
-            if r.get("val_amodal_iou"):
-                print(f"{r['step']:>5} " + " ".join(f"{float(r[c]):.3f}" for c in cols))
+    print_curves(a.out / "metrics.csv", cfg.model.bits)
     print_per_object(res.model, val, data.objects, data.obj_ids)
     return 0
 

@@ -18,6 +18,13 @@ after ``--warmup`` images; ``torch.cuda.synchronize()`` around every timed block
   RANSAC sees realistic correspondences (a randomly initialised network's maps would be noise).
 - on CUDA also with bf16 autocast and with ``torch.compile``.
 
+With ``--bit-errors e1,e2,...`` every code bit k of the rendered maps is flipped independently
+with probability e_k (the last rate repeats for the finer bits): maps with the per-bit error
+rates a trained network reaches in validation (``val_bit_err_i`` of its ``metrics.csv``), on
+which RANSAC does its real work instead of stopping after a few iterations on perfect maps.
+The RANSAC line reports the inlier ratio and the iteration count OpenCV's adaptive rule gives
+for it (``log(1 - 0.99) / log(1 - w^5)``, capped at 150).
+
 The last line is ``CPR vs EPnP-RANSAC: N.Nx`` (pose step per RoI, same maps).
 """
 
@@ -99,6 +106,25 @@ def _gt_maps(model, table, n_rois: int, out_size: int, rng: np.random.Generator)
     return np.stack(masks), np.stack(codes), np.stack(centres), np.array(sides)
 
 
+def corrupt_bits(bits: np.ndarray, rates: list[float], rng: np.random.Generator) -> np.ndarray:
+    """Flip bit k of every pixel with probability ``rates[k]`` (the last rate for k beyond the
+    list); bits (n, d, S, S) {0, 1} -> same shape and dtype."""
+    d = bits.shape[1]
+    r = np.array([rates[min(k, len(rates) - 1)] for k in range(d)], dtype=np.float64)
+    flip = rng.random(bits.shape) < r[None, :, None, None]
+    return np.where(flip, 1 - bits, bits).astype(bits.dtype)
+
+
+def ransac_iterations(inliers: int, n: int, max_iters: int = 150, sample: int = 5,
+                      confidence: float = 0.99) -> int:
+    """OpenCV's adaptive RANSAC count for inlier ratio ``inliers / n`` and ``sample`` points."""
+    w = inliers / max(n, 1)
+    if w >= 1.0:
+        return 1
+    denom = np.log(max(1e-300, 1.0 - w ** sample))
+    return int(max_iters if denom >= 0 else min(max_iters, np.ceil(np.log(1.0 - confidence) / denom)))
+
+
 def main(argv: list[str] | None = None) -> int:
     from symnet import geometry
     from symnet.config import load_config
@@ -114,7 +140,12 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--obj", type=int, default=5, help="T-LESS object for the pose-step maps")
     p.add_argument("--threads", type=int, default=0, help="torch threads (0: default)")
     p.add_argument("--smoke", action="store_true")
+    p.add_argument("--bit-errors", default=None,
+                   help="per-bit error rates e1,e2,... to corrupt the maps with (module doc)")
     a = p.parse_args(argv)
+    rates = [float(x) for x in a.bit_errors.split(",")] if a.bit_errors else None
+    if rates is not None and not all(0.0 <= r <= 1.0 for r in rates):
+        p.error(f"--bit-errors: rates must be in [0, 1], got {a.bit_errors}")
     if a.smoke:
         a.images, a.warmup = 3, 1
         if a.config == "tless_pbr":
@@ -179,6 +210,10 @@ def main(argv: list[str] | None = None) -> int:
     masks, codes, mc, ms = _gt_maps(model, table, a.rois, S_out, rng)
     bits = np.stack([(codes >> (m.bits - 1 - k)) & 1 for k in range(m.bits)], axis=1)
     bits = np.where(codes[:, None] >= 0, bits, 0)
+    if rates is not None:
+        bits = np.where(codes[:, None] >= 0, corrupt_bits(bits, rates, rng), 0)
+        weights = (1 << np.arange(m.bits - 1, -1, -1))[None, :, None, None]
+        codes = np.where(codes >= 0, (bits * weights).sum(axis=1), -1)
     logit = lambda x: (x.astype(np.float32) * 2.0 - 1.0) * 8.0  # noqa: E731  confident maps
     dense = np.concatenate([logit(masks[:, None]), logit(codes[:, None] >= 0), logit(bits)], axis=1)
     dense_t = torch.as_tensor(dense, device=dev)
@@ -197,20 +232,25 @@ def main(argv: list[str] | None = None) -> int:
             R = geometry.allo_to_ego(geometry.rot6d_to_matrix(r6d), t)
             R.cpu().numpy(), t.cpu().numpy()
 
-    n_corr = []
+    n_corr, n_iter, ratio = [], [], []
 
     def epnp_step():
         i = roi[0] % a.rois
         roi[0] += 1
         p2, p3 = correspondences_from_maps(masks[i], codes[i], lookup, mc[i], ms[i])
         n_corr.append(len(p2))
-        solve_epnp_ransac(p2, p3, K_TLESS)
+        _, _, _, n_in = solve_epnp_ransac(p2, p3, K_TLESS)
+        ratio.append(n_in / max(len(p2), 1))
+        n_iter.append(ransac_iterations(n_in, len(p2)))
 
     n_pose = max(a.images, 20)
     t_cpr = _median_ms(cpr_step, n_pose, a.warmup, dev)
     t_pnp = _median_ms(epnp_step, n_pose, a.warmup, torch.device("cpu"))
     rows.append(("pose step per RoI: CPR head", t_cpr, t_cpr))
     rows.append((f"pose step per RoI: EPnP-RANSAC ({int(np.median(n_corr))} corr.)", t_pnp, t_pnp))
+    maps = "true maps" if rates is None else f"maps with bit errors {a.bit_errors}"
+    print(f"RANSAC on {maps}: inlier ratio median {np.median(ratio):.3f}, adaptive iterations median "
+          f"{int(np.median(n_iter))} (of 150)")
 
     print(f"\nmedian over {a.images} images after {a.warmup} warm-up (batch 1: {n_b1} images)")
     print(f"| {'what':55s} | per image [ms] | per RoI [ms] |")

@@ -26,6 +26,20 @@ def test_speed_smoke():
     assert "pose step per RoI: CPR head" in out and "per image, batched RoIs" in out
 
 
+def test_speed_corrupted_maps_flip_bits_at_the_given_rates():
+    import numpy as np
+
+    sys.path.insert(0, str(ROOT / "benchmarks"))
+    from speed import corrupt_bits, ransac_iterations
+
+    bits = np.zeros((4, 3, 50, 50), np.int64)
+    out = corrupt_bits(bits, [0.0, 0.25], np.random.default_rng(0))
+    rates = out.mean(axis=(0, 2, 3))
+    assert rates[0] == 0.0 and abs(rates[1] - 0.25) < 0.02 and abs(rates[2] - 0.25) < 0.02
+    assert ransac_iterations(100, 100) == 1 and ransac_iterations(10, 100) == 150
+    assert ransac_iterations(80, 100) == 12  # log(0.01) / log(1 - 0.8^5) = 11.6
+
+
 def test_eval_memory_smoke():
     out = _run(["benchmarks/eval_memory.py", "--smoke"])
     lines = out.strip().splitlines()

@@ -5,6 +5,9 @@
 # so more than 8 bits would be dead weight at CPU budgets; 32x32 output keeps the decoder and the
 # CPR cheap (CPR sees 4x4x128 after its three stride-2 convs). Needs SymCode tables with >= 8
 # bits (`symnet encode --bits 8` or more; the first 8 bits are the coarsest ones).
+# Loss, LR, batch and conditioning below: the issue-9 experiments (BENCHMARKS.md "Learning"),
+# BCE + lr 3e-3 + batch 16 + FiLM embedding beat L1 + 1e-3 + batch 32 + channels on every
+# validation figure at equal samples (one training seed, two test sets).
 model:
   backbone: resnet18
   backbone_layers: 3
@@ -13,7 +16,7 @@ model:
   output_size: 32
   decoder_channels: 64
   bits: 8
-  obj_conditioning: channels
+  obj_conditioning: embedding  # FiLM + shared head; issue-9 runs E3/P1: +0.02 IoU, ADD(-S) 0.17 vs 0.13 at 600 steps
   cpr_channels: 64       # paper: 128; 64 keeps the CPU step within 20% of the bare network (benchmarks/train.py)
   cpr_fc: 256
   cpr_coords: true
@@ -33,7 +36,7 @@ data:
 loss:
   mask_weight: 1.0
   code_weight: 1.0
-  code_loss: l1
+  code_loss: bce          # issue-9 ladder rung 0 (600 steps): bit 1 0.33 -> 0.27, bit 2 0.25 -> 0.24 (BENCHMARKS "Learning")
   code_mask: amodal
   rot_weight: 1.0
   trans_weight: 1.0
@@ -42,13 +45,13 @@ loss:
   sym_disc_step: 0.1
 optim:
   optimizer: adam
-  lr: 1.0e-3
+  lr: 3.0e-3              # rung 0 (600 steps): bit 1 0.33 -> 0.28, bit 2 0.25 -> 0.22
   weight_decay: 0.0
   warmup_steps: 50
   schedule: cosine
   grad_clip: 10.0
 train:
-  batch_size: 32
+  batch_size: 16         # twice the steps in the same time; P1 vs P0 (same samples): bits 1-3 0.44/0.37/0.40 vs 0.47/0.39/0.42
   max_steps: 6000        # the demo stops on train.max_minutes; the cosine spans max_steps
   log_every: 20
   ckpt_every: 500
