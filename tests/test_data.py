@@ -308,3 +308,19 @@ def test_code_xyz_target_is_the_code_cell_centre():
     assert np.allclose(xyz[:, 0, 1], centres[1]) and np.allclose(xyz[:, 1, 1], 0) and np.allclose(xyz[:, 1, 0], 0)
     assert "code_xyz" not in make_sample(np.zeros((4, 4, 3), np.float32), code, code >= 0, code >= 0, np.eye(3),
                                          np.array([0, 0, 500.0]), np.eye(3), np.array([2.0, 2.0]), 4.0, 0, 1, 4, 4, 2)
+
+
+def test_color_augment_takes_its_probabilities_and_ranges_from_the_config():
+    from symnet.config import DataConfig
+
+    img = np.random.default_rng(0).random((16, 16, 3)).astype(np.float32)
+    off = DataConfig(aug_brightness_p=0, aug_contrast_p=0, aug_saturation_p=0, aug_gain_p=0, aug_blur_p=0,
+                     aug_noise_p=0)
+    assert np.array_equal(color_augment(img.copy(), np.random.default_rng(1), off), img)
+    always_dark = DataConfig(aug_brightness_p=1.0, aug_brightness=0.0, aug_contrast_p=0, aug_saturation_p=0,
+                             aug_gain_p=0, aug_blur_p=0, aug_noise_p=0)
+    assert np.allclose(color_augment(img.copy(), np.random.default_rng(1), always_dark), img)
+    only_gain = DataConfig(aug_brightness_p=0, aug_contrast_p=0, aug_saturation_p=0, aug_gain_p=1.0, aug_gain=0.5,
+                           aug_blur_p=0, aug_noise_p=0)
+    ratio = color_augment(img.copy(), np.random.default_rng(2), only_gain)[img > 0.1] / img[img > 0.1]
+    assert ratio.min() >= 0.5 - 1e-5 and ratio.max() <= 1.5 + 1e-5 and np.ptp(ratio) > 0.05

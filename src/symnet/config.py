@@ -52,6 +52,21 @@ class DataConfig:
     label_source: str = "auto"  # auto (cache if present, else render) | cache | render
     pre_render: int = 0  # >0: pre-render this many samples into memory before training (CPU)
     label_mode: str = "canonical"  # canonical (codes of canonicalised surface points) | vertex (largest barycentric weight)
+    image_cache_mb: int = 256  # decoded training images kept per process (not pre-rendered)
+    # colour augmentation (color_aug): each step's probability and range, applied in this order
+    aug_brightness_p: float = 0.8  # image * U(1 - aug_brightness, 1 + aug_brightness)
+    aug_brightness: float = 0.4
+    aug_contrast_p: float = 0.8  # (image - mean) * U(1 -/+ aug_contrast) + mean
+    aug_contrast: float = 0.4
+    aug_saturation_p: float = 0.5  # grey + (image - grey) * U(1 -/+ aug_saturation)
+    aug_saturation: float = 1.0
+    aug_gain_p: float = 0.5  # per-channel gains U(1 -/+ aug_gain) (white balance)
+    aug_gain: float = 0.1
+    aug_blur_p: float = 0.3  # Gaussian blur, sigma U(aug_blur_sigma_min, aug_blur_sigma_max) px
+    aug_blur_sigma_min: float = 0.3
+    aug_blur_sigma_max: float = 1.2
+    aug_noise_p: float = 0.5  # Gaussian noise, std U(0, aug_noise_std)
+    aug_noise_std: float = 0.04
 
 
 @dataclass

@@ -83,24 +83,30 @@ def _box_in_base(center: np.ndarray, side: float, base_center: np.ndarray, base_
 # Augmentation (numpy, float32 HWC in [0, 1])
 
 
-def color_augment(img: np.ndarray, rng: np.random.Generator) -> np.ndarray:
-    """Brightness, contrast, saturation, channel gains, blur, noise; (H, W, 3) float32 [0, 1]."""
+def color_augment(img: np.ndarray, rng: np.random.Generator, d=None) -> np.ndarray:
+    """Brightness, contrast, saturation, channel gains, blur, noise; (H, W, 3) float32 [0, 1].
+
+    ``d``: a ``DataConfig`` (its ``aug_*`` probabilities and ranges; None: the defaults)."""
     import cv2
 
-    if rng.random() < 0.8:
-        img = img * np.float32(rng.uniform(0.6, 1.4))
-    if rng.random() < 0.8:
+    from symnet.config import DataConfig
+
+    d = DataConfig() if d is None else d
+    if rng.random() < d.aug_brightness_p:
+        img = img * np.float32(rng.uniform(1.0 - d.aug_brightness, 1.0 + d.aug_brightness))
+    if rng.random() < d.aug_contrast_p:
         m = img.mean()
-        img = (img - m) * np.float32(rng.uniform(0.6, 1.4)) + m
-    if rng.random() < 0.5:
+        img = (img - m) * np.float32(rng.uniform(1.0 - d.aug_contrast, 1.0 + d.aug_contrast)) + m
+    if rng.random() < d.aug_saturation_p:
         grey = img.mean(axis=2, keepdims=True)
-        img = grey + (img - grey) * np.float32(rng.uniform(0.0, 2.0))
-    if rng.random() < 0.5:
-        img = img * rng.uniform(0.9, 1.1, size=3).astype(np.float32)
-    if rng.random() < 0.3:
-        img = cv2.GaussianBlur(np.ascontiguousarray(img, dtype=np.float32), (0, 0), float(rng.uniform(0.3, 1.2)))
-    if rng.random() < 0.5:
-        img = img + rng.standard_normal(img.shape, dtype=np.float32) * np.float32(rng.uniform(0.0, 0.04))
+        img = grey + (img - grey) * np.float32(rng.uniform(1.0 - d.aug_saturation, 1.0 + d.aug_saturation))
+    if rng.random() < d.aug_gain_p:
+        img = img * rng.uniform(1.0 - d.aug_gain, 1.0 + d.aug_gain, size=3).astype(np.float32)
+    if rng.random() < d.aug_blur_p:
+        sigma = float(rng.uniform(d.aug_blur_sigma_min, d.aug_blur_sigma_max))
+        img = cv2.GaussianBlur(np.ascontiguousarray(img, dtype=np.float32), (0, 0), sigma)
+    if rng.random() < d.aug_noise_p:
+        img = img + rng.standard_normal(img.shape, dtype=np.float32) * np.float32(rng.uniform(0.0, d.aug_noise_std))
     return np.clip(img, 0.0, 1.0).astype(np.float32, copy=False)
 
 
@@ -288,7 +294,7 @@ class TrainDataset(torch.utils.data.Dataset):
 
     def _init_process_state(self) -> None:
         self._renderer = None
-        self._images = _LRU(int(os.environ.get("SYMNET_IMAGE_CACHE_MB", "256")) << 20)
+        self._images = _LRU(int(self.cfg.data.image_cache_mb) << 20)
         self._markers: OrderedDict = OrderedDict()
         self._occluders = None
 
@@ -521,7 +527,7 @@ class TrainDataset(torch.utils.data.Dataset):
                                    interpolation=cv2.INTER_AREA) > 0.5
             visib = visib & ~cover_out
         if d.color_aug:
-            img = color_augment(img, rng)
+            img = color_augment(img, rng, d)
         return self._sample(row, img, labels, visib, R, t, center, side)
 
     def _sample(self, row, img, labels: _Labels, visib, R, t, center, side) -> dict:
