@@ -622,6 +622,9 @@ def _resolve_config(config: str | os.PathLike | Config | None, overrides: list[s
             from symnet.config import apply_overrides
 
             return apply_overrides(config, overrides)
+        from symnet.config import validate_config
+
+        validate_config(config, "config")  # a Config built in Python gets the same checks as a file
         return config
     return load_config(config, overrides)
 
