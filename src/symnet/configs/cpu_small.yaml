@@ -7,7 +7,7 @@
 # bits (`symnet encode --bits 8` or more; the first 8 bits are the coarsest ones).
 # Loss, LR, batch and conditioning below: the issue-9 experiments (BENCHMARKS.md "Learning"),
 # BCE + lr 3e-3 + batch 16 + FiLM embedding beat L1 + 1e-3 + batch 32 + channels on every
-# validation figure at equal samples (one training seed, two test sets).
+# validation figure at equal samples (two training seeds, two test sets).
 model:
   backbone: resnet18
   backbone_layers: 3
