@@ -128,7 +128,12 @@ def ransac_iterations(inliers: int, n: int, max_iters: int = 150, sample: int = 
 def main(argv: list[str] | None = None) -> int:
     from symnet import geometry
     from symnet.config import load_config
-    from symnet.infer import code_lookup, correspondences_from_maps, solve_epnp_ransac
+    from symnet.infer import (
+        code_lookup,
+        correspondences_from_maps,
+        decode_code_bits,
+        solve_epnp_ransac,
+    )
     from symnet.model import build_model
 
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
@@ -212,8 +217,7 @@ def main(argv: list[str] | None = None) -> int:
     bits = np.where(codes[:, None] >= 0, bits, 0)
     if rates is not None:
         bits = np.where(codes[:, None] >= 0, corrupt_bits(bits, rates, rng), 0)
-        weights = (1 << np.arange(m.bits - 1, -1, -1))[None, :, None, None]
-        codes = np.where(codes >= 0, (bits * weights).sum(axis=1), -1)
+        codes = np.where(codes >= 0, decode_code_bits(bits), -1)
     logit = lambda x: (x.astype(np.float32) * 2.0 - 1.0) * 8.0  # noqa: E731  confident maps
     dense = np.concatenate([logit(masks[:, None]), logit(codes[:, None] >= 0), logit(bits)], axis=1)
     dense_t = torch.as_tensor(dense, device=dev)

@@ -418,13 +418,21 @@ class TimeBudgetHook(Hook):
             state.stop = f"stopped on train.max_minutes={state.cfg.train.max_minutes} at step {state.step}/{state.total}"
 
 
-def batch_bit_errors(code_logits: torch.Tensor, code_bits: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
-    """(d,) fraction of wrong bits inside ``mask``, pooled over the batch.
+def bit_error_counts(code_logits: torch.Tensor, code_bits: torch.Tensor, mask: torch.Tensor
+                     ) -> tuple[torch.Tensor, torch.Tensor]:
+    """((d,) number of wrong bits inside ``mask``, () number of mask pixels), over the batch.
 
     code_logits, code_bits (B,d,H,W); mask (B,H,W) or (B,1,H,W) in {0,1}."""
     m = mask.reshape(mask.shape[0], 1, *mask.shape[-2:]).float()
     wrong = ((code_logits > 0).float() != code_bits.float()).float() * m
-    return wrong.sum(dim=(0, 2, 3)) / m.sum().clamp_min(1.0)
+    return wrong.sum(dim=(0, 2, 3)), m.sum()
+
+
+def batch_bit_errors(code_logits: torch.Tensor, code_bits: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
+    """(d,) fraction of wrong bits inside ``mask``, pooled over the batch (shapes as
+    :func:`bit_error_counts`)."""
+    wrong, n = bit_error_counts(code_logits, code_bits, mask)
+    return wrong / n.clamp_min(1.0)
 
 
 def mask_iou(logits: torch.Tensor, target: torch.Tensor) -> torch.Tensor:
@@ -535,49 +543,42 @@ def validate(model: SymNet, crops: list[dict], objects: dict, obj_ids: list[int]
     :mod:`symnet.eval`), plus ``adds_recall_<type>`` per symmetry type present.
     """
     from symnet.eval import add, adi
+    from symnet.geometry import rotation_angle_deg
 
     was_training = model.training
     model.eval()
     ious_a, ious_v, rot_err, ok, types = [], [], [], [], []
-    wrong, wrong_v = None, None
-    n_in, n_in_v = 0.0, 0.0
+    counts = {"amodal": [0.0, 0.0], "visib": [0.0, 0.0]}  # mask -> [wrong bits (d,), mask pixels]
+    sym_R = {o: objects[o].sym_transforms(math.radians(1.0))[0] for o in obj_ids}
     with torch.no_grad():
         for i in range(0, len(crops), batch_size):
             b = _to_device(torch.utils.data.default_collate(crops[i:i + batch_size]), torch.device(device))
             out = model(b["image"], b["obj_index"], b["box_center"], b["box_size"], b["K"])
             ious_a.append(mask_iou(out["mask_amodal_logits"], b["mask_amodal"]).cpu())
             ious_v.append(mask_iou(out["mask_visib_logits"], b["mask_visib"]).cpu())
-            bad = ((out["code_logits"] > 0).float() != b["code_bits"]).float()
-            m, mv = b["mask_amodal"][:, None].float(), b["mask_visib"][:, None].float()
-            w, wv = (bad * m).sum(dim=(0, 2, 3)).cpu(), (bad * mv).sum(dim=(0, 2, 3)).cpu()
-            wrong, wrong_v = (w, wv) if wrong is None else (wrong + w, wrong_v + wv)
-            n_in, n_in_v = n_in + float(m.sum()), n_in_v + float(mv.sum())
+            for name in counts:
+                w, n = bit_error_counts(out["code_logits"], b["code_bits"], b[f"mask_{name}"])
+                counts[name] = [counts[name][0] + w.cpu(), counts[name][1] + float(n)]
             R_p, t_p = out["R"].double().cpu().numpy(), out["t_mm"].double().cpu().numpy()
             for j in range(len(R_p)):
-                obj = objects[obj_ids[int(b["obj_index"][j])]]
+                oid = obj_ids[int(b["obj_index"][j])]
+                obj = objects[oid]
                 R_g, t_g = b["R"][j].double().cpu().numpy(), b["t_mm"][j].double().cpu().numpy()
-                sym_R, _ = obj.sym_transforms(math.radians(1.0))
-                rot_err.append(float(np.min(_angles_deg(R_p[j], R_g @ sym_R))))
+                rot_err.append(float(np.min(rotation_angle_deg(R_p[j][None], R_g @ sym_R[oid]))))
                 sym = obj.symmetry_type != "none"
                 e = (adi if sym else add)(R_p[j], t_p[j], R_g, t_g, obj.vertices)
                 ok.append(e < 0.1 * obj.diameter)
                 types.append(obj.symmetry_type)
     model.train(was_training)
     res = {"amodal_iou": float(torch.cat(ious_a).mean()), "visib_iou": float(torch.cat(ious_v).mean()),
-           **{f"bit_err_{k + 1}": float(v) / max(n_in, 1.0) for k, v in enumerate(wrong.tolist())},
-           **{f"bit_err_{k + 1}_visib": float(v) / max(n_in_v, 1.0) for k, v in enumerate(wrong_v.tolist())},
+           **{f"bit_err_{k + 1}{sfx}": float(v) / max(counts[name][1], 1.0)
+              for name, sfx in (("amodal", ""), ("visib", "_visib")) for k, v in enumerate(counts[name][0].tolist())},
            "rot_err_med_deg": float(np.median(rot_err)), "adds_recall": float(np.mean(ok))}
     ok_a, types_a = np.asarray(ok), np.asarray(types)
     for t in ("none", "discrete", "continuous"):
         if (types_a == t).any():
             res[f"adds_recall_{t}"] = float(ok_a[types_a == t].mean())
     return res
-
-
-def _angles_deg(R: np.ndarray, Rs: np.ndarray) -> np.ndarray:
-    """Angles (deg) between R (3,3) and each of Rs (K,3,3)."""
-    tr = np.einsum("ij,kij->k", R, Rs)
-    return np.degrees(np.arccos(np.clip((tr - 1.0) / 2.0, -1.0, 1.0)))
 
 
 def find_resume_checkpoint(ckpt_dir: str | os.PathLike) -> tuple[Path, dict[str, Any]] | None:
@@ -679,18 +680,21 @@ def default_hooks(cfg: Config, run_dir: Path, val_crops: list | None = None, dat
 
 
 def fit(data, cfg: Config, out_dir: str | os.PathLike, resume: bool = False, *,
-        val_crops: list | None = None, hooks: list[Hook] | None = None) -> FitResult:
+        val_crops: list | None = None, hooks: list[Hook] | None = None,
+        resume_from: tuple[Path, dict[str, Any]] | None = None) -> FitResult:
     """Train on ``data`` (a ``symnet.data.TrainData``-like object: ``.dataset``, ``.obj_ids``,
     ``.objects``, ``.code_dir``, optional ``.scheme`` / ``.bits``) into ``out_dir``.
 
     ``resume``: continue from the newest readable checkpoint of ``out_dir/checkpoints`` (the
     caller passes the config it holds; :func:`train` does). ``val_crops``: fixed validation
     samples (:func:`symnet.data.build_val_crops`), evaluated every ``train.val_every`` steps.
-    ``hooks``: extra :class:`Hook` objects, run after the default ones.
+    ``hooks``: extra :class:`Hook` objects, run after the default ones. ``resume_from``: the
+    ``(path, checkpoint)`` that :func:`find_resume_checkpoint` already returned (read once).
     """
     dinfo, device = _init_distributed(cfg.train.device)
     run_dir = Path(out_dir)
-    found = find_resume_checkpoint(run_dir / "checkpoints") if resume else None
+    found = resume_from if resume_from is not None else (
+        find_resume_checkpoint(run_dir / "checkpoints") if resume else None)
     ckpt = found[1] if found else None
     if dinfo.main:
         run_dir.mkdir(parents=True, exist_ok=True)
@@ -831,7 +835,7 @@ def train(dataset_dir: str | os.PathLike, config: str | os.PathLike | Config | N
     val = None
     if cfg.train.val_every > 0 and main:
         val = build_val_crops(dataset_dir, cfg, progress=main)
-    res = fit(data, cfg, out, resume=resume, val_crops=val)
+    res = fit(data, cfg, out, resume=resume, val_crops=val, resume_from=found)
     if dist.is_initialized():
         dist.destroy_process_group()
     return res.run_dir
