@@ -4,8 +4,8 @@ and the allowed values; nothing falls back silently."""
 
 from __future__ import annotations
 
-import dataclasses
 import re
+import typing
 
 import pytest
 
@@ -16,12 +16,66 @@ def _allowed_examples(key: str) -> list[str]:
     return [("cuda:1" if v == "cuda:N" else v) for v in C.CHOICES[key]]
 
 
+def _field_hints() -> dict[str, object]:
+    return {f"{sec}.{name}": hint for sec, cls in typing.get_type_hints(C.Config).items()
+            for name, hint in typing.get_type_hints(cls).items()}
+
+
 def test_every_str_field_is_enumerated_or_declared_free_form():
-    """A new str field must be classified (and so validated) before this passes."""
-    str_fields = {f"{sec.name}.{f.name}" for sec in dataclasses.fields(C.Config)
-                  for f in dataclasses.fields(getattr(C.Config(), sec.name)) if str(f.type).startswith("str")}
-    assert str_fields == set(C.CHOICES) | set(C.FREE_FORM_FIELDS)
+    """A new str field must be a Literal (and so validated) or declared free-form before this passes."""
+    hints = _field_hints()
+    str_fields = {k for k, h in hints.items() if h in (str, str | None)}
+    assert str_fields == set(C.FREE_FORM_FIELDS)
     assert not set(C.CHOICES) & set(C.FREE_FORM_FIELDS)
+
+
+def test_choices_are_the_literal_annotations():
+    """One home for the allowed values: CHOICES is read off the Literal annotations."""
+    literal = {k: typing.get_args(h) for k, h in _field_hints().items() if typing.get_origin(h) is typing.Literal}
+    assert C.CHOICES == literal and len(literal) == 12
+
+
+@pytest.mark.parametrize("key", sorted(C.CHOICES))
+def test_a_section_built_in_python_is_checked_too(key):
+    sec, name = key.split(".")
+    cls = type(getattr(C.Config(), sec))
+    allowed = re.escape(", ".join(C.CHOICES[key]))
+    with pytest.raises(ValueError, match=rf"{cls.__name__}: {re.escape(key)}='bogus'.*allowed: {allowed}$"):
+        cls(**{name: "bogus"})
+    assert getattr(cls(**{name: _allowed_examples(key)[-1]}), name) == _allowed_examples(key)[-1]
+
+
+def test_values_are_coerced_from_the_annotations():
+    cfg = C.load_config(None, ["model.bits=12", "model.dilated=yes", "data.obj_ids=1,2", "data.dzi_scale=1",
+                               "train.max_minutes=null", "data.code_dir=7", "train.precision=bf16"])
+    assert cfg.model.bits == 12 and cfg.model.dilated is True and cfg.data.obj_ids == [1, 2]
+    assert cfg.data.dzi_scale == 1.0 and isinstance(cfg.data.dzi_scale, float)
+    assert cfg.train.max_minutes is None and cfg.data.code_dir == "7" and cfg.train.precision == "bf16"
+    for bad, msg in (("model.bits=8.0", "model.bits: expected an integer, got 8.0"),
+                     ("model.bits=true", "model.bits: expected an integer"),
+                     ("model.dilated=maybe", "model.dilated: expected true/false"),
+                     ("data.obj_ids=[a]", "data.obj_ids: expected a list of integers"),
+                     ("data.dzi_scale=abc", "data.dzi_scale: expected a number"),
+                     ("model.bits=", r"model.bits: null is not allowed \(expected int\)"),
+                     ("train.precision=", r"train.precision: null is not allowed \(expected one of fp32, bf16, fp16\)")):
+        with pytest.raises(ValueError, match=msg):
+            C.load_config(None, [bad])
+
+
+def test_modules_trust_the_config_and_take_every_allowed_value():
+    """train's optimiser and schedule accept exactly the Literal values (no case folding, no
+    fallback); lr_lambda_factory, which takes a plain str, raises with config's message."""
+    import torch
+
+    from symnet.train import _optimizer, lr_lambda_factory
+
+    params = [torch.nn.Parameter(torch.zeros(1))]
+    kinds = {v: type(_optimizer(C.replace(C.Config(), optim={"optimizer": v}), params)).__name__
+             for v in C.CHOICES["optim.optimizer"]}
+    assert kinds == {"adamw": "AdamW", "adam": "Adam", "sgd": "SGD"}
+    assert lr_lambda_factory(0, 10, "constant")(5) == 1.0 and lr_lambda_factory(0, 10, "cosine")(10) == 0.0
+    with pytest.raises(ValueError, match="optim.schedule='linear'.*allowed: cosine, constant"):
+        lr_lambda_factory(0, 10, "linear")
 
 
 @pytest.mark.parametrize("key", sorted(C.CHOICES))

@@ -3,21 +3,37 @@
 A config file has the sections ``model``, ``data``, ``loss``, ``optim``, ``train``; every field
 has a default here. ``key=value`` overrides use dotted names (``optim.lr=3e-4``). The full
 resolved config is written into every run folder and every checkpoint.
+
+Enumerated fields are typed ``Literal[...]``: those annotations are the one list of allowed
+values (:data:`CHOICES`), checked by :func:`check_choice` whenever a config is built (file,
+overrides, checkpoint, :func:`replace`, a section dataclass made in Python), so the modules that
+read them trust the value. Types of values from YAML or overrides are coerced from the resolved
+annotations (``typing.get_type_hints``).
 """
 
 from __future__ import annotations
 
 import dataclasses
-from dataclasses import asdict, dataclass, field, fields
+import functools
+import types
+from dataclasses import asdict, dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import Any, Literal, Union, get_args, get_origin, get_type_hints
 
 import yaml
 
 
+class _Section:
+    """Base of the section dataclasses: a section built in Python (``ModelConfig(backbone=...)``)
+    has its enumerated fields checked like a file's, so code reading them may trust them."""
+
+    def __post_init__(self) -> None:
+        check_section(self, type(self).__name__)
+
+
 @dataclass
-class ModelConfig:
-    backbone: str = "resnet34"  # resnet18 | resnet34 | resnet50
+class ModelConfig(_Section):
+    backbone: Literal["resnet18", "resnet34", "resnet50"] = "resnet34"
     backbone_layers: int = 4  # keep layer1..layerN (3 truncates after layer3: faster on CPU)
     dilated: bool = False  # stride-8 dilated variant (ZebraPose)
     pretrained_path: str | None = None  # local torchvision state_dict file; never downloaded
@@ -25,7 +41,7 @@ class ModelConfig:
     output_size: int = 128
     decoder_channels: int = 128
     bits: int = 16
-    obj_conditioning: str = "channels"  # channels (object-specific output channels) | embedding
+    obj_conditioning: Literal["channels", "embedding"] = "channels"  # channels: object-specific output channels
     cpr_channels: int = 128
     cpr_fc: int = 256
     cpr_coords: bool = True  # add 2D pixel coordinates to the CPR input
@@ -35,8 +51,8 @@ class ModelConfig:
 
 
 @dataclass
-class DataConfig:
-    scheme: str = "symcode"  # symcode | zebrapose
+class DataConfig(_Section):
+    scheme: Literal["symcode", "zebrapose"] = "symcode"
     code_dir: str | None = None  # default DATASET_DIR/<scheme>
     split: str = "train_pbr"
     obj_ids: list[int] | None = None  # default: every object with a code table
@@ -49,9 +65,9 @@ class DataConfig:
     background_aug: bool = False  # replace background (for non-PBR real images)
     sym_aware_labels: bool = False  # ZebraPoseSAT: map GT to the symmetric pose closest to canonical
     num_workers: int = 0
-    label_source: str = "auto"  # auto (cache if present, else render) | cache | render
+    label_source: Literal["auto", "cache", "render"] = "auto"  # auto: the cache if present, else render
     pre_render: int = 0  # >0: pre-render this many samples into memory before training (CPU)
-    label_mode: str = "canonical"  # canonical (codes of canonicalised surface points) | vertex (largest barycentric weight)
+    label_mode: Literal["canonical", "vertex"] = "canonical"  # canonical: codes of canonicalised surface points; vertex: largest barycentric weight
     image_cache_mb: int = 256  # decoded training images kept per process (not pre-rendered)
     # colour augmentation (color_aug): each step's probability and range, applied in this order
     aug_brightness_p: float = 0.8  # image * U(1 - aug_brightness, 1 + aug_brightness)
@@ -70,12 +86,12 @@ class DataConfig:
 
 
 @dataclass
-class LossConfig:
+class LossConfig(_Section):
     # Defaults: the paper's Loss = L_masks + L_code + L_params + L_ADD-S, all weights 1
     mask_weight: float = 1.0
     code_weight: float = 1.0
-    code_loss: str = "l1"  # l1 (paper) | bce
-    code_mask: str = "amodal"  # amodal | visible | predicted
+    code_loss: Literal["l1", "bce"] = "l1"  # l1: the paper
+    code_mask: Literal["amodal", "visible", "predicted"] = "amodal"
     bit_weighting: bool = False  # ZebraPose hierarchical per-bit weighting
     bit_weight_sigma: float = 0.5  # sigma of the ZebraPose weights exp(sigma * min(H, 0.5 - H))
     rot_weight: float = 1.0
@@ -89,27 +105,28 @@ class LossConfig:
 
 
 @dataclass
-class OptimConfig:
-    optimizer: str = "adamw"  # adamw | adam | sgd
+class OptimConfig(_Section):
+    optimizer: Literal["adamw", "adam", "sgd"] = "adamw"
     lr: float = 1e-4
     weight_decay: float = 0.0
     warmup_steps: int = 100
-    schedule: str = "cosine"  # cosine | constant
+    schedule: Literal["cosine", "constant"] = "cosine"
     grad_clip: float = 10.0
 
 
 @dataclass
-class TrainRunConfig:
+class TrainRunConfig(_Section):
     batch_size: int = 32  # per process
     max_steps: int = 1000
     max_minutes: float | None = None  # stop on wall time (the demo); the step count still defines the schedule
     log_every: int = 20
     ckpt_every: int = 500
     seed: int = 0
-    precision: str = "fp32"  # fp32 | bf16 | fp16 (CUDA)
+    precision: Literal["fp32", "bf16", "fp16"] = "fp32"  # bf16, fp16: CUDA
     compile: bool = False  # torch.compile on CUDA
-    device: str = "auto"  # auto (CUDA when available) | cpu | cuda | cuda:N
-    metrics: str = "csv"  # csv | tensorboard
+    # auto: CUDA when available; "cuda:N" stands for any cuda:<device index> (check_choice)
+    device: Literal["auto", "cpu", "cuda", "cuda:N"] = "auto"
+    metrics: Literal["csv", "tensorboard"] = "csv"
     val_every: int = 0  # >0: validate on fixed crops of val_split every this many steps (and at the end)
     val_split: str = "test"  # split of the dataset whose GT boxes give the validation crops
     val_crops: int = 256  # number of validation crops (a seeded draw of the split's instances)
@@ -130,46 +147,53 @@ class Config:
         return yaml.safe_dump(self.to_dict(), sort_keys=False)
 
 
-_SECTIONS = {f.name: f.type for f in fields(Config)}
+_SECTIONS: dict[str, type] = get_type_hints(Config)  # section name -> its dataclass
+_hints = functools.cache(get_type_hints)  # field name -> resolved annotation, per section class
+_SECTION_NAMES = {cls: name for name, cls in _SECTIONS.items()}
+_NONE = type(None)
 
 
-def _section_class(name: str):
-    return {"model": ModelConfig, "data": DataConfig, "loss": LossConfig,
-            "optim": OptimConfig, "train": TrainRunConfig}[name]
+def _describe(hint: Any) -> str:
+    if get_origin(hint) is Literal:
+        return "one of " + ", ".join(map(str, get_args(hint)))
+    return getattr(hint, "__name__", None) or str(hint)
 
 
-def _coerce(where: str, value: Any, default: Any, annotation: str) -> Any:
-    ann = str(annotation)
-    if value is None:
-        if "None" in ann:
+def _coerce(where: str, value: Any, hint: Any) -> Any:
+    """``value`` (YAML scalar, list or override string) as the type ``hint`` of its field (the
+    resolved annotation: bool, int, float, str, list[int], a Literal of str, ``X | None``)."""
+    if get_origin(hint) in (Union, types.UnionType):
+        if value is None and _NONE in get_args(hint):
             return None
-        raise ValueError(f"{where}: null is not allowed (expected {ann})")
-    if ann.startswith("bool"):
+        (hint,) = [a for a in get_args(hint) if a is not _NONE]  # every Optional field is X | None
+    if value is None:
+        raise ValueError(f"{where}: null is not allowed (expected {_describe(hint)})")
+    if hint is bool:
         if isinstance(value, bool):
             return value
         if isinstance(value, str) and value.lower() in ("true", "false", "1", "0", "yes", "no"):
             return value.lower() in ("true", "1", "yes")
         raise ValueError(f"{where}: expected true/false, got {value!r}")
-    if ann.startswith("int"):
+    if hint is int:
         if isinstance(value, bool) or not isinstance(value, (int, str)):
             raise ValueError(f"{where}: expected an integer, got {value!r}")
         try:
             return int(value)
         except ValueError:
             raise ValueError(f"{where}: expected an integer, got {value!r}") from None
-    if ann.startswith("float"):
+    if hint is float:
         try:
             return float(value)
         except (TypeError, ValueError):
             raise ValueError(f"{where}: expected a number, got {value!r}") from None
-    if ann.startswith("list[int]"):
+    if get_origin(hint) is list and get_args(hint) == (int,):
         if isinstance(value, str):
             value = [v for v in value.replace("[", "").replace("]", "").split(",") if v.strip()]
         try:
             return [int(v) for v in value]
         except (TypeError, ValueError):
             raise ValueError(f"{where}: expected a list of integers, got {value!r}") from None
-    if ann.startswith("str"):
+    if hint is str or get_origin(hint) is Literal:  # a Literal's values are checked by check_choice
         return str(value)
     return value
 
@@ -189,38 +213,32 @@ def config_from_dict(d: dict[str, Any], source: str = "config") -> Config:
         if not isinstance(values, dict):
             raise ValueError(f"{source}: section {sec!r} must be a mapping")
         obj = getattr(cfg, sec)
-        known = {f.name: f for f in fields(obj)}
+        hints = _hints(type(obj))
         for k, v in values.items():
-            if k not in known:
-                raise ValueError(f"{source}: unknown key {sec}.{k} (known: {', '.join(sorted(known))})")
-            setattr(obj, k, _coerce(f"{source}: {sec}.{k}", v, getattr(obj, k), known[k].type))
+            if k not in hints:
+                raise ValueError(f"{source}: unknown key {sec}.{k} (known: {', '.join(sorted(hints))})")
+            setattr(obj, k, _coerce(f"{source}: {sec}.{k}", v, hints[k]))
     validate_config(cfg, source)
     return cfg
 
 
-# Every enumerated option and its allowed values, checked here in one place whenever a config
-# is built (file, overrides, checkpoint, replace()): code that reads one of these fields may
-# rely on the value being one of these. (A new str field goes here or in FREE_FORM_FIELDS;
-# tests/test_config.py fails until it does.)
+# Every enumerated option and its allowed values: the Literal annotations above are their one
+# home, this table is read off them, and check_choice is the one check (run whenever a config is
+# built: file, overrides, checkpoint, replace(), a section dataclass made in Python), so code that
+# reads one of these fields may rely on the value being one of these. A plain str field must be
+# listed in FREE_FORM_FIELDS (tests/test_config.py fails until it is).
 CHOICES: dict[str, tuple[str, ...]] = {
-    "model.backbone": ("resnet18", "resnet34", "resnet50"),
-    "model.obj_conditioning": ("channels", "embedding"),
-    "data.scheme": ("symcode", "zebrapose"),
-    "data.label_source": ("auto", "cache", "render"),
-    "data.label_mode": ("canonical", "vertex"),
-    "loss.code_loss": ("l1", "bce"),
-    "loss.code_mask": ("amodal", "visible", "predicted"),
-    "optim.optimizer": ("adamw", "adam", "sgd"),
-    "optim.schedule": ("cosine", "constant"),
-    "train.precision": ("fp32", "bf16", "fp16"),
-    "train.metrics": ("csv", "tensorboard"),
-    "train.device": ("auto", "cpu", "cuda", "cuda:N"),  # cuda:N: N a device index
+    f"{sec}.{name}": get_args(hint)
+    for sec, cls in _SECTIONS.items() for name, hint in _hints(cls).items()
+    if get_origin(hint) is Literal
 }
 # str fields that take any value (paths, split names)
 FREE_FORM_FIELDS = ("model.pretrained_path", "data.code_dir", "data.split", "train.val_split")
 
 
-def _check_choice(source: str, key: str, value: Any) -> None:
+def check_choice(key: str, value: Any, source: str = "config") -> None:
+    """Raise ValueError naming ``source``, ``key`` (``section.field`` of :data:`CHOICES`), the
+    value and the allowed values unless ``value`` is one of them ("cuda:N": any cuda:<digits>)."""
     allowed = CHOICES[key]
     ok = value in allowed
     if not ok and "cuda:N" in allowed and isinstance(value, str) and value.startswith("cuda:"):
@@ -229,10 +247,17 @@ def _check_choice(source: str, key: str, value: Any) -> None:
         raise ValueError(f"{source}: {key}={value!r} is not an allowed value; allowed: {', '.join(allowed)}")
 
 
+def check_section(section: Any, source: str = "config") -> None:
+    """:func:`check_choice` of every enumerated field of one section dataclass."""
+    sec = _SECTION_NAMES[type(section)]
+    for name, hint in _hints(type(section)).items():
+        if get_origin(hint) is Literal:
+            check_choice(f"{sec}.{name}", getattr(section, name), source)
+
+
 def validate_config(cfg: Config, source: str = "config") -> None:
-    for key in CHOICES:
-        sec, name = key.split(".")
-        _check_choice(source, key, getattr(getattr(cfg, sec), name))
+    for sec in _SECTIONS:
+        check_section(getattr(cfg, sec), source)
     m = cfg.model
     if not 1 <= m.bits <= 20:
         raise ValueError(f"{source}: model.bits must be between 1 and 20, got {m.bits}")
@@ -294,4 +319,5 @@ def replace(cfg: Config, **sections: dict) -> Config:
 
 
 __all__ = ["Config", "ModelConfig", "DataConfig", "LossConfig", "OptimConfig", "TrainRunConfig",
-           "load_config", "apply_overrides", "config_from_dict", "replace", "dataclasses"]
+           "load_config", "apply_overrides", "config_from_dict", "replace", "validate_config", "check_choice",
+           "check_section", "CHOICES", "FREE_FORM_FIELDS", "dataclasses"]

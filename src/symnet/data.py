@@ -625,11 +625,7 @@ def build_train_data(dataset_dir: str | os.PathLike, cfg: Config, *, progress: b
     ``symnet encode``) and ValueError for unusable settings.
     """
     root = Path(dataset_dir)
-    d = cfg.data
-    if d.label_source not in ("auto", "cache", "render"):
-        raise ValueError(f"data.label_source must be auto, cache or render, got {d.label_source!r}")
-    if d.label_mode not in lbl.LABEL_MODES:
-        raise ValueError(f"data.label_mode must be one of {', '.join(lbl.LABEL_MODES)}, got {d.label_mode!r}")
+    d = cfg.data  # its enumerated fields (label_source, label_mode, scheme) were checked by symnet.config
     code_dir = Path(d.code_dir) if d.code_dir else lbl.default_code_dir(root, d.scheme)
     tables = lbl.load_code_tables(code_dir, d.obj_ids, dataset_dir=root, scheme=d.scheme)
     obj_ids = sorted(tables)

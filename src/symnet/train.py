@@ -44,7 +44,7 @@ import torch
 import torch.distributed as dist
 
 from symnet.bop import atomic_write, atomic_write_bytes
-from symnet.config import Config, config_from_dict, load_config
+from symnet.config import Config, check_choice, config_from_dict, load_config
 from symnet.model import SymNet, build_model
 from symnet.model.losses import build_loss
 
@@ -226,7 +226,9 @@ def _init_distributed(device_pref: str) -> tuple[DistInfo, torch.device]:
 
 def lr_lambda_factory(warmup: int, total: int, schedule: str):
     """LR factor for step s: linear warm-up over ``warmup`` steps, then cosine to 0 at ``total``
-    (or constant)."""
+    (``schedule='cosine'``) or constant; another ``schedule`` raises ValueError (config's check)."""
+    check_choice("optim.schedule", schedule, "lr_lambda_factory")  # a plain str, not a validated config
+
     def f(step: int) -> float:
         if warmup > 0 and step < warmup:
             return (step + 1) / warmup
@@ -238,15 +240,11 @@ def lr_lambda_factory(warmup: int, total: int, schedule: str):
 
 
 def _optimizer(cfg: Config, params) -> torch.optim.Optimizer:
-    o = cfg.optim
-    name = o.optimizer.lower()
-    if name == "adamw":
-        return torch.optim.AdamW(params, lr=o.lr, weight_decay=o.weight_decay)
-    if name == "adam":
-        return torch.optim.Adam(params, lr=o.lr, weight_decay=o.weight_decay)
-    if name == "sgd":
+    o = cfg.optim  # o.optimizer is one of config's Literal values: the config checked it when built
+    if o.optimizer == "sgd":
         return torch.optim.SGD(params, lr=o.lr, momentum=0.9, weight_decay=o.weight_decay)
-    raise ValueError(f"optim.optimizer must be adamw, adam or sgd, got {o.optimizer!r}")
+    cls = {"adamw": torch.optim.AdamW, "adam": torch.optim.Adam}[o.optimizer]
+    return cls(params, lr=o.lr, weight_decay=o.weight_decay)
 
 
 def _to_device(batch: dict, device: torch.device) -> dict:

@@ -274,8 +274,6 @@ class SymNet(nn.Module):
         if cfg.input_size % cfg.output_size:
             raise ValueError(f"model.input_size ({cfg.input_size}) must be a multiple of "
                              f"model.output_size ({cfg.output_size})")
-        if cfg.obj_conditioning not in ("channels", "embedding"):
-            raise ValueError(f"model.obj_conditioning must be channels or embedding, got {cfg.obj_conditioning!r}")
         self.cfg = cfg
         self.obj_ids = [int(i) for i in obj_ids]
         self.n_objects = len(self.obj_ids)
