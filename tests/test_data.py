@@ -124,6 +124,44 @@ def test_cache_and_render_give_the_same_labels(synth_ds, tmp_path):
         assert (a["mask_amodal"] == b["mask_amodal"]).float().mean() > 0.95
 
 
+def test_the_three_label_sources_agree_on_the_same_box(synth_ds, tmp_path):
+    """Render, cache and pre-rendered crops (from the cache) for the same rows and boxes: image
+    crops equal (render, cache) or close (pre-rendered: resampled twice), labels within the
+    tolerance of the cache-vs-render test above (nearest image pixel centre vs the crop's own)."""
+    from symnet.data import CacheSource, PreRenderedSource, RenderSource
+
+    root = tmp_path / "ds"
+    shutil.copytree(synth_ds, root)
+    lbl.cache_labels(root, "train_pbr", progress=False)
+    render = build_train_data(root, _cfg(label_source="render"), progress=False).dataset
+    cache = build_train_data(root, _cfg(label_source="cache"), progress=False).dataset
+    pre = build_train_data(root, _cfg(label_source="cache", pre_render=6), progress=False).dataset
+    assert isinstance(render.source, RenderSource) and isinstance(cache.source, CacheSource)
+    assert isinstance(pre.source, PreRenderedSource)
+    for i in range(len(pre)):
+        s, row = pre[i], int(pre.sample_rows[i])
+        center, side = s["box_center"].numpy().astype(np.float64), float(s["box_size"])  # a DZI box
+        R, t = pre.index.R[row], pre.index.t_mm[row]
+        img = {k: d.source.image_crop(row, center, side, S_IN) for k, d in
+               (("render", render), ("cache", cache), ("pre", pre))}
+        assert np.array_equal(img["render"], img["cache"])
+        assert np.abs(img["pre"] - img["render"]).mean() < 0.02
+        ref = render.source.labels(row, center, side, S_OUT, R, t, False)
+        ref_alpha = render.source.visib_alpha(row, center, side, S_IN, None)
+        for other in (cache, pre):
+            lab = other.source.labels(row, center, side, S_OUT, R, t, False)
+            per_bit = (_code_bits(lab.code) == _code_bits(ref.code)).mean(axis=(1, 2))
+            alpha = other.source.visib_alpha(row, center, side, S_IN, None)
+            assert per_bit[0] > 0.95 and per_bit[1] > 0.9
+            assert np.mean(lab.amodal == ref.amodal) > 0.95 and np.mean(lab.visib == ref.visib) > 0.95
+            assert np.abs(alpha - ref_alpha).mean() < 0.05
+
+
+def _code_bits(code: np.ndarray) -> np.ndarray:
+    """(BITS, S, S) bits of a code map, 0 where there is no code (as in a sample's code_bits)."""
+    return np.stack([(code >> (BITS - 1 - k)) & 1 for k in range(BITS)]) * (code >= 0)
+
+
 def test_deterministic_for_a_seed_and_fresh_every_epoch(synth_ds):
     cfg = _cfg(color_aug=True, occlusion_aug=0.5)
     a = build_train_data(synth_ds, cfg, progress=False).dataset
@@ -244,10 +282,10 @@ def test_pre_render_keeps_dzi_and_matches_rendered_labels(synth_ds):
     for i in range(len(ds)):
         s = ds[i]
         centers.add(tuple(s["box_center"].tolist()))
-        row = int(ds._mem_rows[i])
+        row = int(ds.sample_rows[i])
         # the labels resampled from the base crop agree with labels rendered for this very box
-        lab = fresh._render_labels(row, s["box_center"].numpy().astype(np.float64), float(s["box_size"]), S_OUT,
-                                   ds.index.R[row], ds.index.t_mm[row])
+        lab = fresh.source.labels(row, s["box_center"].numpy().astype(np.float64), float(s["box_size"]), S_OUT,
+                                  ds.index.R[row], ds.index.t_mm[row], False)
         assert np.mean((lab.code >= 0) == (s["mask_amodal"].numpy() > 0)) > 0.9
     ds.set_epoch(1)
     assert not torch.equal(ds[0]["box_center"], build_train_data(synth_ds, cfg, progress=False).dataset[0]["box_center"])

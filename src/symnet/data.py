@@ -6,30 +6,36 @@ fraction (``scene_gt_info.json``) is at least ``cfg.data.visib_fract_min``, and 
 :class:`TrainData` whose ``.dataset`` yields the sample dicts of docs/interfaces.md.
 
 Per sample (all randomness from ``np.random.default_rng((seed, epoch, index))``, so a sample
-is a function of the seed, the epoch and its index -- any worker count, any resume):
+is a function of the seed, the epoch and its index -- any worker count, any resume), the recipe
+of ``TrainDataset.__getitem__``: box -> image crop -> labels (both from the dataset's
+:class:`LabelSource`) -> augmentations (:func:`build_augmentations`) -> :func:`make_sample`:
 
 1. Dynamic zoom-in (GDR-Net): a square box around ``bbox_visib`` jittered by
    ``cfg.data.dzi_scale/dzi_shift`` and padded by ``dzi_pad`` (:func:`symnet.geometry.dzi_box`),
    drawn anew for every sample; the image is resampled bilinearly to ``model.input_size``, the
    labels by nearest neighbour to ``model.output_size`` (codes are never interpolated).
-2. Labels (``cfg.data.label_source``): ``cache`` reads ``symnet labels`` PNGs
-   (:mod:`symnet.labels`); ``render`` renders the code map of the instance alone directly at the
-   crop's intrinsics and output size, in the worker process (lazy GL context), with the visible
-   mask from the dataset's ``mask_visib`` or, when absent, from a depth pass of the whole scene;
+2. Labels (``cfg.data.label_source``, one source chosen per dataset): ``cache``
+   (:class:`CacheSource`) reads ``symnet labels`` PNGs (:mod:`symnet.labels`); ``render``
+   (:class:`RenderSource`) renders the code map of the instance alone directly at the crop's
+   intrinsics and output size, in the worker process (lazy GL context), with the visible mask
+   from the dataset's ``mask_visib`` or, when absent, from a depth pass of the whole scene;
    ``auto`` uses the cache for images it holds (same code tables) and renders the others.
 3. ZebraPoseSAT (``cfg.data.sym_aware_labels``): the GT pose is replaced by the symmetric
    equivalent whose *allocentric* rotation is closest to identity (Frobenius norm;
    :func:`symnet.symmetry.closest_symmetric_pose_for_info`) -- allocentric because a crop's
    appearance depends on it -- and the code map is rendered at that pose (the cache holds GT-pose
    labels, so it serves only samples the mapping leaves unchanged).
-4. Background replacement (``background_aug``, for real images): pixels outside the visible mask
-   (soft alpha) are replaced by a procedural background (smooth colour field plus noise) or by a
-   random crop of another image of the split (procedural only in pre-render mode).
-5. Occlusion (``occlusion_aug`` = probability): another instance's visible pixels, cut out with
-   its visible mask, are pasted over the crop at a random place and scale; the visible mask
-   target loses the covered pixels (amodal mask and codes stay: they are amodal targets).
-6. Colour (``color_aug``): brightness, contrast, saturation, per-channel gain (white balance /
-   hue-ish), Gaussian blur, Gaussian noise, each with its own probability, vectorised numpy.
+4. Background replacement (``background_aug``, for real images; :class:`ReplaceBackground`):
+   pixels outside the visible mask (soft alpha) are replaced by a procedural background (smooth
+   colour field plus noise) or by a random crop of another image of the split (procedural only
+   in pre-render mode).
+5. Occlusion (``occlusion_aug`` = probability; :class:`Occlude`): another instance's visible
+   pixels, cut out with its visible mask, are pasted over the crop at a random place and scale;
+   the visible mask target loses the covered pixels (amodal mask and codes stay: they are amodal
+   targets).
+6. Colour (``color_aug``; :class:`ColorJitter` of :class:`RandomApply` steps): brightness,
+   contrast, saturation, per-channel gain (white balance / hue-ish), Gaussian blur, Gaussian
+   noise, each with its own probability and range (``data.aug_*``), vectorised numpy.
 
 Pre-render (``cfg.data.pre_render = N > 0``, for fast CPU training): N instances (a seeded
 draw, repeating the index when it is shorter) are cropped once, with their labels, into memory
@@ -37,8 +43,9 @@ as *base crops* around the visible box large enough to hold every DZI box the ji
 (side ``2 (shift + pad (1 + scale) / 2) max(w, h)``), at about 2.1x the input / output size (never
 above the image's own resolution). Every epoch still draws a fresh DZI box and augmentation,
 resampled from the base crop, so pre-rendering changes where pixels come from, not what varies.
-The dataset's length is then N. Rendering for the pre-render runs in spawned processes, so the
-calling process never holds a GL context (fork DataLoader workers stay safe).
+The dataset's length is then N and its label source a :class:`PreRenderedSource`. Rendering
+for the pre-render runs in spawned processes, so the calling process never holds a GL context
+(fork DataLoader workers stay safe).
 
 DataLoader workers: on-the-fly rendering makes a GL context per worker; use
 ``multiprocessing_context='spawn'`` (or forkserver) whenever the parent process has made one.
@@ -52,15 +59,17 @@ import math
 import multiprocessing as mp
 import os
 from collections import OrderedDict
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import NamedTuple, Protocol
 
 import numpy as np
 import torch
 
 from symnet import bop, geometry
 from symnet import labels as lbl
-from symnet.config import Config, replace
+from symnet.config import Config, DataConfig, replace
 from symnet.geometry import nearest_crop
 
 # --------------------------------------------------------------------------------------
@@ -80,34 +89,89 @@ def _box_in_base(center: np.ndarray, side: float, base_center: np.ndarray, base_
 
 
 # --------------------------------------------------------------------------------------
-# Augmentation (numpy, float32 HWC in [0, 1])
+# Colour augmentation: small image steps (numpy, float32 HWC in [0, 1]) composed from DataConfig
 
 
-def color_augment(img: np.ndarray, rng: np.random.Generator, d=None) -> np.ndarray:
+def brightness(img: np.ndarray, rng: np.random.Generator, r: float) -> np.ndarray:
+    """``img * U(1 - r, 1 + r)``."""
+    return img * np.float32(rng.uniform(1.0 - r, 1.0 + r))
+
+
+def contrast(img: np.ndarray, rng: np.random.Generator, r: float) -> np.ndarray:
+    """``(img - mean) * U(1 - r, 1 + r) + mean`` (mean over all pixels and channels)."""
+    m = img.mean()
+    return (img - m) * np.float32(rng.uniform(1.0 - r, 1.0 + r)) + m
+
+
+def saturation(img: np.ndarray, rng: np.random.Generator, r: float) -> np.ndarray:
+    """``grey + (img - grey) * U(1 - r, 1 + r)`` (grey: the per-pixel channel mean)."""
+    grey = img.mean(axis=2, keepdims=True)
+    return grey + (img - grey) * np.float32(rng.uniform(1.0 - r, 1.0 + r))
+
+
+def channel_gain(img: np.ndarray, rng: np.random.Generator, r: float) -> np.ndarray:
+    """Per-channel gains ``U(1 - r, 1 + r)`` (white balance)."""
+    return img * rng.uniform(1.0 - r, 1.0 + r, size=3).astype(np.float32)
+
+
+def blur(img: np.ndarray, rng: np.random.Generator, sigma_min: float, sigma_max: float) -> np.ndarray:
+    """Gaussian blur, sigma ``U(sigma_min, sigma_max)`` px."""
+    import cv2
+
+    sigma = float(rng.uniform(sigma_min, sigma_max))
+    return cv2.GaussianBlur(np.ascontiguousarray(img, dtype=np.float32), (0, 0), sigma)
+
+
+def noise(img: np.ndarray, rng: np.random.Generator, std_max: float) -> np.ndarray:
+    """Gaussian noise, std ``U(0, std_max)``."""
+    return img + rng.standard_normal(img.shape, dtype=np.float32) * np.float32(rng.uniform(0.0, std_max))
+
+
+@dataclass(frozen=True)
+class RandomApply:
+    """``step(img, rng, *args)`` with probability ``p`` (one ``rng.random()`` draw either way,
+    then the step's own draws). Picklable (module-level steps) for spawned workers."""
+
+    p: float
+    step: Callable[..., np.ndarray]
+    args: tuple = ()
+
+    def __call__(self, img: np.ndarray, rng: np.random.Generator) -> np.ndarray:
+        return self.step(img, rng, *self.args) if rng.random() < self.p else img
+
+
+@dataclass(frozen=True)
+class ColorJitter:
+    """The colour augmentation (``data.color_aug``): its steps in order, then a clip to [0, 1]."""
+
+    steps: tuple[RandomApply, ...]
+
+    @classmethod
+    def from_config(cls, d: DataConfig) -> ColorJitter:
+        """Brightness, contrast, saturation, channel gains, blur, noise: each ``d.aug_*_p`` and range."""
+        return cls((RandomApply(d.aug_brightness_p, brightness, (d.aug_brightness,)),
+                    RandomApply(d.aug_contrast_p, contrast, (d.aug_contrast,)),
+                    RandomApply(d.aug_saturation_p, saturation, (d.aug_saturation,)),
+                    RandomApply(d.aug_gain_p, channel_gain, (d.aug_gain,)),
+                    RandomApply(d.aug_blur_p, blur, (d.aug_blur_sigma_min, d.aug_blur_sigma_max)),
+                    RandomApply(d.aug_noise_p, noise, (d.aug_noise_std,))))
+
+    def apply(self, img: np.ndarray, rng: np.random.Generator) -> np.ndarray:
+        """(H, W, 3) float32 [0, 1] -> the same, augmented."""
+        for step in self.steps:
+            img = step(img, rng)
+        return np.clip(img, 0.0, 1.0).astype(np.float32, copy=False)
+
+    def __call__(self, crop: Crop, rng: np.random.Generator, data: TrainDataset) -> Crop:
+        crop.image = self.apply(crop.image, rng)
+        return crop
+
+
+def color_augment(img: np.ndarray, rng: np.random.Generator, d: DataConfig | None = None) -> np.ndarray:
     """Brightness, contrast, saturation, channel gains, blur, noise; (H, W, 3) float32 [0, 1].
 
     ``d``: a ``DataConfig`` (its ``aug_*`` probabilities and ranges; None: the defaults)."""
-    import cv2
-
-    from symnet.config import DataConfig
-
-    d = DataConfig() if d is None else d
-    if rng.random() < d.aug_brightness_p:
-        img = img * np.float32(rng.uniform(1.0 - d.aug_brightness, 1.0 + d.aug_brightness))
-    if rng.random() < d.aug_contrast_p:
-        m = img.mean()
-        img = (img - m) * np.float32(rng.uniform(1.0 - d.aug_contrast, 1.0 + d.aug_contrast)) + m
-    if rng.random() < d.aug_saturation_p:
-        grey = img.mean(axis=2, keepdims=True)
-        img = grey + (img - grey) * np.float32(rng.uniform(1.0 - d.aug_saturation, 1.0 + d.aug_saturation))
-    if rng.random() < d.aug_gain_p:
-        img = img * rng.uniform(1.0 - d.aug_gain, 1.0 + d.aug_gain, size=3).astype(np.float32)
-    if rng.random() < d.aug_blur_p:
-        sigma = float(rng.uniform(d.aug_blur_sigma_min, d.aug_blur_sigma_max))
-        img = cv2.GaussianBlur(np.ascontiguousarray(img, dtype=np.float32), (0, 0), sigma)
-    if rng.random() < d.aug_noise_p:
-        img = img + rng.standard_normal(img.shape, dtype=np.float32) * np.float32(rng.uniform(0.0, d.aug_noise_std))
-    return np.clip(img, 0.0, 1.0).astype(np.float32, copy=False)
+    return ColorJitter.from_config(DataConfig() if d is None else d).apply(img, rng)
 
 
 def procedural_background(size: int, rng: np.random.Generator) -> np.ndarray:
@@ -231,43 +295,405 @@ def build_index(dataset_dir: Path, split: str, obj_ids: list[int], visib_fract_m
 
 
 # --------------------------------------------------------------------------------------
-# Dataset
-
-
-class _LRU:
-    """A tiny byte-budgeted LRU cache of arrays (decoded images) per process."""
-
-    def __init__(self, max_bytes: int):
-        self.max_bytes = max_bytes
-        self.items: OrderedDict = OrderedDict()
-        self.bytes = 0
-
-    def get(self, key):
-        v = self.items.get(key)
-        if v is not None:
-            self.items.move_to_end(key)
-        return v
-
-    def put(self, key, value) -> None:
-        nb = getattr(value, "nbytes", 0)
-        if nb > self.max_bytes:
-            return
-        self.items[key] = value
-        self.bytes += nb
-        while self.bytes > self.max_bytes:
-            _, old = self.items.popitem(last=False)
-            self.bytes -= getattr(old, "nbytes", 0)
+# Label sources: where a crop's image and labels come from (chosen once per dataset)
 
 
 @dataclass
-class _Labels:
-    code: np.ndarray  # (S, S) int64, -1 = no code
-    amodal: np.ndarray  # (S, S) bool
-    visib: np.ndarray  # (S, S) bool
+class Labels:
+    """Labels of one crop: code (S, S) int64 (-1 = no code), amodal and visib (S, S) bool."""
+
+    code: np.ndarray
+    amodal: np.ndarray
+    visib: np.ndarray
+
+
+def _labels_from_bits(code: np.ndarray, mask: np.ndarray) -> Labels:
+    """Labels from a code crop and a crop of the cache's mask bits (uint8)."""
+    return Labels(code, (mask & lbl.MASK_BIT_AMODAL) > 0, (mask & lbl.MASK_BIT_VISIB) > 0)
+
+
+def _unit_image(crop_u8: np.ndarray) -> np.ndarray:
+    return crop_u8.astype(np.float32) * np.float32(1.0 / 255.0)
+
+
+class LabelSource(Protocol):
+    """Image crops and labels of index rows, for a square box (``center`` (2,) px, ``side`` px)
+    of the full image resampled to ``size`` px. Implementations: :class:`RenderSource`,
+    :class:`CacheSource`, :class:`PreRenderedSource`."""
+
+    reads_images: bool  # the split's full images are read (False: pre-rendered crops only)
+
+    def image_crop(self, row: int, center: np.ndarray, side: float, size: int) -> np.ndarray:
+        """(size, size, 3) float32 [0, 1], bilinear."""
+
+    def labels(self, row: int, center: np.ndarray, side: float, size: int, R: np.ndarray, t: np.ndarray,
+               mapped: bool) -> Labels:
+        """Labels at ``size`` px for pose (R (3, 3), t (3,) mm); ``mapped``: the pose is a
+        ZebraPoseSAT equivalent, not the GT one (a cache of GT-pose labels cannot serve it)."""
+
+    def visib_alpha(self, row: int, center: np.ndarray, side: float, size: int,
+                    labels: Labels | None) -> np.ndarray:
+        """(size, size) float32 soft visible mask at the GT pose, for compositing; ``labels``:
+        this box's labels when at hand (saves a render)."""
+
+
+class _ProcessLocal:
+    """An object whose caches (GL context, decoded images, markers: names in ``_LOCAL``) stay in
+    their process: pickling (to spawned workers) drops them and ``_init_local`` starts them afresh."""
+
+    _LOCAL: tuple[str, ...] = ()
+
+    def _init_local(self) -> None:
+        raise NotImplementedError
+
+    def __getstate__(self) -> dict:
+        return {k: v for k, v in self.__dict__.items() if k not in self._LOCAL}
+
+    def __setstate__(self, d: dict) -> None:
+        self.__dict__.update(d)
+        self._init_local()
+
+
+class _Images(_ProcessLocal):
+    """Decoded RGB images of a split's index rows; a byte-budgeted LRU (``max_bytes``) per process."""
+
+    _LOCAL = ("_lru", "_bytes")
+
+    def __init__(self, ds: bop.BopDataset, split: str, index: _Index, max_bytes: int):
+        self.ds, self.split, self.index, self.max_bytes = ds, split, index, int(max_bytes)
+        self._init_local()
+
+    def _init_local(self) -> None:
+        self._lru: OrderedDict = OrderedDict()
+        self._bytes = 0
+
+    def free(self) -> None:
+        """Drop the decoded images and keep none from now on (pre-rendered crops replace them)."""
+        self.max_bytes = 0
+        self._init_local()
+
+    def get(self, row: int) -> np.ndarray:
+        """(H, W, 3) uint8 RGB of the image of index row ``row``."""
+        import cv2
+
+        key = (int(self.index.scene_id[row]), int(self.index.im_id[row]))
+        img = self._lru.get(key)
+        if img is not None:
+            self._lru.move_to_end(key)
+            return img
+        path = self.ds.rgb_path(self.split, *key)
+        bgr = cv2.imread(str(path), cv2.IMREAD_COLOR)
+        if bgr is None:
+            raise bop.BopFormatError(f"{path}: image does not load")
+        img = cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB)
+        if img.nbytes <= self.max_bytes:
+            self._lru[key] = img
+            self._bytes += img.nbytes
+            while self._bytes > self.max_bytes:
+                self._bytes -= self._lru.popitem(last=False)[1].nbytes
+        return img
+
+
+class RenderSource(_ProcessLocal):
+    """Labels rendered on the fly (``data.label_source=render``, and what a cache does not hold):
+    the code map of the instance alone at the crop's intrinsics and size, in this process (lazy GL
+    context of ``size`` px), the visible mask from the dataset's ``mask_visib`` or, when absent,
+    from a depth pass of the whole scene."""
+
+    reads_images = True
+    _LOCAL = ("_renderer", "_occluders")
+
+    def __init__(self, images: _Images, tables: dict, label_mode: str, size: int):
+        self.images, self.index, self.ds, self.split = images, images.index, images.ds, images.split
+        self.tables, self.label_mode, self.size = tables, label_mode, int(size)
+        self._init_local()
+
+    def _init_local(self) -> None:
+        self._renderer = None
+        self._occluders = None
+
+    def _renderer_get(self):
+        if self._renderer is None:
+            from symnet.render import Renderer
+
+            self._renderer = Renderer(self.size, self.size, max_fbos=8)
+            lbl.add_meshes(self._renderer, self.tables, label_mode=self.label_mode)
+        return self._renderer
+
+    def _dataset_mask(self, row: int) -> Path | None:
+        """The dataset's ``mask_visib`` file of a row, None when the split has none."""
+        scene_id, im_id, _, has_masks = self.index.images[int(self.index.image[row])]
+        p = self.ds.mask_visib_path(self.split, scene_id, im_id, int(self.index.gt_id[row]))
+        return p if has_masks and p.is_file() else None
+
+    def image_crop(self, row: int, center, side, size: int) -> np.ndarray:
+        return _unit_image(_linear_crop(self.images.get(row), center, side, size))
+
+    def labels(self, row: int, center, side, size: int, R, t, mapped: bool) -> Labels:
+        _, _, insts, _ = self.index.images[int(self.index.image[row])]
+        gt_id = int(self.index.gt_id[row])
+        K_crop = geometry.crop_camera(self.index.K[row], center, side, size)
+        instances = list(insts)
+        instances[gt_id] = (instances[gt_id][0], R, t)
+        vis_path = self._dataset_mask(row)
+        occ = {}
+        if vis_path is None and any(o not in self.tables for o, _, _ in instances):
+            if self._occluders is None:
+                self._occluders = lbl.load_occluder_meshes(self.ds, self.tables)
+            occ = self._occluders
+            lbl.add_meshes(self._renderer_get(), {}, occ)
+        w = lbl.render_windows(self._renderer_get(), self.tables, instances, K_crop, size, size,
+                               targets=[gt_id], visib=vis_path is None, occluder_meshes=occ, full=True,
+                               label_mode=self.label_mode)[0]
+        vis = w["visib"] if vis_path is None else nearest_crop(bop.load_mask(vis_path), center, side, size, False)
+        return Labels(w["code"], w["amodal"], vis)
+
+    def visib_alpha(self, row: int, center, side, size: int, labels: Labels | None) -> np.ndarray:
+        import cv2
+
+        p = self._dataset_mask(row)
+        if p is not None:
+            return _linear_crop(bop.load_mask(p).astype(np.float32), center, side, size)
+        if labels is None:
+            labels = self.labels(row, center, side, self.size, self.index.R[row], self.index.t_mm[row], False)
+        return cv2.resize(labels.visib.astype(np.float32), (size, size), interpolation=cv2.INTER_LINEAR)
+
+
+class CacheSource(_ProcessLocal):
+    """Labels from the ``symnet labels`` cache ``cache_dir`` (made from the same code tables and
+    label mode: ``fingerprint``). What it cannot serve comes from ``render``: ZebraPoseSAT-moved
+    poses (the cache holds GT-pose labels) and, unless ``strict`` (``data.label_source=cache``,
+    which raises instead), images or instances the cache lacks (``auto``)."""
+
+    reads_images = True
+    _LOCAL = ("_markers",)
+
+    def __init__(self, render: RenderSource, cache_dir: Path, fingerprint: str, table_bits: int, strict: bool):
+        self.render, self.cache_dir, self.fingerprint = render, Path(cache_dir), fingerprint
+        self.table_bits, self.strict, self.index = int(table_bits), bool(strict), render.index
+        self._init_local()
+
+    def _init_local(self) -> None:
+        self._markers: OrderedDict = OrderedDict()
+
+    def _marker(self, scene_id: int, im_id: int) -> dict | None:
+        key = (scene_id, im_id)
+        if key in self._markers:
+            return self._markers[key]
+        m = lbl.read_marker(self.cache_dir, scene_id, im_id)
+        if m is not None and m.get("fingerprint") != self.fingerprint:
+            m = None
+        self._markers[key] = m
+        if len(self._markers) > 4096:
+            self._markers.popitem(last=False)
+        return m
+
+    def _window(self, row: int) -> tuple[np.ndarray, np.ndarray, tuple[int, int]] | None:
+        """(code (h, w) int64, mask bits (h, w) uint8, (x0, y0)) of a row from the cache, or None."""
+        sid, iid, gid = (int(self.index.scene_id[row]), int(self.index.im_id[row]), int(self.index.gt_id[row]))
+        m = self._marker(sid, iid)
+        if m is None:
+            if self.strict:
+                raise FileNotFoundError(f"{self.cache_dir}: no cached labels for scene {sid} image {iid}; "
+                                        f"run `symnet labels {self.render.ds.root} --split {self.render.split}`")
+            return None
+        rec = next((r for r in m["instances"] if r["gt_id"] == gid), None)
+        if rec is None:
+            return None
+        code, mask = lbl.read_cached_instance(self.cache_dir, sid, iid, gid, self.table_bits)
+        return code, mask, (rec["window"][0], rec["window"][1])
+
+    def image_crop(self, row: int, center, side, size: int) -> np.ndarray:
+        return self.render.image_crop(row, center, side, size)
+
+    def labels(self, row: int, center, side, size: int, R, t, mapped: bool) -> Labels:
+        cached = None if mapped else self._window(row)
+        if cached is None:
+            if self.strict and not mapped:
+                raise FileNotFoundError(f"{self.render.ds.root}: no cached labels for row {row}; run `symnet labels`")
+            return self.render.labels(row, center, side, size, R, t, mapped)
+        code_w, mask_w, (x0, y0) = cached
+        c = np.asarray(center, np.float64) - (x0, y0)
+        return _labels_from_bits(nearest_crop(code_w, c, side, size, -1), nearest_crop(mask_w, c, side, size, 0))
+
+    def visib_alpha(self, row: int, center, side, size: int, labels: Labels | None) -> np.ndarray:
+        cached = self._window(row)
+        if cached is None:
+            return self.render.visib_alpha(row, center, side, size, labels)
+        _, mask_w, (x0, y0) = cached
+        vis = ((mask_w & lbl.MASK_BIT_VISIB) > 0).astype(np.float32)
+        return _linear_crop(vis, np.asarray(center, np.float64) - (x0, y0), side, size)
+
+
+class BaseCrop(NamedTuple):
+    """A pre-rendered row: image (Si, Si, 3) uint8, code (Sl, Sl) int32 (-1 = none), mask bits
+    (Sl, Sl) uint8, over the box (center (2,) px, side px); img_size Si, lab_size Sl px."""
+
+    image: np.ndarray
+    code: np.ndarray
+    mask: np.ndarray
+    center: np.ndarray
+    side: float
+    img_size: int
+    lab_size: int
+
+
+class PreRenderedSource:
+    """Crops and labels resampled from in-memory base crops (``data.pre_render``; see the module
+    docstring): ``crops`` {index row: BaseCrop}."""
+
+    reads_images = False
+
+    def __init__(self, crops: dict[int, BaseCrop]):
+        self.crops = crops
+
+    def _in_base(self, row: int, center, side, image: bool) -> tuple[BaseCrop, np.ndarray, float]:
+        b = self.crops[row]
+        c, s = _box_in_base(center, side, b.center, b.side, b.img_size if image else b.lab_size)
+        return b, c, s
+
+    def image_crop(self, row: int, center, side, size: int) -> np.ndarray:
+        b, c, s = self._in_base(row, center, side, True)
+        return _unit_image(_linear_crop(b.image, c, s, size))
+
+    def labels(self, row: int, center, side, size: int, R, t, mapped: bool) -> Labels:
+        b, c, s = self._in_base(row, center, side, False)
+        code = nearest_crop(b.code, c, s, size, -1).astype(np.int64)
+        return _labels_from_bits(code, nearest_crop(b.mask, c, s, size, 0))
+
+    def visib_alpha(self, row: int, center, side, size: int, labels: Labels | None) -> np.ndarray:
+        b, c, s = self._in_base(row, center, side, False)
+        return _linear_crop(((b.mask & lbl.MASK_BIT_VISIB) > 0).astype(np.float32), c, s, size)
+
+
+def disk_label_source(images: _Images, tables: dict, cfg: Config, cache_dir: Path | None,
+                      table_bits: int) -> RenderSource | CacheSource:
+    """The label source of a dataset before any pre-render: the cache when ``cache_dir`` holds one
+    (build_train_data's rule: ``data.label_source`` cache, or auto with a cache of the same
+    tables), else rendering."""
+    d = cfg.data
+    render = RenderSource(images, tables, d.label_mode, int(cfg.model.output_size))
+    if cache_dir is None:
+        return render
+    return CacheSource(render, cache_dir, lbl.tables_fingerprint(tables, d.label_mode), table_bits,
+                       strict=d.label_source == "cache")
+
+
+# --------------------------------------------------------------------------------------
+# Sample augmentations: small transforms of a crop in the making, composed from DataConfig
+
+
+@dataclass
+class Crop:
+    """A sample in the making: index ``row``, the square box (``center`` (2,) px, ``side`` px) in
+    the full image, ``image`` (S_in, S_in, 3) float32 [0, 1] and its ``labels`` at S_out."""
+
+    row: int
+    center: np.ndarray
+    side: float
+    image: np.ndarray
+    labels: Labels
+
+
+class Augmentation(Protocol):
+    def __call__(self, crop: Crop, rng: np.random.Generator, data: TrainDataset) -> Crop:
+        """The crop augmented (``data``: the dataset, for its label source and other rows)."""
+
+
+@dataclass(frozen=True)
+class ReplaceBackground:
+    """``data.background_aug``: pixels outside the visible mask (soft alpha) take a procedural
+    background (probability ``procedural_p``, and always where the source reads no full images)
+    or a crop (side ``side_frac`` x the image's short side) of a random image of the split."""
+
+    procedural_p: float = 0.5
+    side_frac: tuple[float, float] = (0.2, 0.6)
+
+    def __call__(self, crop: Crop, rng: np.random.Generator, data: TrainDataset) -> Crop:
+        alpha = data.source.visib_alpha(crop.row, crop.center, crop.side, data.s_in, crop.labels)[..., None]
+        crop.image = alpha * crop.image + (1.0 - alpha) * self.background(data, data.s_in, rng)
+        return crop
+
+    def background(self, data: TrainDataset, size: int, rng: np.random.Generator) -> np.ndarray:
+        """(size, size, 3) float32 [0, 1]."""
+        if rng.random() < self.procedural_p or not data.source.reads_images:
+            return procedural_background(size, rng)
+        img = data.images.get(int(rng.choice(data.sample_rows)))
+        h, w = img.shape[:2]
+        side = float(rng.uniform(*self.side_frac)) * min(h, w)
+        c = np.array([rng.uniform(side / 2, w - side / 2), rng.uniform(side / 2, h - side / 2)])
+        return _linear_crop(img, c, side, size).astype(np.float32) / 255.0
+
+
+@dataclass(frozen=True)
+class Occlude:
+    """``data.occlusion_aug`` = ``p``: another instance's visible pixels, cut out with its visible
+    mask (box ``pad`` x its visible box), are pasted over the crop at ``scale`` x the crop's zoom
+    (patch side within ``size_frac`` of S_in) with their centre inside the ``centre`` fraction of
+    the crop; the visible mask target loses the covered pixels (amodal targets stay)."""
+
+    p: float
+    pad: float = 1.05
+    scale: tuple[float, float] = (0.7, 1.2)
+    size_frac: tuple[float, float] = (0.2, 0.8)
+    centre: tuple[float, float] = (0.1, 0.9)
+
+    def __call__(self, crop: Crop, rng: np.random.Generator, data: TrainDataset) -> Crop:
+        import cv2
+
+        if rng.random() < self.p:
+            cover = self.paste(crop.image, crop.side, rng, data)
+            cover_out = cv2.resize(cover.astype(np.float32), (data.s_out, data.s_out),
+                                   interpolation=cv2.INTER_AREA) > 0.5
+            crop.labels = Labels(crop.labels.code, crop.labels.amodal, crop.labels.visib & ~cover_out)
+        return crop
+
+    def paste(self, img: np.ndarray, side: float, rng: np.random.Generator, data: TrainDataset) -> np.ndarray:
+        """Paste another instance over ``img`` (S_in, S_in, 3) in place; returns its (S_in, S_in) bool coverage."""
+        s_in = data.s_in
+        other = int(rng.choice(data.sample_rows))
+        x, y, w, h = data.index.bbox_visib[other]
+        o_side = max(w, h) * self.pad
+        o_center = np.array([x + w / 2, y + h / 2])
+        size = int(np.clip(o_side * s_in / side * rng.uniform(*self.scale),
+                           self.size_frac[0] * s_in, self.size_frac[1] * s_in))
+        patch = data.source.image_crop(other, o_center, o_side, size)
+        alpha = data.source.visib_alpha(other, o_center, o_side, size, None)
+        cx, cy = (rng.uniform(*self.centre, size=2) * s_in - size / 2).astype(int)
+        x0, y0 = max(cx, 0), max(cy, 0)
+        x1, y1 = min(cx + size, s_in), min(cy + size, s_in)
+        cover = np.zeros((s_in, s_in), np.float32)
+        if x1 <= x0 or y1 <= y0:
+            return cover > 0.5
+        a = alpha[y0 - cy:y1 - cy, x0 - cx:x1 - cx, None]
+        img[y0:y1, x0:x1] = a * patch[y0 - cy:y1 - cy, x0 - cx:x1 - cx] + (1 - a) * img[y0:y1, x0:x1]
+        cover[y0:y1, x0:x1] = a[..., 0]
+        return cover > 0.5
+
+
+def build_augmentations(d: DataConfig) -> list[Augmentation]:
+    """The sample augmentations of a config, in the order they apply: background, occlusion, colour."""
+    augs: list[Augmentation] = []
+    if d.background_aug:
+        augs.append(ReplaceBackground())
+    if d.occlusion_aug > 0:
+        augs.append(Occlude(float(d.occlusion_aug)))
+    if d.color_aug:
+        augs.append(ColorJitter.from_config(d))
+    return augs
+
+
+# --------------------------------------------------------------------------------------
+# Dataset
 
 
 class TrainDataset(torch.utils.data.Dataset):
-    """Samples of docs/interfaces.md "A training sample"; see the module docstring."""
+    """Samples of docs/interfaces.md "A training sample"; see the module docstring.
+
+    ``source`` (a :class:`LabelSource`) gives every crop's image and labels: the cache or the
+    renderer (:func:`disk_label_source`), replaced by the in-memory crops after :meth:`pre_render`;
+    ``augmentations`` (:func:`build_augmentations`) then apply in order; ``sample_rows`` (n,) int64
+    is the index row of each sample."""
 
     def __init__(self, root: Path, split: str, index: _Index, tables: dict, objects: dict,
                  obj_ids: list[int], cfg: Config, cache_dir: Path | None, table_bits: int):
@@ -284,169 +710,17 @@ class TrainDataset(torch.utils.data.Dataset):
         self.seed = int(cfg.train.seed)
         self.epoch = 0
         self.ds = bop.BopDataset(root)
-        self._fingerprint = lbl.tables_fingerprint(tables, cfg.data.label_mode)
         self._xyz_luts = {int(o): code_centre_lut(t) for o, t in tables.items()} if cfg.model.xyz_head else {}
-        self._mem = None  # pre-rendered base crops
-        self._mem_rows: np.ndarray | None = None
-        self._init_process_state()
-
-    # ---- process-local state (never pickled) --------------------------------------------
-
-    def _init_process_state(self) -> None:
-        self._renderer = None
-        self._images = _LRU(int(self.cfg.data.image_cache_mb) << 20)
-        self._markers: OrderedDict = OrderedDict()
-        self._occluders = None
-
-    def __getstate__(self):
-        d = dict(self.__dict__)
-        for k in ("_renderer", "_images", "_markers", "_occluders"):
-            d.pop(k, None)
-        return d
-
-    def __setstate__(self, d):
-        self.__dict__.update(d)
-        self._init_process_state()
+        self.images = _Images(self.ds, split, index, int(cfg.data.image_cache_mb) << 20)
+        self.source: LabelSource = disk_label_source(self.images, tables, cfg, cache_dir, self.table_bits)
+        self.augmentations = build_augmentations(cfg.data)
+        self.sample_rows = np.arange(len(index))
 
     def set_epoch(self, epoch: int) -> None:
         self.epoch = int(epoch)
 
     def __len__(self) -> int:
-        return len(self._mem_rows) if self._mem_rows is not None else len(self.index)
-
-    # ---- sources -------------------------------------------------------------------------
-
-    def _image(self, row: int) -> np.ndarray:
-        """(H, W, 3) uint8 RGB of the image of index row ``row``."""
-        import cv2
-
-        key = (int(self.index.scene_id[row]), int(self.index.im_id[row]))
-        img = self._images.get(key)
-        if img is None:
-            path = self.ds.rgb_path(self.split, *key)
-            bgr = cv2.imread(str(path), cv2.IMREAD_COLOR)
-            if bgr is None:
-                raise bop.BopFormatError(f"{path}: image does not load")
-            img = cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB)
-            self._images.put(key, img)
-        return img
-
-    def _renderer_get(self):
-        if self._renderer is None:
-            from symnet.render import Renderer
-
-            self._renderer = Renderer(self.s_out, self.s_out, max_fbos=8)
-            lbl.add_meshes(self._renderer, self.tables, label_mode=self.cfg.data.label_mode)
-        return self._renderer
-
-    def _marker(self, scene_id: int, im_id: int) -> dict | None:
-        key = (scene_id, im_id)
-        if key in self._markers:
-            return self._markers[key]
-        m = lbl.read_marker(self.cache_dir, scene_id, im_id) if self.cache_dir is not None else None
-        if m is not None and m.get("fingerprint") != self._fingerprint:
-            m = None
-        self._markers[key] = m
-        if len(self._markers) > 4096:
-            self._markers.popitem(last=False)
-        return m
-
-    def _cached_window(self, row: int):
-        """(code (h, w) int64, mask bits (h, w) uint8, (x0, y0)) from the cache, or None."""
-        if self.cache_dir is None:
-            return None
-        sid, iid, gid = (int(self.index.scene_id[row]), int(self.index.im_id[row]), int(self.index.gt_id[row]))
-        m = self._marker(sid, iid)
-        if m is None:
-            if self.cfg.data.label_source == "cache":
-                raise FileNotFoundError(f"{self.cache_dir}: no cached labels for scene {sid} image {iid}; "
-                                        f"run `symnet labels {self.root} --split {self.split}`")
-            return None
-        rec = next((r for r in m["instances"] if r["gt_id"] == gid), None)
-        if rec is None:
-            return None
-        code, mask = lbl.read_cached_instance(self.cache_dir, sid, iid, gid, self.table_bits)
-        return code, mask, (rec["window"][0], rec["window"][1])
-
-    def _occluder_meshes(self) -> dict:
-        if self._occluders is None:
-            self._occluders = lbl.load_occluder_meshes(self.ds, self.tables)
-        return self._occluders
-
-    def _labels(self, row: int, center: np.ndarray, side: float, size: int, R: np.ndarray,
-                t: np.ndarray, mapped: bool) -> _Labels:
-        """Labels of index row ``row`` in the box (centre, side) at ``size`` px, for pose (R, t)."""
-        if self._mem is not None:
-            j = self._mem_pos[row]
-            c, s = _box_in_base(center, side, self._mem["center"][j], self._mem["side"][j], self._mem["lab_size"][j])
-            code = nearest_crop(self._mem["code"][j], c, s, size, -1).astype(np.int64)
-            mask = nearest_crop(self._mem["mask"][j], c, s, size, 0)
-            return _Labels(code, (mask & lbl.MASK_BIT_AMODAL) > 0, (mask & lbl.MASK_BIT_VISIB) > 0)
-        cached = None if mapped else self._cached_window(row)
-        if cached is not None:
-            code_w, mask_w, (x0, y0) = cached
-            c = np.asarray(center, np.float64) - (x0, y0)
-            code = nearest_crop(code_w, c, side, size, -1)
-            mask = nearest_crop(mask_w, c, side, size, 0)
-            return _Labels(code, (mask & lbl.MASK_BIT_AMODAL) > 0, (mask & lbl.MASK_BIT_VISIB) > 0)
-        if self.cfg.data.label_source == "cache" and not mapped:
-            raise FileNotFoundError(f"{self.root}: no cached labels for row {row}; run `symnet labels`")
-        return self._render_labels(row, center, side, size, R, t)
-
-    def _render_labels(self, row: int, center, side, size, R, t) -> _Labels:
-        scene_id, im_id, insts, has_masks = self.index.images[int(self.index.image[row])]
-        gt_id = int(self.index.gt_id[row])
-        K_crop = geometry.crop_camera(self.index.K[row], center, side, size)
-        instances = list(insts)
-        instances[gt_id] = (instances[gt_id][0], R, t)
-        vis_path = self.ds.mask_visib_path(self.split, scene_id, im_id, gt_id)
-        use_ds_mask = has_masks and vis_path.is_file()
-        occ = {}
-        if not use_ds_mask and any(o not in self.tables for o, _, _ in instances):
-            occ = self._occluder_meshes()
-            lbl.add_meshes(self._renderer_get(), {}, occ)
-        w = lbl.render_windows(self._renderer_get(), self.tables, instances, K_crop, size, size,
-                               targets=[gt_id], visib=not use_ds_mask, occluder_meshes=occ, full=True,
-                               label_mode=self.cfg.data.label_mode)[0]
-        if use_ds_mask:
-            vis = nearest_crop(bop.load_mask(vis_path), center, side, size, False)
-        else:
-            vis = w["visib"]
-        return _Labels(w["code"], w["amodal"], vis)
-
-    def _visib_alpha(self, row: int, center, side, size: int, labels_out: _Labels | None) -> np.ndarray:
-        """(size, size) float32 soft visible mask of row ``row`` in the box, for compositing."""
-        import cv2
-
-        if self._mem is not None:
-            j = self._mem_pos[row]
-            c, s = _box_in_base(center, side, self._mem["center"][j], self._mem["side"][j], self._mem["lab_size"][j])
-            vis = ((self._mem["mask"][j] & lbl.MASK_BIT_VISIB) > 0).astype(np.float32)
-            return _linear_crop(vis, c, s, size)
-        cached = self._cached_window(row)
-        if cached is not None:
-            _, mask_w, (x0, y0) = cached
-            vis = ((mask_w & lbl.MASK_BIT_VISIB) > 0).astype(np.float32)
-            return _linear_crop(vis, np.asarray(center, np.float64) - (x0, y0), side, size)
-        scene_id, im_id, _, has_masks = self.index.images[int(self.index.image[row])]
-        p = self.ds.mask_visib_path(self.split, scene_id, im_id, int(self.index.gt_id[row]))
-        if has_masks and p.is_file():
-            return _linear_crop(bop.load_mask(p).astype(np.float32), center, side, size)
-        if labels_out is None:
-            labels_out = self._render_labels(row, center, side, self.s_out, self.index.R[row], self.index.t_mm[row])
-        return cv2.resize(labels_out.visib.astype(np.float32), (size, size), interpolation=cv2.INTER_LINEAR)
-
-    def _image_crop(self, row: int, center, side, size: int) -> np.ndarray:
-        """(size, size, 3) float32 [0, 1] bilinear crop of the image of row ``row``."""
-        if self._mem is not None:
-            j = self._mem_pos[row]
-            c, s = _box_in_base(center, side, self._mem["center"][j], self._mem["side"][j], self._mem["img_size"][j])
-            crop = _linear_crop(self._mem["image"][j], c, s, size)
-        else:
-            crop = _linear_crop(self._image(row), center, side, size)
-        return crop.astype(np.float32) * np.float32(1.0 / 255.0)
-
-    # ---- pose ----------------------------------------------------------------------------
+        return len(self.sample_rows)
 
     def _pose(self, row: int) -> tuple[np.ndarray, np.ndarray, bool]:
         """GT pose of a row, ZebraPoseSAT-mapped when configured: (R, t_mm, changed)."""
@@ -466,75 +740,22 @@ class TrainDataset(torch.utils.data.Dataset):
         changed = not (np.allclose(S_R, np.eye(3), atol=1e-9) and np.allclose(S_t, 0, atol=1e-9))
         return R_m, t_m, changed
 
-    # ---- augmentation ----------------------------------------------------------------------
-
-    def _rows(self) -> np.ndarray:
-        return self._mem_rows if self._mem_rows is not None else np.arange(len(self.index))
-
-    def _background(self, size: int, rng: np.random.Generator) -> np.ndarray:
-        if rng.random() < 0.5 or self._mem is not None:
-            return procedural_background(size, rng)
-        row = int(rng.choice(self._rows()))
-        img = self._image(row)
-        h, w = img.shape[:2]
-        side = float(rng.uniform(0.2, 0.6)) * min(h, w)
-        c = np.array([rng.uniform(side / 2, w - side / 2), rng.uniform(side / 2, h - side / 2)])
-        return _linear_crop(img, c, side, size).astype(np.float32) / 255.0
-
-    def _occlude(self, img: np.ndarray, row: int, side: float, rng: np.random.Generator) -> np.ndarray:
-        """Paste another instance over ``img`` (in place); returns its (S_in, S_in) bool coverage."""
-        rows = self._rows()
-        other = int(rng.choice(rows))
-        x, y, w, h = self.index.bbox_visib[other]
-        o_side = max(w, h) * 1.05
-        o_center = np.array([x + w / 2, y + h / 2])
-        size = int(np.clip(o_side * self.s_in / side * rng.uniform(0.7, 1.2), 0.2 * self.s_in, 0.8 * self.s_in))
-        patch = self._image_crop(other, o_center, o_side, size)
-        alpha = self._visib_alpha(other, o_center, o_side, size, None)
-        # place the patch so that its centre falls inside the middle 80% of the crop
-        cx, cy = (rng.uniform(0.1, 0.9, size=2) * self.s_in - size / 2).astype(int)
-        x0, y0 = max(cx, 0), max(cy, 0)
-        x1, y1 = min(cx + size, self.s_in), min(cy + size, self.s_in)
-        cover = np.zeros((self.s_in, self.s_in), np.float32)
-        if x1 <= x0 or y1 <= y0:
-            return cover > 0.5
-        a = alpha[y0 - cy:y1 - cy, x0 - cx:x1 - cx, None]
-        img[y0:y1, x0:x1] = a * patch[y0 - cy:y1 - cy, x0 - cx:x1 - cx] + (1 - a) * img[y0:y1, x0:x1]
-        cover[y0:y1, x0:x1] = a[..., 0]
-        return cover > 0.5
-
-    # ---- sample ----------------------------------------------------------------------------
-
     def __getitem__(self, k: int) -> dict:
-        import cv2
-
         n = len(self)
         i, epoch = int(k) % n, self.epoch + int(k) // n
-        row = int(self._mem_rows[i]) if self._mem_rows is not None else i
+        row = int(self.sample_rows[i])
         rng = np.random.default_rng((self.seed, epoch, i))
         d = self.cfg.data
         R, t, mapped = self._pose(row)
         center, side = geometry.dzi_box(self.index.bbox_visib[row], rng, d.dzi_scale, d.dzi_shift, d.dzi_pad)
-        img = self._image_crop(row, center, side, self.s_in)
-        labels = self._labels(row, center, side, self.s_out, R, t, mapped)
-        if d.background_aug:
-            alpha = self._visib_alpha(row, center, side, self.s_in, labels)[..., None]
-            img = alpha * img + (1.0 - alpha) * self._background(self.s_in, rng)
-        visib = labels.visib
-        if d.occlusion_aug > 0 and rng.random() < d.occlusion_aug:
-            cover = self._occlude(img, row, side, rng)
-            cover_out = cv2.resize(cover.astype(np.float32), (self.s_out, self.s_out),
-                                   interpolation=cv2.INTER_AREA) > 0.5
-            visib = visib & ~cover_out
-        if d.color_aug:
-            img = color_augment(img, rng, d)
-        return self._sample(row, img, labels, visib, R, t, center, side)
-
-    def _sample(self, row, img, labels: _Labels, visib, R, t, center, side) -> dict:
+        crop = Crop(row, center, side, self.source.image_crop(row, center, side, self.s_in),
+                    self.source.labels(row, center, side, self.s_out, R, t, mapped))
+        for augment in self.augmentations:
+            crop = augment(crop, rng, self)
         oid = int(self.index.obj_id[row])
-        return make_sample(img, labels.code, labels.amodal, visib, R, t, self.index.K[row], center, side,
-                           int(self.index.obj_index[row]), oid, self.table_bits, self.bits, self.s_out,
-                           self._xyz_luts.get(oid))
+        return make_sample(crop.image, crop.labels.code, crop.labels.amodal, crop.labels.visib, R, t,
+                           self.index.K[row], center, side, int(self.index.obj_index[row]), oid, self.table_bits,
+                           self.bits, self.s_out, self._xyz_luts.get(oid))
 
     # ---- pre-render ------------------------------------------------------------------------
 
@@ -553,14 +774,15 @@ class TrainDataset(torch.utils.data.Dataset):
     def base_crop(self, row: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """(image (Si, Si, 3) uint8, code (Sl, Sl) int32, mask bits (Sl, Sl) uint8) of a row."""
         c, s, si, sl = self.base_box(row)
-        img = _linear_crop(self._image(row), c, s, si)
+        img = _linear_crop(self.images.get(row), c, s, si)
         R, t, mapped = self._pose(row)
-        lab = self._labels(row, c, s, sl, R, t, mapped)
+        lab = self.source.labels(row, c, s, sl, R, t, mapped)
         mask = (lab.amodal * lbl.MASK_BIT_AMODAL + lab.visib * lbl.MASK_BIT_VISIB).astype(np.uint8)
         return img, lab.code.astype(np.int32), mask
 
     def pre_render(self, n: int, workers: int = 1, progress: bool = True) -> None:
-        """Crop ``n`` instances (seeded draw) with their labels into memory; see module docstring."""
+        """Crop ``n`` instances (seeded draw) with their labels into memory and sample from them
+        (a :class:`PreRenderedSource`); see the module docstring."""
         from tqdm import tqdm
 
         rng = np.random.default_rng((self.seed, 7919))
@@ -583,14 +805,9 @@ class TrainDataset(torch.utils.data.Dataset):
                 results[int(r)] = self.base_crop(int(r))
                 bar.update(1)
         bar.close()
-        self._mem_pos = {int(r): j for j, r in enumerate(uniq)}
-        boxes = [self.base_box(int(r)) for r in uniq]
-        self._mem = {"image": [results[int(r)][0] for r in uniq], "code": [results[int(r)][1] for r in uniq],
-                     "mask": [results[int(r)][2] for r in uniq], "center": [b[0] for b in boxes],
-                     "side": [b[1] for b in boxes], "img_size": [b[2] for b in boxes],
-                     "lab_size": [b[3] for b in boxes]}
-        self._mem_rows = rows
-        self._images = _LRU(0)
+        self.source = PreRenderedSource({int(r): BaseCrop(*results[int(r)], *self.base_box(int(r))) for r in uniq})
+        self.sample_rows = rows
+        self.images.free()
 
 
 def _base_crops_worker(args) -> dict:
@@ -616,6 +833,10 @@ class TrainData:
     scheme: str = "symcode"
     bits: int = 16
     label_cache: Path | None = None
+
+
+def _pre_render_workers(d: DataConfig) -> int:
+    return int(d.num_workers) if d.num_workers > 0 else min(2, os.cpu_count() or 1)
 
 
 def build_train_data(dataset_dir: str | os.PathLike, cfg: Config, *, progress: bool = True) -> TrainData:
@@ -648,8 +869,7 @@ def build_train_data(dataset_dir: str | os.PathLike, cfg: Config, *, progress: b
                                     f"--scheme {d.scheme}` (or set data.label_source=auto)")
     dataset = TrainDataset(root, d.split, index, tables, objects, obj_ids, cfg, cache_dir, table_bits)
     if d.pre_render > 0:
-        workers = int(d.num_workers) if d.num_workers > 0 else min(2, os.cpu_count() or 1)
-        dataset.pre_render(int(d.pre_render), workers=workers, progress=progress)
+        dataset.pre_render(int(d.pre_render), workers=_pre_render_workers(d), progress=progress)
     return TrainData(dataset=dataset, obj_ids=obj_ids, objects=objects, code_dir=code_dir, tables=tables,
                      scheme=d.scheme, bits=table_bits, label_cache=cache_dir)
 
@@ -669,11 +889,12 @@ def build_val_crops(dataset_dir: str | os.PathLike, cfg: Config, *, progress: bo
     n = min(int(cfg.train.val_crops), len(data.dataset.index))
     if n < 1:
         raise ValueError(f"train.val_crops must be >= 1, got {cfg.train.val_crops}")
-    data.dataset.pre_render(n, workers=int(d.num_workers) if d.num_workers > 0 else min(2, os.cpu_count() or 1),
-                            progress=progress)
+    data.dataset.pre_render(n, workers=_pre_render_workers(d), progress=progress)
     return [data.dataset[i] for i in range(n)]
 
 
 __all__ = ["TrainData", "TrainDataset", "build_train_data", "build_val_crops", "make_sample",
-           "code_centre_lut", "build_index", "nearest_crop",
+           "code_centre_lut", "build_index", "nearest_crop", "Labels", "LabelSource", "RenderSource",
+           "CacheSource", "PreRenderedSource", "BaseCrop", "disk_label_source", "Crop", "Augmentation",
+           "ReplaceBackground", "Occlude", "ColorJitter", "RandomApply", "build_augmentations",
            "color_augment", "procedural_background"]
