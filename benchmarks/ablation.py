@@ -147,18 +147,87 @@ def _mean_std(values: list[float | None]) -> str:
     return f"{np.mean(vals):.3f} ± {np.std(vals):.3f}"
 
 
+def _adds(scores: dict) -> dict:
+    return scores.get("adds_recall_0.1d") or {}
+
+
+def _obj_recall(scores: dict, obj_id: int) -> float | None:
+    """ADD(-S) < 0.1 d recall of one object (keys are ints in memory, strings after JSON)."""
+    rec = _adds(scores).get("obj_recalls") or {}
+    v = rec.get(obj_id, rec.get(str(obj_id)))
+    return None if v is None else float(v)
+
+
+def _sym_type(scores: dict, obj_id: int) -> str:
+    types = scores.get("symmetry_types") or {}
+    return str(types.get(obj_id, types.get(str(obj_id), "?")))
+
+
 def format_seed_table(results: dict[str, dict[str, list[dict]]]) -> str:
     """Mean ± std over training seeds: AR, ADD(-S) < 0.1 d by symmetry type."""
     head = "| codes | solver | seeds | AR | ADD(-S) | ADD(-S) none | ADD(-S) cont. | ADD(-S) discr. |"
     lines = [head, "|" + "|".join(["---"] * (head.count("|") - 1)) + "|"]
     for name, by_solver in results.items():
         for solver, runs in by_solver.items():
-            adds = [r.get("adds_recall_0.1d") or {} for r in runs]
-            by = [a.get("by_symmetry", {}) for a in adds]
+            by = [_adds(r).get("by_symmetry", {}) for r in runs]
             lines.append(f"| {name} | {solver} | {len(runs)} | {_mean_std([r['bop19_average_recall'] for r in runs])} | "
-                         f"{_mean_std([a.get('recall') for a in adds])} | "
+                         f"{_mean_std([_adds(r).get('recall') for r in runs])} | "
                          + " | ".join(_mean_std([b.get(t) for b in by]) for t in ("none", "continuous", "discrete"))
                          + " |")
+    return "\n".join(lines)
+
+
+def format_object_table(results: dict[str, dict[str, list[dict]]]) -> str:
+    """Mean ± std over training seeds of each object's ADD(-S) < 0.1 d recall."""
+    first = next(iter(next(iter(results.values())).values()))[0]
+    obj_ids = sorted(int(o) for o in _adds(first).get("obj_recalls") or {})
+    head = "| codes | solver | " + " | ".join(f"obj {o} ({_sym_type(first, o)})" for o in obj_ids) + " |"
+    lines = [head, "|" + "|".join(["---"] * (head.count("|") - 1)) + "|"]
+    for name, by_solver in results.items():
+        for solver, runs in by_solver.items():
+            lines.append(f"| {name} | {solver} | "
+                         + " | ".join(_mean_std([_obj_recall(r, o) for r in runs]) for o in obj_ids) + " |")
+    return "\n".join(lines)
+
+
+def _symmetric_adds(scores: dict) -> float | None:
+    """Mean ADD(-S) recall over the objects with a continuous or discrete symmetry."""
+    by = _adds(scores).get("by_symmetry") or {}
+    vals = [by[t] for t in ("continuous", "discrete") if by.get(t) is not None]
+    return sum(vals) / len(vals) if vals else None
+
+
+def compare(runs_a: list[dict], runs_b: list[dict], figure) -> tuple[float, float, float, bool]:
+    """``(mean_a - mean_b, std_a, std_b, beyond)`` of ``figure(scores)`` over seeds.
+
+    ``beyond``: the difference of the means is larger than the sum of the two seed standard
+    deviations (population std over the seeds), i.e. the two seed ranges do not overlap.
+    """
+    import numpy as np
+
+    a = np.array([figure(r) for r in runs_a if figure(r) is not None], dtype=float)
+    b = np.array([figure(r) for r in runs_b if figure(r) is not None], dtype=float)
+    if not len(a) or not len(b):
+        return float("nan"), float("nan"), float("nan"), False
+    diff = float(a.mean() - b.mean())
+    return diff, float(a.std()), float(b.std()), abs(diff) > float(a.std() + b.std())
+
+
+def format_comparisons(results: dict[str, dict[str, list[dict]]]) -> str:
+    """The paper's two claims as seed-aware differences: SymCode vs ZebraPose (each solver) and
+    CPR vs EPnP-RANSAC (each code scheme), on AR and on symmetric objects' ADD(-S)."""
+    figures = {"AR": lambda r: r["bop19_average_recall"], "ADD(-S) symmetric": _symmetric_adds}
+    pairs = []
+    if "SymCode" in results and "ZebraPose" in results:
+        pairs += [(f"SymCode - ZebraPose, {sv}", results["SymCode"][sv], results["ZebraPose"][sv])
+                  for sv in results["SymCode"]]
+    pairs += [(f"CPR - EPnP-RANSAC, {name}", d["cpr"], d["epnp-ransac"]) for name, d in results.items()]
+    lines = []
+    for label, a, b in pairs:
+        for fig, fn in figures.items():
+            diff, sa, sb, beyond = compare(a, b, fn)
+            lines.append(f"{label}: {fig} {diff:+.3f} (seed std {sa:.3f} / {sb:.3f}): "
+                         + ("beyond the seed spread" if beyond else "within the seed spread"))
     return "\n".join(lines)
 
 
@@ -208,7 +277,11 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--seeds", default=None,
                    help="training seeds, e.g. 0,1,2: one training per seed and variant, mean ± std printed")
     p.add_argument("--variants", default=None, help=f"subset of {','.join(VARIANTS)} (default all)")
+    p.add_argument("--report", action="store_true",
+                   help="train nothing: print the tables of the finished run in --out (its ablation.json)")
     a = p.parse_args(argv)
+    if a.report:
+        return report(a.out or ROOT / "out" / f"ablation_{'smoke' if a.smoke else a.budget}")
     seeds = [int(x) for x in a.seeds.split(",")] if a.seeds else None
     variants = a.variants.split(",") if a.variants else None
     if variants and any(v not in VARIANTS for v in variants):
@@ -224,18 +297,38 @@ def main(argv: list[str] | None = None) -> int:
     out = a.out or ROOT / "out" / f"ablation_{budget_name}"
     res = run_ablation(out, budget, a.models, obj_ids, a.seed, seeds=seeds, variants=variants)
     multi = seeds is not None and len(seeds) > 1
-    table = format_seed_table(res["results"]) if multi else format_table(res["results"])
     summary = {"budget": budget_name, "budget_settings": budget.__dict__, "objects": obj_ids,
                "timings": res["timings"],
                "results": {n: {s: ([{k: v for k, v in r.items() if k != "recalls"} for r in sc] if multi else
                                    {k: v for k, v in sc.items() if k != "recalls"}) for s, sc in d.items()}
                            for n, d in res["results"].items()}}
-    (out / "ablation.json").write_text(json.dumps(summary, indent=2, default=str) + "\n")
-    (out / "ablation.md").write_text(table + "\n")
+    tmp = out / "ablation.json.tmp"
+    tmp.write_text(json.dumps(summary, indent=2, default=str) + "\n")
+    tmp.replace(out / "ablation.json")
     print("timings: " + ", ".join(f"{k} {v:.1f}" for k, v in res["timings"].items()))
     print(f"budget {budget_name}: {budget.steps} steps, data seed {a.seed}, training seeds {seeds or [a.seed]}, "
           f"objects {obj_ids}")
-    print(table)
+    return report(out)
+
+
+def report(out: Path) -> int:
+    """Print (and write to ``OUT/ablation.md``) the tables of the run in ``out``: one training
+    seed: the paper-layout table; several: per-object ADD(-S), the seed-aware comparisons and
+    the mean ± std table (last)."""
+    path = out / "ablation.json"
+    if not path.is_file():
+        print(f"ablation: {path} does not exist (run the ablation with this --out first)", file=sys.stderr)
+        return 2
+    results = json.loads(path.read_text())["results"]
+    multi = isinstance(next(iter(next(iter(results.values())).values())), list)
+    if multi:
+        text = "\n\n".join([format_object_table(results), format_comparisons(results), format_seed_table(results)])
+    else:
+        text = format_table(results)
+    tmp = out / "ablation.md.tmp"
+    tmp.write_text(text + "\n")
+    tmp.replace(out / "ablation.md")
+    print(text)
     return 0
 
 

@@ -30,12 +30,12 @@ class AloneRenders(torch.utils.data.Dataset):
 
     def __init__(self, root: Path, tables: dict, objects: dict, obj_ids: list[int], cfg, seed: int,
                  length: int = 200_000, z_range: tuple[float, float] = (500.0, 900.0)):
-        from symnet.synth import camera_matrix
+        from symnet.synth import camera_matrix, object_colour
 
         self.root, self.tables, self.objects, self.obj_ids = root, tables, objects, obj_ids
         self.cfg, self.seed, self.length, self.z_range = cfg, seed, length, z_range
         self.K = camera_matrix(640, 480)
-        self.colours = {i: np.random.default_rng([0, 7, i]).uniform(0.25, 0.95, 3) for i in obj_ids}
+        self.colours = {i: object_colour(i) for i in obj_ids}  # the objects of `symnet synth`
         self._r = None
 
     def __len__(self) -> int:

@@ -71,3 +71,23 @@ def test_ablation_smoke_with_seeds(tless_models_dir, tmp_path):
                                                                           ("SymCode", "epnp-ransac", "2")]
     assert all(re.fullmatch(r" \d\.\d{3} ± \d\.\d{3} ", r[4]) for r in rows)
     assert (tmp_path / "abl" / "run_SymCode_s0").is_dir() and (tmp_path / "abl" / "run_SymCode_s1").is_dir()
+    assert re.search(r"^\| codes \| solver \| obj 1 \(continuous\) \| obj 5 \(discrete\) \| obj 18 \(none\) \|$",
+                     out, re.M)
+    assert re.search(r"^CPR - EPnP-RANSAC, SymCode: AR [+-]\d\.\d{3} \(seed std", out, re.M)
+    again = _run(["benchmarks/ablation.py", "--report", "--out", str(tmp_path / "abl")])
+    assert again.strip().splitlines()[-4:] == table  # the tables come back from ablation.json alone
+
+
+def test_ablation_compare_is_beyond_spread_only_without_overlap():
+    sys.path.insert(0, str(ROOT / "benchmarks"))
+    from ablation import compare
+
+    def runs(*ars):
+        return [{"bop19_average_recall": v} for v in ars]
+
+    def ar(r):
+        return r["bop19_average_recall"]
+
+    diff, sa, sb, beyond = compare(runs(0.30, 0.32, 0.34), runs(0.10, 0.12, 0.14), ar)
+    assert diff == pytest.approx(0.20) and beyond
+    assert not compare(runs(0.10, 0.30), runs(0.15, 0.20), ar)[3]  # overlapping seed ranges
