@@ -362,3 +362,31 @@ def test_color_augment_takes_its_probabilities_and_ranges_from_the_config():
                            aug_blur_p=0, aug_noise_p=0)
     ratio = color_augment(img.copy(), np.random.default_rng(2), only_gain)[img > 0.1] / img[img > 0.1]
     assert ratio.min() >= 0.5 - 1e-5 and ratio.max() <= 1.5 + 1e-5 and np.ptp(ratio) > 0.05
+
+
+def test_pre_render_with_a_partial_auto_cache_makes_no_gl_context_here(synth_ds, tmp_path):
+    """Rows an `auto` cache lacks are rendered; the pre-render must then run in spawned processes
+    so that the calling process stays free of GL contexts (fork DataLoader workers hang otherwise)."""
+    import subprocess
+    import sys
+
+    root = tmp_path / "ds"
+    shutil.copytree(synth_ds, root)
+    cache = lbl.cache_labels(root, "train_pbr", progress=False)
+    markers = sorted(cache.glob("*/*.json"))
+    assert len(markers) >= 2
+    markers[0].unlink()  # one image's labels missing: a partial cache
+    script = (
+        "import roma, sys\n"
+        "from symnet.config import replace\n"
+        "from symnet import render\n"
+        "from symnet.config import Config\n"
+        "from symnet.data import PreRenderedSource, build_train_data\n"
+        f"cfg = replace(Config(), model={{'input_size': {S_IN}, 'output_size': {S_OUT}, 'bits': {BITS}}},\n"
+        "              data={'color_aug': False, 'label_source': 'auto', 'pre_render': 12})\n"
+        "ds = build_train_data(sys.argv[1], cfg, progress=False).dataset\n"
+        "assert isinstance(ds.source, PreRenderedSource)\n"
+        "print('gl context in parent:', render._CTX is not None)\n")
+    out = subprocess.run([sys.executable, "-c", script, str(root)], capture_output=True, text=True, timeout=600)
+    assert out.returncode == 0, out.stderr
+    assert "gl context in parent: False" in out.stdout

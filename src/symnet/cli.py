@@ -117,6 +117,8 @@ def cmd_demo(a: argparse.Namespace) -> None:
 
 
 def build_parser() -> argparse.ArgumentParser:
+    """The ``symnet`` parser, one sub-parser per command. Long on purpose: declarations only, one
+    block per command in the README's order, so a command's options read as ``symnet CMD --help``."""
     p = argparse.ArgumentParser(prog="symnet", description=__doc__.splitlines()[0])
     sub = p.add_subparsers(dest="command", required=True)
 

@@ -43,9 +43,10 @@ as *base crops* around the visible box large enough to hold every DZI box the ji
 (side ``2 (shift + pad (1 + scale) / 2) max(w, h)``), at about 2.1x the input / output size (never
 above the image's own resolution). Every epoch still draws a fresh DZI box and augmentation,
 resampled from the base crop, so pre-rendering changes where pixels come from, not what varies.
-The dataset's length is then N and its label source a :class:`PreRenderedSource`. Rendering
-for the pre-render runs in spawned processes, so the calling process never holds a GL context
-(fork DataLoader workers stay safe).
+The dataset's length is then N and its label source a :class:`PreRenderedSource`. Whenever a
+pre-rendered row needs a render (no cache, ZebraPoseSAT, rows a partial cache lacks), the
+pre-render runs in spawned processes, so the calling process never holds a GL context (fork
+DataLoader workers stay safe).
 
 DataLoader workers: on-the-fly rendering makes a GL context per worker; use
 ``multiprocessing_context='spawn'`` (or forkserver) whenever the parent process has made one.
@@ -488,8 +489,8 @@ class CacheSource(_ProcessLocal):
             self._markers.popitem(last=False)
         return m
 
-    def _window(self, row: int) -> tuple[np.ndarray, np.ndarray, tuple[int, int]] | None:
-        """(code (h, w) int64, mask bits (h, w) uint8, (x0, y0)) of a row from the cache, or None."""
+    def _record(self, row: int) -> dict | None:
+        """The cache marker's record of a row's instance, or None (strict: raises for a missing image)."""
         sid, iid, gid = (int(self.index.scene_id[row]), int(self.index.im_id[row]), int(self.index.gt_id[row]))
         m = self._marker(sid, iid)
         if m is None:
@@ -497,9 +498,18 @@ class CacheSource(_ProcessLocal):
                 raise FileNotFoundError(f"{self.cache_dir}: no cached labels for scene {sid} image {iid}; "
                                         f"run `symnet labels {self.render.ds.root} --split {self.render.split}`")
             return None
-        rec = next((r for r in m["instances"] if r["gt_id"] == gid), None)
+        return next((r for r in m["instances"] if r["gt_id"] == gid), None)
+
+    def holds(self, row: int) -> bool:
+        """Whether the cache serves this row's labels (else they are rendered)."""
+        return self._record(row) is not None
+
+    def _window(self, row: int) -> tuple[np.ndarray, np.ndarray, tuple[int, int]] | None:
+        """(code (h, w) int64, mask bits (h, w) uint8, (x0, y0)) of a row from the cache, or None."""
+        rec = self._record(row)
         if rec is None:
             return None
+        sid, iid, gid = (int(self.index.scene_id[row]), int(self.index.im_id[row]), int(self.index.gt_id[row]))
         code, mask = lbl.read_cached_instance(self.cache_dir, sid, iid, gid, self.table_bits)
         return code, mask, (rec["window"][0], rec["window"][1])
 
@@ -789,7 +799,10 @@ class TrainDataset(torch.utils.data.Dataset):
         reps = int(math.ceil(n / len(self.index)))
         rows = np.concatenate([rng.permutation(len(self.index)) for _ in range(reps)])[:n]
         uniq = np.unique(rows)
-        needs_gl = self.cache_dir is None or self.cfg.data.sym_aware_labels or self.cfg.data.label_source == "render"
+        # anything not served by the cache (no cache, ZebraPoseSAT-moved poses, rows an `auto`
+        # cache lacks) renders, and rendering must happen outside this process
+        needs_gl = (not isinstance(self.source, CacheSource) or self.cfg.data.sym_aware_labels
+                    or not all(self.source.holds(int(r)) for r in uniq))
         bar = tqdm(total=len(uniq), desc="pre-render", unit="crop", disable=not progress)
         results = {}
         if needs_gl:

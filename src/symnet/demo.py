@@ -300,7 +300,8 @@ def run_demo(out_dir: str | Path = "demo_out", minutes: float | None = None, see
              config: str = "cpu_small", overrides: list[str] | None = None,
              total_minutes: float = DEMO_TOTAL_MINUTES, epnp: bool = True,
              max_overlays: int = 6, encode_min_vertices: int | None = None) -> Path:
-    """Run the demo into ``out_dir``; returns the path of ``report.html``.
+    """Run the demo into ``out_dir``; returns the path of ``report.html``. (Long on purpose: it is
+    the demo's script, the stages in order, each a call into the module a user would call.)
 
     ``minutes``: training budget (default: whatever keeps the whole demo within
     ``total_minutes``). ``n_train``/``n_test`` images and ``width``x``height`` size the synthetic

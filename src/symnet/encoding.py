@@ -77,6 +77,7 @@ from symnet.bop import (
     load_object_models,
     save_json,
 )
+from symnet.config import CHOICES
 from symnet.symmetry import (
     DEFAULT_CONTINUOUS_STEPS,
     DEFAULT_THRESHOLD,
@@ -88,7 +89,7 @@ from symnet.symmetry import (
     load_parts,
 )
 
-SCHEMES = ("symcode", "zebrapose")
+SCHEMES = CHOICES["data.scheme"]  # one list: the Literal of config.DataConfig.scheme
 MAX_BITS = 20
 _FIELDS = ("vertices", "faces", "codes", "bits", "sym_class", "main_vertices", "code_values",
            "code_point_offsets", "code_point_values", "code_main_points", "obj_id", "scheme")

@@ -62,6 +62,7 @@ from pathlib import Path
 import numpy as np
 
 from symnet import bop
+from symnet.config import CHOICES
 from symnet.geometry import project_points, transform_points
 
 LABELS_FORMAT = 1
@@ -69,7 +70,7 @@ NO_CODE_PNG = 65535  # value of code PNG pixels without a code (validity: mask b
 MASK_BIT_AMODAL, MASK_BIT_VISIB, MASK_BIT_CODE = 1, 2, 4
 WINDOW_MARGIN_PX = 2
 WINDOW_QUANTUM_PX = 32
-LABEL_MODES = ("canonical", "vertex")
+LABEL_MODES = CHOICES["data.label_mode"]  # one list: the Literal of config.DataConfig.label_mode
 DEFAULT_LABEL_MODE = "canonical"
 _LABEL_KEY_BASE = 1 << 40  # renderer keys of code-table meshes, apart from callers' own keys
 
@@ -276,7 +277,8 @@ def render_windows(renderer, tables: dict, instances: Sequence[tuple[int, np.nda
                    windows: Sequence[tuple[int, int, int, int]] | None = None, full: bool = False,
                    label_mode: str = DEFAULT_LABEL_MODE) -> list[dict]:
     """Labels of ``targets`` (indices into ``instances``, default those with a table), each in
-    its own window. Returns per target ``{'window': (x0, y0, w, h), 'code' (h, w) int64 (-1 =
+    its own window. (Long: the renders of every instance and the visibility test between them
+    share the windows and the scene depth; split apart they would pass both around.) Returns per target ``{'window': (x0, y0, w, h), 'code' (h, w) int64 (-1 =
     none), 'amodal' (h, w) bool, 'visib' (h, w) bool or None}``. ``label_mode``: ``canonical``
     or ``vertex`` (module doc).
 
@@ -502,6 +504,41 @@ class _LabelJob:
         m = read_marker(self.out_dir, scene_id, im_id)
         return m is not None and m.get("fingerprint") == self.fingerprint
 
+    def dataset_masks(self, scene_id: int, im_id: int, targets: Sequence[int]
+                      ) -> dict[int, tuple[np.ndarray, np.ndarray | None]]:
+        """``{gt index: (visible (H, W) bool, amodal (H, W) bool or None)}`` of the targets whose
+        dataset mask files exist: they give the masks and extend the windows."""
+        ds_masks = {}
+        for i in targets:
+            pv = self.ds.mask_visib_path(self.split, scene_id, im_id, i)
+            pa = self.ds.mask_path(self.split, scene_id, im_id, i)
+            if pv.is_file():
+                ds_masks[i] = (bop.load_mask(pv), bop.load_mask(pa) if pa.is_file() else None)
+        return ds_masks
+
+    def write_instance(self, scene_out: Path, im_id: int, gt_id: int, obj_id: int, w: dict,
+                       ds_mask: tuple[np.ndarray, np.ndarray | None] | None) -> dict:
+        """Write one instance's code and mask PNGs (window ``w`` of :func:`render_windows`; masks
+        from the dataset when ``ds_mask`` is given, else rendered); returns its marker record."""
+        x0, y0, ww, hh = w["window"]
+        code = w["code"]
+        if ds_mask is not None:
+            vis_full, amo_full = ds_mask
+            vis = vis_full[y0:y0 + hh, x0:x0 + ww]
+            amo = amo_full[y0:y0 + hh, x0:x0 + ww] if amo_full is not None else w["amodal"] | vis
+            source = "dataset"
+        else:
+            vis, amo, source = w["visib"], w["amodal"], "render"
+        mask = (amo * MASK_BIT_AMODAL + vis * MASK_BIT_VISIB + (code >= 0) * MASK_BIT_CODE).astype(np.uint8)
+        stem = _stem(im_id, gt_id)
+        low = np.where(code >= 0, code & 0xFFFF, NO_CODE_PNG).astype(np.uint16)
+        _write_png(scene_out / f"{stem}_code.png", low)
+        if self.bits > 16:
+            _write_png(scene_out / f"{stem}_codehi.png", np.where(code >= 0, code >> 16, 0).astype(np.uint16))
+        _write_png(scene_out / f"{stem}_mask.png", mask)
+        return {"gt_id": int(gt_id), "obj_id": int(obj_id), "window": [x0, y0, ww, hh],
+                "px_amodal": int(amo.sum()), "px_visib": int(vis.sum()), "mask_source": source}
+
     def run(self, scene_id: int, im_id: int) -> int:
         """Label one image (unless done); returns the number of instances written."""
         if self.done(scene_id, im_id):
@@ -520,15 +557,7 @@ class _LabelJob:
         gt = gts[im_id]
         instances = [(g["obj_id"], g["cam_R_m2c"], g["cam_t_m2c"]) for g in gt]
         targets = [i for i, g in enumerate(gt) if g["obj_id"] in self.tables]
-        # dataset masks, when present, give the visible/amodal masks and extend the windows
-        ds_masks = {}
-        for i in targets:
-            pv = self.ds.mask_visib_path(self.split, scene_id, im_id, i)
-            pa = self.ds.mask_path(self.split, scene_id, im_id, i)
-            if pv.is_file():
-                vis = bop.load_mask(pv)
-                amo = bop.load_mask(pa) if pa.is_file() else None
-                ds_masks[i] = (vis, amo)
+        ds_masks = self.dataset_masks(scene_id, im_id, targets)
         windows = []
         for i in targets:
             obj_id, R, t = instances[i]
@@ -548,26 +577,8 @@ class _LabelJob:
                               targets=targets, visib=need_render_visib, occluder_meshes=occ,
                               windows=windows, label_mode=self.label_mode)
         scene_out = self.out_dir / f"{scene_id:06d}"
-        records = []
-        for i, w in zip(targets, wins):
-            x0, y0, ww, hh = w["window"]
-            code = w["code"]
-            if i in ds_masks:
-                vis_full, amo_full = ds_masks[i]
-                vis = vis_full[y0:y0 + hh, x0:x0 + ww]
-                amo = amo_full[y0:y0 + hh, x0:x0 + ww] if amo_full is not None else w["amodal"] | vis
-                source = "dataset"
-            else:
-                vis, amo, source = w["visib"], w["amodal"], "render"
-            mask = (amo * MASK_BIT_AMODAL + vis * MASK_BIT_VISIB + (code >= 0) * MASK_BIT_CODE).astype(np.uint8)
-            stem = _stem(im_id, i)
-            low = np.where(code >= 0, code & 0xFFFF, NO_CODE_PNG).astype(np.uint16)
-            _write_png(scene_out / f"{stem}_code.png", low)
-            if self.bits > 16:
-                _write_png(scene_out / f"{stem}_codehi.png", np.where(code >= 0, code >> 16, 0).astype(np.uint16))
-            _write_png(scene_out / f"{stem}_mask.png", mask)
-            records.append({"gt_id": int(i), "obj_id": int(instances[i][0]), "window": [x0, y0, ww, hh],
-                            "px_amodal": int(amo.sum()), "px_visib": int(vis.sum()), "mask_source": source})
+        records = [self.write_instance(scene_out, im_id, i, int(instances[i][0]), w, ds_masks.get(i))
+                   for i, w in zip(targets, wins)]
         marker = {"fingerprint": self.fingerprint, "width": int(width), "height": int(height),
                   "instances": records}
         bop.save_json(scene_out / f"{im_id:06d}.json", marker)

@@ -523,6 +523,8 @@ class Renderer:
                obj_colors: Sequence | None = None, ambient: float = 0.3,
                crease_deg: float = 40.0) -> RenderOutput:
         """Render instances ``(model key, R (3,3), t_mm (3,))`` seen by camera ``K`` (3, 3).
+        (Long: argument checks, then one GL pass whose uniforms, framebuffer and read-back must
+        stay in this order on the one context.)
 
         ``modes``: any of "depth", "xyz", "tri", "mask", "rgb" (only those are computed).
         ``light_dirs``: (L, 3) directions in the camera frame from the surface towards each

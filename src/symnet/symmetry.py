@@ -327,66 +327,76 @@ def validate_parts(raw: Any, source: str = "parts") -> dict[int, dict]:
             raise ValueError(f"{source}: key {key!r} is not an integer object id") from None
         w = f"{source}: object {key}"
         _check_keys(entry, _OBJ_KEYS, w)
-        syms = entry.get("symmetries", {})
-        _check_keys(syms, _SYM_KEYS, f"{w}: symmetries")
-        for i, c in enumerate(syms.get("continuous", [])):
-            _check_keys(c, {"axis", "offset"}, f"{w}: symmetries.continuous[{i}]")
-            _axis(c.get("axis"), f"{w}: symmetries.continuous[{i}]")
-            _vec3(c.get("offset", [0, 0, 0]), f"{w}: symmetries.continuous[{i}]", "offset")
-        for i, c in enumerate(syms.get("nfold", [])):
-            _check_keys(c, {"axis", "offset", "n"}, f"{w}: symmetries.nfold[{i}]")
-            _axis(c.get("axis"), f"{w}: symmetries.nfold[{i}]")
-            _vec3(c.get("offset", [0, 0, 0]), f"{w}: symmetries.nfold[{i}]", "offset")
-            n = c.get("n")
-            if not isinstance(n, int) or isinstance(n, bool) or n < 2:
-                raise ValueError(f"{w}: symmetries.nfold[{i}]: 'n' must be an integer >= 2, got {n!r}")
-        for i, m in enumerate(syms.get("discrete", [])):
-            a = np.asarray(m, dtype=np.float64).reshape(-1) if isinstance(m, list) else np.zeros(0)
-            if a.size != 16:
-                raise ValueError(f"{w}: symmetries.discrete[{i}]: expected 16 numbers (row-major 4x4)")
-            R = a.reshape(4, 4)[:3, :3]
-            if not np.allclose(R @ R.T, np.eye(3), atol=1e-4) or abs(np.linalg.det(R) - 1) > 1e-4:
-                raise ValueError(f"{w}: symmetries.discrete[{i}]: rotation part is not a rotation")
+        _validate_symmetries(entry.get("symmetries", {}), w)
         regions = entry.get("regions", [])
         if not isinstance(regions, list):
             raise ValueError(f"{w}: 'regions' must be a list")
         for i, r in enumerate(regions):
-            rw = f"{w}: region {i}" + (f" ({r['name']!r})" if isinstance(r, dict) and "name" in r else "")
-            _check_keys(r, _REGION_KEYS, rw)
-            shapes = [s for s in _SHAPES if s in r]
-            if len(shapes) != 1:
-                raise ValueError(f"{rw}: needs exactly one of 'slab', 'box', 'vertices', got {shapes}")
-            if ("assign" in r) == ("allow" in r):
-                raise ValueError(f"{rw}: needs exactly one of 'assign' or 'allow'")
-            if "assign" in r and r["assign"] not in TYPE_CODES:
-                raise ValueError(f"{rw}: 'assign' must be one of {sorted(TYPE_CODES)}, got {r['assign']!r}")
-            if "allow" in r:
-                if not isinstance(r["allow"], list) or any(a not in TYPE_CODES for a in r["allow"]):
-                    raise ValueError(f"{rw}: 'allow' must be a list of {sorted(TYPE_CODES)}, got {r['allow']!r}")
-            if "slab" in r:
-                s = r["slab"]
-                _check_keys(s, {"axis", "offset", "min", "max"}, f"{rw}: slab")
-                _axis(s.get("axis"), f"{rw}: slab")
-                _vec3(s.get("offset", [0, 0, 0]), f"{rw}: slab", "offset")
-                lo, hi = s.get("min"), s.get("max")
-                if not all(isinstance(x, (int, float)) and not isinstance(x, bool) for x in (lo, hi)):
-                    raise ValueError(f"{rw}: slab: 'min' and 'max' must be numbers (mm)")
-                if not lo < hi:
-                    raise ValueError(f"{rw}: slab: 'min' ({lo}) must be below 'max' ({hi}): empty region")
-            if "box" in r:
-                b = r["box"]
-                _check_keys(b, {"min", "max"}, f"{rw}: box")
-                lo, hi = _vec3(b.get("min"), f"{rw}: box", "min"), _vec3(b.get("max"), f"{rw}: box", "max")
-                if not np.all(lo < hi):
-                    raise ValueError(f"{rw}: box: 'min' must be below 'max' in every coordinate: empty region")
-            if "vertices" in r:
-                idx = r["vertices"]
-                if not isinstance(idx, list) or not all(isinstance(x, int) and x >= 0 for x in idx):
-                    raise ValueError(f"{rw}: 'vertices' must be a list of non-negative vertex indices")
-                if not idx:
-                    raise ValueError(f"{rw}: 'vertices' is empty: empty region")
+            name = f" ({r['name']!r})" if isinstance(r, dict) and "name" in r else ""
+            _validate_region(r, f"{w}: region {i}{name}")
         out[obj_id] = entry
     return out
+
+
+def _validate_symmetries(syms: Any, w: str) -> None:
+    """Check an object's ``symmetries`` entry (continuous, nfold, discrete); ``w`` names it."""
+    _check_keys(syms, _SYM_KEYS, f"{w}: symmetries")
+    for i, c in enumerate(syms.get("continuous", [])):
+        _check_keys(c, {"axis", "offset"}, f"{w}: symmetries.continuous[{i}]")
+        _axis(c.get("axis"), f"{w}: symmetries.continuous[{i}]")
+        _vec3(c.get("offset", [0, 0, 0]), f"{w}: symmetries.continuous[{i}]", "offset")
+    for i, c in enumerate(syms.get("nfold", [])):
+        _check_keys(c, {"axis", "offset", "n"}, f"{w}: symmetries.nfold[{i}]")
+        _axis(c.get("axis"), f"{w}: symmetries.nfold[{i}]")
+        _vec3(c.get("offset", [0, 0, 0]), f"{w}: symmetries.nfold[{i}]", "offset")
+        n = c.get("n")
+        if not isinstance(n, int) or isinstance(n, bool) or n < 2:
+            raise ValueError(f"{w}: symmetries.nfold[{i}]: 'n' must be an integer >= 2, got {n!r}")
+    for i, m in enumerate(syms.get("discrete", [])):
+        a = np.asarray(m, dtype=np.float64).reshape(-1) if isinstance(m, list) else np.zeros(0)
+        if a.size != 16:
+            raise ValueError(f"{w}: symmetries.discrete[{i}]: expected 16 numbers (row-major 4x4)")
+        R = a.reshape(4, 4)[:3, :3]
+        if not np.allclose(R @ R.T, np.eye(3), atol=1e-4) or abs(np.linalg.det(R) - 1) > 1e-4:
+            raise ValueError(f"{w}: symmetries.discrete[{i}]: rotation part is not a rotation")
+
+
+def _validate_region(r: Any, rw: str) -> None:
+    """Check one ``regions`` entry: exactly one shape (slab, box, vertices) and exactly one of
+    assign / allow; ``rw`` names the entry in the error."""
+    _check_keys(r, _REGION_KEYS, rw)
+    shapes = [s for s in _SHAPES if s in r]
+    if len(shapes) != 1:
+        raise ValueError(f"{rw}: needs exactly one of 'slab', 'box', 'vertices', got {shapes}")
+    if ("assign" in r) == ("allow" in r):
+        raise ValueError(f"{rw}: needs exactly one of 'assign' or 'allow'")
+    if "assign" in r and r["assign"] not in TYPE_CODES:
+        raise ValueError(f"{rw}: 'assign' must be one of {sorted(TYPE_CODES)}, got {r['assign']!r}")
+    if "allow" in r:
+        if not isinstance(r["allow"], list) or any(a not in TYPE_CODES for a in r["allow"]):
+            raise ValueError(f"{rw}: 'allow' must be a list of {sorted(TYPE_CODES)}, got {r['allow']!r}")
+    if "slab" in r:
+        s = r["slab"]
+        _check_keys(s, {"axis", "offset", "min", "max"}, f"{rw}: slab")
+        _axis(s.get("axis"), f"{rw}: slab")
+        _vec3(s.get("offset", [0, 0, 0]), f"{rw}: slab", "offset")
+        lo, hi = s.get("min"), s.get("max")
+        if not all(isinstance(x, (int, float)) and not isinstance(x, bool) for x in (lo, hi)):
+            raise ValueError(f"{rw}: slab: 'min' and 'max' must be numbers (mm)")
+        if not lo < hi:
+            raise ValueError(f"{rw}: slab: 'min' ({lo}) must be below 'max' ({hi}): empty region")
+    if "box" in r:
+        b = r["box"]
+        _check_keys(b, {"min", "max"}, f"{rw}: box")
+        lo, hi = _vec3(b.get("min"), f"{rw}: box", "min"), _vec3(b.get("max"), f"{rw}: box", "max")
+        if not np.all(lo < hi):
+            raise ValueError(f"{rw}: box: 'min' must be below 'max' in every coordinate: empty region")
+    if "vertices" in r:
+        idx = r["vertices"]
+        if not isinstance(idx, list) or not all(isinstance(x, int) and x >= 0 for x in idx):
+            raise ValueError(f"{rw}: 'vertices' must be a list of non-negative vertex indices")
+        if not idx:
+            raise ValueError(f"{rw}: 'vertices' is empty: empty region")
 
 
 def region_labels(entry: dict, vertices: np.ndarray, original_vertices: np.ndarray,

@@ -693,31 +693,9 @@ def fit(data, cfg: Config, out_dir: str | os.PathLike, resume: bool = False, *,
     run_dir = Path(out_dir)
     found = resume_from if resume_from is not None else (
         find_resume_checkpoint(run_dir / "checkpoints") if resume else None)
-    ckpt = found[1] if found else None
-    if dinfo.main:
-        run_dir.mkdir(parents=True, exist_ok=True)
-        if ckpt is None:
-            with atomic_write(run_dir / "config.yaml") as f:
-                f.write(cfg.to_yaml())
-    obj_ids = [int(i) for i in data.obj_ids]
-    if ckpt is not None and [int(i) for i in ckpt["obj_ids"]] != obj_ids:
-        raise ValueError(f"{found[0]}: trained for objects {ckpt['obj_ids']} but the data has {obj_ids}")
-    seed = int(cfg.train.seed)
-    dataset = SeededSamples(data.dataset, seed)
-    sampler = ResumableBatchSampler(len(dataset), int(cfg.train.batch_size), dinfo.world, dinfo.rank, seed,
-                                    int(ckpt["step"]) if ckpt is not None else 0)
-    state, loss_fn = _build_state(data, cfg, run_dir, dinfo, device, ckpt, sampler.steps_per_epoch)
-    if dinfo.main:
-        if ckpt is not None:
-            print(f"resuming {run_dir} at step {state.start} ({found[0].name})", file=sys.stderr)
-        elif resume:
-            print(f"--resume: no checkpoint in {run_dir / 'checkpoints'}, starting from step 0", file=sys.stderr)
+    dataset, sampler, state, loss_fn = _start_run(data, cfg, run_dir, dinfo, device, found, resume)
     cuda = device.type == "cuda"
-    net: torch.nn.Module = state.model
-    if dinfo.world > 1:
-        net = torch.nn.parallel.DistributedDataParallel(state.model, device_ids=[device.index] if cuda else None)
-    if cfg.train.compile and cuda:
-        net = torch.compile(net)
+    net = _training_network(state.model, cfg, dinfo, device)
     amp_dtype = {"bf16": torch.bfloat16, "fp16": torch.float16}.get(cfg.train.precision) if cuda else None
     loader = torch.utils.data.DataLoader(dataset, batch_sampler=sampler, num_workers=int(cfg.data.num_workers),
                                          pin_memory=cuda, persistent_workers=False)
@@ -756,6 +734,45 @@ def fit(data, cfg: Config, out_dir: str | os.PathLike, resume: bool = False, *,
             dist.broadcast(buf, 0)
         dist.barrier()
     return FitResult(run_dir=run_dir, step=state.step, model=state.model, stopped_on_time=state.stop is not None)
+
+
+def _start_run(data, cfg: Config, run_dir: Path, dinfo: DistInfo, device: torch.device,
+               found: tuple[Path, dict[str, Any]] | None, resume: bool):
+    """The run's folder and saved config, the seeded samples and their resumable sampler, and the
+    training state (fresh, or restored from the checkpoint ``found``); says which on stderr.
+    Returns ``(dataset, sampler, state, loss_fn)``."""
+    ckpt = found[1] if found else None
+    if dinfo.main:
+        run_dir.mkdir(parents=True, exist_ok=True)
+        if ckpt is None:
+            with atomic_write(run_dir / "config.yaml") as f:
+                f.write(cfg.to_yaml())
+    obj_ids = [int(i) for i in data.obj_ids]
+    if ckpt is not None and [int(i) for i in ckpt["obj_ids"]] != obj_ids:
+        raise ValueError(f"{found[0]}: trained for objects {ckpt['obj_ids']} but the data has {obj_ids}")
+    seed = int(cfg.train.seed)
+    dataset = SeededSamples(data.dataset, seed)
+    sampler = ResumableBatchSampler(len(dataset), int(cfg.train.batch_size), dinfo.world, dinfo.rank, seed,
+                                    int(ckpt["step"]) if ckpt is not None else 0)
+    state, loss_fn = _build_state(data, cfg, run_dir, dinfo, device, ckpt, sampler.steps_per_epoch)
+    if dinfo.main:
+        if ckpt is not None:
+            print(f"resuming {run_dir} at step {state.start} ({found[0].name})", file=sys.stderr)
+        elif resume:
+            print(f"--resume: no checkpoint in {run_dir / 'checkpoints'}, starting from step 0", file=sys.stderr)
+    return dataset, sampler, state, loss_fn
+
+
+def _training_network(model: torch.nn.Module, cfg: Config, dinfo: DistInfo, device: torch.device) -> torch.nn.Module:
+    """The module the loop calls: ``model`` itself, wrapped in DDP with several ranks and
+    compiled when asked on CUDA (the optimizer and checkpoints always hold ``model``)."""
+    cuda = device.type == "cuda"
+    net: torch.nn.Module = model
+    if dinfo.world > 1:
+        net = torch.nn.parallel.DistributedDataParallel(model, device_ids=[device.index] if cuda else None)
+    if cfg.train.compile and cuda:
+        net = torch.compile(net)
+    return net
 
 
 # settings a resumed run may change: they alter neither the weights' history nor the data order

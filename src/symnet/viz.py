@@ -308,7 +308,8 @@ def draw_poses(renderer, image: np.ndarray, poses: list[tuple[int, np.ndarray, n
 def viz_overlay(results_csv: str | Path, dataset_dir: str | Path, split: str | None = None,
                 out_dir: str | Path = "overlays", max_images: int = 8,
                 models_dir_name: str | None = None) -> Path:
-    """Estimated poses of a results CSV over test images, GT beside; returns ``out_dir``.
+    """Estimated poses of a results CSV over test images, GT beside; returns ``out_dir``. (Long:
+    one image's panel is drawn inline, estimates and GT with the same renderer state.)
 
     Per image (the first ``max_images`` of the CSV in (scene, image) order) writes
     ``overlay_SSSSSS_IIIIII.png``: left the estimates (per object, the ``n`` best-scored, ``n``
