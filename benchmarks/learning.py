@@ -34,6 +34,18 @@ def print_per_object(model, val: list[dict], objects: dict, obj_ids: list[int]) 
                   f"{v['rot_err_med_deg']:.1f} {v['adds_recall']:.3f}")
 
 
+def stop_at_step(step: int):
+    """A ``symnet.train.Hook`` that ends the run after ``step`` steps (the schedule is not changed)."""
+    from symnet.train import Hook
+
+    class StopAtStep(Hook):
+        def after_step(self, state) -> None:
+            if state.step >= step:
+                state.stop = f"--stop-at {step}"
+
+    return StopAtStep()
+
+
 def add_common_args(ap: argparse.ArgumentParser, steps: int, val_every: int) -> None:
     """The options both learning benchmarks take."""
     ap.add_argument("--dataset", type=Path, required=True)
@@ -64,6 +76,9 @@ def main(argv: list[str] | None = None) -> int:
     add_common_args(ap, steps=500, val_every=250)
     ap.add_argument("--val-dataset", type=Path, default=None, help="default: --dataset")
     ap.add_argument("--val-crops", type=int, default=256)
+    ap.add_argument("--stop-at", type=int, default=None,
+                    help="stop after this many steps while the LR schedule spans --steps (what the demo's "
+                         "time budget does when it stops before train.max_steps)")
     a = ap.parse_args(argv)
     torch.set_num_threads(a.threads)
     from symnet.config import load_config
@@ -77,7 +92,7 @@ def main(argv: list[str] | None = None) -> int:
     data = build_train_data(a.dataset, cfg, progress=False)
     val = build_val_crops(a.val_dataset or a.dataset, cfg, progress=False)
     t1 = time.perf_counter()
-    res = fit(data, cfg, a.out, val_crops=val)
+    res = fit(data, cfg, a.out, val_crops=val, hooks=[stop_at_step(a.stop_at)] if a.stop_at else None)
     t2 = time.perf_counter()
     print(f"# {' '.join(a.overrides) or 'baseline'} seed {a.seed}: data {t1 - t0:.0f} s, train {t2 - t1:.0f} s")
     print_curves(a.out / "metrics.csv", cfg.model.bits)

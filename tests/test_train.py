@@ -289,3 +289,44 @@ def test_validation_rows_land_in_metrics_csv(tmp_path):
     a = validate(res.model, val, data.objects, data.obj_ids)
     assert a == validate(res.model, val, data.objects, data.obj_ids)
     assert abs(a["bit_err_1"] - float(val_rows[-1]["val_bit_err_1"])) < 1e-6
+
+
+def test_schedule_span_minutes_fits_the_cosine_to_the_time_budget(tmp_path, monkeypatch):
+    """With a clock that advances 1 s per step, 1 minute and warm-up 20: the hook times steps
+    5-20 (1 s/step) and fits 20 + int(0.97 * (60 - 19)) = 59 steps; the run ends there on its
+    schedule (LR annealed to 0), not on time, with the weights of a run asked for 59 steps."""
+    import symnet.train as train_mod
+
+    clock = [0.0]
+    monkeypatch.setattr(train_mod.time, "monotonic", lambda: clock[0])
+
+    class Tick(train_mod.Hook):
+        def after_step(self, state) -> None:
+            clock[0] += 1.0
+
+    cfg = tiny_config(1000, max_minutes=1.0, schedule_span="minutes", ckpt_every=1000)
+    cfg.optim.warmup_steps = 20
+    res = fit(tiny_data(8), cfg, tmp_path / "fitted", hooks=[Tick()])
+    assert res.step == 59 and not res.stopped_on_time
+    ckpt = read_checkpoint(tmp_path / "fitted" / "checkpoints" / "last.pt")
+    assert ckpt["config"]["train"]["max_steps"] == 59  # a resumed run keeps the fitted horizon
+    assert ckpt["optimizer"]["param_groups"][0]["lr"] == pytest.approx(0.0, abs=1e-12)
+
+    plain = replace(tiny_config(59, ckpt_every=1000), optim={"warmup_steps": 20})
+    fit(tiny_data(8), plain, tmp_path / "plain")
+    _assert_same_weights(ckpt["model"], _weights(tmp_path / "plain" / "checkpoints" / "last.pt"), atol=0.0)
+
+
+def test_schedule_span_steps_keeps_max_steps_when_time_stops_the_run(tmp_path, monkeypatch):
+    import symnet.train as train_mod
+
+    clock = [0.0]
+    monkeypatch.setattr(train_mod.time, "monotonic", lambda: clock[0])
+
+    class Tick(train_mod.Hook):
+        def after_step(self, state) -> None:
+            clock[0] += 1.0
+
+    res = fit(tiny_data(8), tiny_config(1000, max_minutes=1.0, ckpt_every=1000), tmp_path, hooks=[Tick()])
+    assert res.stopped_on_time and res.step == 62  # time read after the 61st tick exceeds 60 s
+    assert read_checkpoint(tmp_path / "checkpoints" / "last.pt")["config"]["train"]["max_steps"] == 1000

@@ -118,7 +118,11 @@ class OptimConfig(_Section):
 class TrainRunConfig(_Section):
     batch_size: int = 32  # per process
     max_steps: int = 1000
-    max_minutes: float | None = None  # stop on wall time (the demo); the step count still defines the schedule
+    max_minutes: float | None = None  # stop on wall time (the demo)
+    # the LR schedule's horizon. steps: max_steps (a run that max_minutes stops first ends mid-schedule,
+    # its LR never annealed); minutes: with max_minutes, the steps that fit in it (timed over the
+    # first warm-up steps, at most max_steps), so the cosine reaches 0 when the time is up
+    schedule_span: Literal["steps", "minutes"] = "steps"
     log_every: int = 20
     ckpt_every: int = 500
     seed: int = 0

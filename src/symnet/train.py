@@ -23,7 +23,8 @@ Distributed: under ``torchrun`` (env ``RANK``, ``WORLD_SIZE``, ``LOCAL_RANK``) t
 uses NCCL on GPU and gloo on CPU; ``train.batch_size`` is per process; only rank 0 logs and
 writes. ``train.precision`` bf16 / fp16 turns on autocast (fp16 with a GradScaler) and
 ``train.compile`` uses ``torch.compile``, both on CUDA only. ``train.max_minutes`` stops on wall
-time (checked by all ranks together); the LR schedule still spans ``train.max_steps``.
+time (checked by all ranks together); the LR schedule spans ``train.max_steps``, or with
+``train.schedule_span=minutes`` the steps that fit in the time (:class:`ScheduleToBudgetHook`).
 """
 
 from __future__ import annotations
@@ -416,6 +417,46 @@ class TimeBudgetHook(Hook):
             state.stop = f"stopped on train.max_minutes={state.cfg.train.max_minutes} at step {state.step}/{state.total}"
 
 
+class ScheduleToBudgetHook(Hook):
+    """``train.schedule_span='minutes'``: times steps ``first``..``last`` of a fresh run and sets
+    the schedule's horizon to the steps that fit in ``train.max_minutes`` (at most
+    ``train.max_steps``), so that the LR has annealed when the time is up rather than being
+    stopped mid-schedule. The horizon becomes ``state.total`` and ``cfg.train.max_steps``: the
+    checkpoints hold it and a resumed run keeps it. Fixed inside the warm-up (``last`` <=
+    ``optim.warmup_steps``), where the LR factor does not depend on the horizon, the schedule is
+    exactly that of a run started with this ``max_steps`` (default_hooks: ``last`` = the warm-up
+    clipped to 15..40 steps). Validation time is not in the timed
+    steps: ``margin`` leaves room for it, and TimeBudgetHook still stops the run on time."""
+
+    def __init__(self, max_minutes: float, first: int = 5, last: int = 40, margin: float = 0.97):
+        self.max_s, self.first, self.last, self.margin = 60.0 * float(max_minutes), int(first), int(last), margin
+        self.t_first: float | None = None
+
+    def before_train(self, state: LoopState) -> None:
+        self.t0, self.active = time.monotonic(), state.start == 0
+
+    def after_step(self, state: LoopState) -> None:
+        if not self.active:
+            return
+        if state.step == self.first:
+            self.t_first = time.monotonic()
+        elif state.step == self.last and self.t_first is not None:
+            now = time.monotonic()
+            per_step = (now - self.t_first) / (self.last - self.first)
+            fit_steps = state.step + int(self.margin * max(0.0, self.max_s - (now - self.t0)) / per_step)
+            horizon = torch.tensor([float(min(state.total, max(fit_steps, state.step + 1)))], device=state.device)
+            if state.dinfo.world > 1:
+                dist.all_reduce(horizon, op=dist.ReduceOp.MIN)
+            state.total = state.cfg.train.max_steps = int(horizon.item())
+            o = state.cfg.optim
+            state.scheduler.lr_lambdas = [lr_lambda_factory(int(o.warmup_steps), state.total, o.schedule)
+                                          for _ in state.scheduler.lr_lambdas]
+            self.active = False
+            if state.dinfo.main:
+                print(f"train.schedule_span=minutes: {per_step:.3f} s/step over steps {self.first}-{self.last}; "
+                      f"the LR schedule spans {state.total} steps", flush=True)
+
+
 def bit_error_counts(code_logits: torch.Tensor, code_bits: torch.Tensor, mask: torch.Tensor
                      ) -> tuple[torch.Tensor, torch.Tensor]:
     """((d,) number of wrong bits inside ``mask``, () number of mask pixels), over the batch.
@@ -673,6 +714,8 @@ def default_hooks(cfg: Config, run_dir: Path, val_crops: list | None = None, dat
     hooks.append(MetricsHook(run_dir, cfg.train.log_every, cfg.model.bits, cfg.train.metrics == "tensorboard"))
     if cfg.train.max_minutes is not None:
         hooks.append(TimeBudgetHook(cfg.train.max_minutes))
+        if cfg.train.schedule_span == "minutes":
+            hooks.append(ScheduleToBudgetHook(cfg.train.max_minutes, last=max(15, min(40, int(cfg.optim.warmup_steps)))))
     hooks.append(CheckpointHook(run_dir / "checkpoints", cfg.train.ckpt_every))
     return hooks
 
@@ -858,5 +901,5 @@ def train(dataset_dir: str | os.PathLike, config: str | os.PathLike | Config | N
 
 __all__ = ["train", "fit", "load_checkpoint", "read_checkpoint", "save_checkpoint", "FitResult",
            "ResumableBatchSampler", "SeededSamples", "lr_lambda_factory", "Hook", "LoopState", "CheckpointHook",
-           "MetricsHook", "ValidationHook", "TimeBudgetHook", "NonFiniteGuard", "validate", "default_hooks",
+           "MetricsHook", "ValidationHook", "TimeBudgetHook", "ScheduleToBudgetHook", "NonFiniteGuard", "validate", "default_hooks",
            "find_resume_checkpoint", "resume_config", "RESUME_SAFE_KEYS", "metric_fields"]
