@@ -330,3 +330,16 @@ def test_schedule_span_steps_keeps_max_steps_when_time_stops_the_run(tmp_path, m
     res = fit(tiny_data(8), tiny_config(1000, max_minutes=1.0, ckpt_every=1000), tmp_path, hooks=[Tick()])
     assert res.stopped_on_time and res.step == 62  # time read after the 61st tick exceeds 60 s
     assert read_checkpoint(tmp_path / "checkpoints" / "last.pt")["config"]["train"]["max_steps"] == 1000
+
+
+def test_resume_keeps_a_fitted_horizon_unless_max_steps_is_asked():
+    from symnet.train import resume_request
+
+    stored = tiny_config(59, max_minutes=1.0, schedule_span="minutes")  # 59: fitted by the first run
+    asked_file = tiny_config(1000, max_minutes=1.0, schedule_span="minutes")  # the config file again
+    assert resume_request(stored, asked_file, None, None, None, "run").train.max_steps == 59
+    assert resume_request(stored, None, None, None, None, "run").train.max_steps == 59
+    assert resume_request(stored, asked_file, None, None, 80, "run").train.max_steps == 80
+    assert resume_request(stored, asked_file, ["train.max_steps=90"], None, None, "run").train.max_steps == 90
+    steps_run = tiny_config(59)  # schedule_span=steps: the asked max_steps extends the run as before
+    assert resume_request(steps_run, tiny_config(1000), None, None, None, "run").train.max_steps == 1000

@@ -852,6 +852,25 @@ def resume_config(stored: Config, requested: Config, where: str) -> Config:
     return _from(merged, source=where)
 
 
+def resume_request(stored: Config, config: str | os.PathLike | Config | None, overrides: list[str] | None,
+                   seed: int | None, max_steps: int | None, where: str) -> Config:
+    """The config a resume asks for: ``config`` (None: the stored one) with ``overrides``,
+    ``seed`` and ``max_steps``. A run whose horizon was fitted to its time
+    (``train.schedule_span=minutes``) keeps its stored ``max_steps`` unless ``max_steps`` or a
+    ``train.max_steps`` override asks for another: a config file's ``max_steps`` is only a cap
+    and must not stretch the resumed schedule."""
+    base = config_from_dict(stored.to_dict(), source=where) if config is None else config  # a copy
+    requested = _resolve_config(base, overrides)
+    if seed is not None:
+        requested.train.seed = int(seed)
+    if max_steps is not None:
+        requested.train.max_steps = int(max_steps)
+    elif stored.train.schedule_span == "minutes" and not any(
+            o.split("=", 1)[0].strip() == "train.max_steps" for o in overrides or []):
+        requested.train.max_steps = stored.train.max_steps
+    return requested
+
+
 def train(dataset_dir: str | os.PathLike, config: str | os.PathLike | Config | None = None,
           out_dir: str | os.PathLike = "runs/symnet", max_steps: int | None = None, seed: int | None = None,
           resume: bool = False, overrides: list[str] | None = None) -> Path:
@@ -872,13 +891,7 @@ def train(dataset_dir: str | os.PathLike, config: str | os.PathLike | Config | N
     if found is not None:
         where = f"{found[0]}: config"
         stored = config_from_dict(found[1]["config"], source=where)
-        base = config_from_dict(stored.to_dict(), source=where) if config is None else config  # a copy
-        requested = _resolve_config(base, overrides)
-        if seed is not None:
-            requested.train.seed = int(seed)
-        if max_steps is not None:
-            requested.train.max_steps = int(max_steps)
-        cfg = resume_config(stored, requested, where)
+        cfg = resume_config(stored, resume_request(stored, config, overrides, seed, max_steps, where), where)
     else:
         if not resume and (out / "checkpoints").is_dir() and any((out / "checkpoints").glob("*.pt")):
             raise ValueError(f"{out}: the run folder already has checkpoints; pass --resume to continue it "
@@ -902,4 +915,4 @@ def train(dataset_dir: str | os.PathLike, config: str | os.PathLike | Config | N
 __all__ = ["train", "fit", "load_checkpoint", "read_checkpoint", "save_checkpoint", "FitResult",
            "ResumableBatchSampler", "SeededSamples", "lr_lambda_factory", "Hook", "LoopState", "CheckpointHook",
            "MetricsHook", "ValidationHook", "TimeBudgetHook", "ScheduleToBudgetHook", "NonFiniteGuard", "validate", "default_hooks",
-           "find_resume_checkpoint", "resume_config", "RESUME_SAFE_KEYS", "metric_fields"]
+           "find_resume_checkpoint", "resume_config", "resume_request", "RESUME_SAFE_KEYS", "metric_fields"]

@@ -52,6 +52,7 @@ optim:
 train:
   batch_size: 32
   max_steps: 380000
+  schedule_span: minutes # acts only with train.max_minutes (a cluster's wall-time slot): the cosine then fits the slot
   log_every: 100
   ckpt_every: 5000
   seed: 0
