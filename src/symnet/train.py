@@ -511,6 +511,8 @@ class MetricsHook(Hook):
                                iou.reshape(1), errs.float()])
         self.n += 1
         if self.bar is not None:
+            if self.bar.total != state.total:  # a hook refitted the horizon (ScheduleToBudgetHook)
+                self.bar.total = state.total
             self.bar.update(1)
         if state.step % self.every == 0 or state.step == state.total or state.extra:
             self.flush(state)
