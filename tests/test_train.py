@@ -291,10 +291,9 @@ def test_validation_rows_land_in_metrics_csv(tmp_path):
     assert abs(a["bit_err_1"] - float(val_rows[-1]["val_bit_err_1"])) < 1e-6
 
 
-def test_schedule_span_minutes_fits_the_cosine_to_the_time_budget(tmp_path, monkeypatch):
-    """With a clock that advances 1 s per step, 1 minute and warm-up 20: the hook times steps
-    5-20 (1 s/step) and fits 20 + int(0.97 * (60 - 19)) = 59 steps; the run ends there on its
-    schedule (LR annealed to 0), not on time, with the weights of a run asked for 59 steps."""
+@pytest.fixture
+def one_second_per_step(monkeypatch):
+    """A hook that advances symnet.train's clock (time.monotonic, patched) by 1 s after every step."""
     import symnet.train as train_mod
 
     clock = [0.0]
@@ -304,9 +303,16 @@ def test_schedule_span_minutes_fits_the_cosine_to_the_time_budget(tmp_path, monk
         def after_step(self, state) -> None:
             clock[0] += 1.0
 
-    cfg = tiny_config(1000, max_minutes=1.0, schedule_span="minutes", ckpt_every=1000)
-    cfg.optim.warmup_steps = 20
-    res = fit(tiny_data(8), cfg, tmp_path / "fitted", hooks=[Tick()])
+    return Tick()
+
+
+def test_schedule_span_minutes_fits_the_cosine_to_the_time_budget(tmp_path, one_second_per_step):
+    """With a clock that advances 1 s per step, 1 minute and warm-up 20: the hook times steps
+    5-20 (1 s/step) and fits 20 + int(0.97 * (60 - 19)) = 59 steps; the run ends there on its
+    schedule (LR annealed to 0), not on time, with the weights of a run asked for 59 steps."""
+    cfg = replace(tiny_config(1000, max_minutes=1.0, schedule_span="minutes", ckpt_every=1000),
+                  optim={"warmup_steps": 20})
+    res = fit(tiny_data(8), cfg, tmp_path / "fitted", hooks=[one_second_per_step])
     assert res.step == 59 and not res.stopped_on_time
     ckpt = read_checkpoint(tmp_path / "fitted" / "checkpoints" / "last.pt")
     assert ckpt["config"]["train"]["max_steps"] == 59  # a resumed run keeps the fitted horizon
@@ -317,17 +323,8 @@ def test_schedule_span_minutes_fits_the_cosine_to_the_time_budget(tmp_path, monk
     _assert_same_weights(ckpt["model"], _weights(tmp_path / "plain" / "checkpoints" / "last.pt"), atol=0.0)
 
 
-def test_schedule_span_steps_keeps_max_steps_when_time_stops_the_run(tmp_path, monkeypatch):
-    import symnet.train as train_mod
-
-    clock = [0.0]
-    monkeypatch.setattr(train_mod.time, "monotonic", lambda: clock[0])
-
-    class Tick(train_mod.Hook):
-        def after_step(self, state) -> None:
-            clock[0] += 1.0
-
-    res = fit(tiny_data(8), tiny_config(1000, max_minutes=1.0, ckpt_every=1000), tmp_path, hooks=[Tick()])
+def test_schedule_span_steps_keeps_max_steps_when_time_stops_the_run(tmp_path, one_second_per_step):
+    res = fit(tiny_data(8), tiny_config(1000, max_minutes=1.0, ckpt_every=1000), tmp_path, hooks=[one_second_per_step])
     assert res.stopped_on_time and res.step == 62  # time read after the 61st tick exceeds 60 s
     assert read_checkpoint(tmp_path / "checkpoints" / "last.pt")["config"]["train"]["max_steps"] == 1000
 
