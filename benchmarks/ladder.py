@@ -1,7 +1,11 @@
 """The learning ladder, rung 0-1: objects rendered alone at a fresh random pose for every
-sample, plain grey background, centred, no DZI jitter, no augmentation.
+sample, plain grey background, centred, no DZI jitter, no augmentation; rung 2 adds the scene
+factors of ``symnet synth`` one at a time (``--background scene``: its procedural backgrounds;
+``--occluders``: other instances placed around the target as a synth scene places them;
+``--scene-light``: its 1-3 lights, ambient range, colour jitter and pixel noise).
 
     python benchmarks/ladder.py --dataset DS --objects 5 --steps 600 --out runs/rung0 [key=value ...]
+    python benchmarks/ladder.py --dataset DS --steps 600 --background scene --out runs/rung2_bg
 
 Uses the models and SymCode tables of ``--dataset`` (``symnet synth`` + ``symnet encode``).
 Every training sample is a new render (the dataset never repeats), validation uses 256 fixed
@@ -26,14 +30,21 @@ class AloneRenders(torch.utils.data.Dataset):
 
     The image is rendered directly at the crop's intrinsics (``model.input_size``), the labels
     at ``model.output_size``; the box is the object's projected bounding box padded by
-    ``data.dzi_pad`` (no jitter)."""
+    ``data.dzi_pad`` (no jitter). Scene factors (rung 2): ``background`` "grey" or "scene"
+    (``synth.background`` made at the box's size in the 640x480 image, resized to the input
+    like a crop); ``occluders`` (lo, hi): that many other instances, drawn and placed as
+    ``synth.sample_poses`` places a scene's instances around its centre (here the target);
+    ``scene_light``: the lights, ambient, colour jitter and noise of ``synth.render_image``."""
 
     def __init__(self, root: Path, tables: dict, objects: dict, obj_ids: list[int], cfg, seed: int,
-                 length: int = 200_000, z_range: tuple[float, float] = (500.0, 900.0)):
+                 length: int = 200_000, z_range: tuple[float, float] = (500.0, 900.0),
+                 background: str = "grey", occluders: tuple[int, int] = (0, 0), scene_light: bool = False):
         from symnet.synth import camera_matrix, object_colour
 
         self.root, self.tables, self.objects, self.obj_ids = root, tables, objects, obj_ids
         self.cfg, self.seed, self.length, self.z_range = cfg, seed, length, z_range
+        self.background, self.occluders, self.scene_light = background, occluders, scene_light
+        self.radii = {i: float(np.linalg.norm(objects[i].vertices, axis=1).max()) for i in obj_ids}
         self.K = camera_matrix(640, 480)
         self.colours = {i: object_colour(i) for i in obj_ids}  # the objects of `symnet synth`
         self._r = None
@@ -74,13 +85,23 @@ class AloneRenders(torch.utils.data.Dataset):
         center, side = geometry.dzi_box(np.array([lo[0], lo[1], *(hi - lo)]), None, pad=self.cfg.data.dzi_pad)
         s_in, s_out = self.cfg.model.input_size, self.cfg.model.output_size
         img_r, lab_r = self._renderers()
-        light = np.array([[rng.normal(), rng.normal(), -abs(rng.normal()) - 0.5]])
-        out = img_r.render([(oid, R, t)], geometry.crop_camera(self.K, center, side, s_in), modes=("mask", "rgb"),
-                           light_dirs=light, obj_colors=[self.colours[oid]], ambient=0.3)
-        img = np.full((s_in, s_in, 3), 0.5, np.float32)
+        instances = [(oid, R, t), *self._occluders(rng, oid, t)]
+        colours = [self.colours[i] for i, _, _ in instances]
+        if self.scene_light:  # as synth.render_image
+            light = rng.normal(size=(int(rng.integers(1, 4)), 3))
+            light[:, 2] = -np.abs(light[:, 2]) - 0.5
+            colours = [np.clip(c + rng.normal(0, 0.04, 3), 0, 1) for c in colours]
+            ambient = float(rng.uniform(0.2, 0.45))
+        else:
+            light, ambient = np.array([[rng.normal(), rng.normal(), -abs(rng.normal()) - 0.5]]), 0.3
+        out = img_r.render(instances, geometry.crop_camera(self.K, center, side, s_in), modes=("mask", "rgb"),
+                           light_dirs=light, obj_colors=colours, ambient=ambient)
+        img = self._background(rng, side, s_in)
         fg = out.inst_index >= 0
         img[fg] = out.rgb[fg].astype(np.float32) / 255.0
-        w = lbl.render_windows(lab_r, self.tables, [(oid, R, t)], geometry.crop_camera(self.K, center, side, s_out),
+        if self.scene_light:
+            img = np.clip(np.round(img * 255 + 2.0 * rng.standard_normal(img.shape)), 0, 255).astype(np.float32) / 255
+        w = lbl.render_windows(lab_r, self.tables, instances, geometry.crop_camera(self.K, center, side, s_out),
                                s_out, s_out, targets=[0], visib=True, full=True,
                                label_mode=self.cfg.data.label_mode)[0]
         bits = int(next(iter(self.tables.values())).bits)
@@ -91,6 +112,39 @@ class AloneRenders(torch.utils.data.Dataset):
                            bits, int(self.cfg.model.bits), s_out, lut)
 
 
+    def _occluders(self, rng: np.random.Generator, target_id: int, t_target: np.ndarray) -> list[tuple]:
+        """Other instances around the target: ids drawn with repetition, pixel offsets N(0, 0.22 W),
+        depths in ``z_range``, no two bounding spheres meeting (``synth.sample_poses``' rules)."""
+        from symnet import geometry
+
+        n = int(rng.integers(self.occluders[0], self.occluders[1] + 1))
+        ids = rng.choice(np.asarray(self.obj_ids), size=n, replace=True) if n else []
+        placed = [(self.radii[target_id], t_target)]
+        out = []
+        for i in ids:
+            for _ in range(200):
+                uv = np.array([320.0, 240.0]) + rng.normal(0.0, 0.22 * 640, size=2)
+                z = rng.uniform(*self.z_range)
+                t = z * (np.linalg.inv(self.K) @ np.array([uv[0], uv[1], 1.0]))
+                if all(np.linalg.norm(t - tj) >= self.radii[int(i)] + rj for rj, tj in placed):
+                    break
+            placed.append((self.radii[int(i)], t))
+            out.append((int(i), geometry.random_rotation(rng), t))
+        return out
+
+    def _background(self, rng: np.random.Generator, side: float, s_in: int) -> np.ndarray:
+        """(s_in, s_in, 3) float32 in [0, 1]: grey, or a synth background seen through the crop."""
+        if self.background == "grey":
+            return np.full((s_in, s_in, 3), 0.5, np.float32)
+        import cv2
+
+        from symnet.synth import background
+
+        px = int(np.clip(round(side), s_in, 640))
+        bg = background(rng, px, px)
+        return cv2.resize(bg, (s_in, s_in), interpolation=cv2.INTER_LINEAR).astype(np.float32) / 255.0
+
+
 def main(argv: list[str] | None = None) -> int:
     sys.path.insert(0, str(Path(__file__).resolve().parent))
     from learning import add_common_args, print_curves, print_per_object
@@ -98,6 +152,9 @@ def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     add_common_args(ap, steps=600, val_every=200)
     ap.add_argument("--objects", default=None, help="comma-separated object ids (default: all with tables)")
+    ap.add_argument("--background", choices=("grey", "scene"), default="grey")
+    ap.add_argument("--occluders", default="0,0", help="LO,HI other instances per sample (synth scenes: 2,7)")
+    ap.add_argument("--scene-light", action="store_true")
     a = ap.parse_args(argv)
     torch.set_num_threads(a.threads)
     import roma  # noqa: F401  (before any GL context: see docs/interfaces.md)
@@ -114,13 +171,15 @@ def main(argv: list[str] | None = None) -> int:
     tables = lbl.load_code_tables(lbl.default_code_dir(a.dataset, cfg.data.scheme), ids, dataset_dir=a.dataset)
     obj_ids = sorted(tables)
     objects = bop.load_object_models(bop.find_models_dir(a.dataset), obj_ids)
-    train_ds = AloneRenders(a.dataset, tables, objects, obj_ids, cfg, seed=a.seed)
-    val_ds = AloneRenders(a.dataset, tables, objects, obj_ids, cfg, seed=10_000 + a.seed)
+    lo, hi = (int(x) for x in a.occluders.split(","))
+    scene = {"background": a.background, "occluders": (lo, hi), "scene_light": a.scene_light}
+    train_ds = AloneRenders(a.dataset, tables, objects, obj_ids, cfg, seed=a.seed, **scene)
+    val_ds = AloneRenders(a.dataset, tables, objects, obj_ids, cfg, seed=10_000 + a.seed, **scene)
     val = [val_ds[i] for i in range(256)]
     data = SimpleNamespace(dataset=train_ds, obj_ids=obj_ids, objects=objects, code_dir=None,
                            scheme=cfg.data.scheme, bits=int(next(iter(tables.values())).bits))
     res = fit(data, cfg, a.out, val_crops=val)
-    print(f"# rung objects {obj_ids}, {' '.join(a.overrides) or 'cpu_small'}, seed {a.seed}")
+    print(f"# rung objects {obj_ids}, {scene}, {' '.join(a.overrides) or 'cpu_small'}, seed {a.seed}")
     print_curves(a.out / "metrics.csv", cfg.model.bits)
     print_per_object(res.model, val, objects, obj_ids)
     return 0
