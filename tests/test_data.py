@@ -238,6 +238,24 @@ def test_background_replacement_keeps_the_object(synth_ds):
     assert diff[outer].mean() > 0.05
 
 
+def test_plain_background_is_one_colour_outside_the_object(synth_ds):
+    plain = build_train_data(synth_ds, _cfg(), progress=False).dataset
+    flat = build_train_data(synth_ds, _cfg(plain_background_p=1.0), progress=False).dataset
+    never = build_train_data(synth_ds, _cfg(plain_background_p=0.0), progress=False).dataset
+    for i in range(min(len(plain), 4)):
+        a, b = plain[i], flat[i]
+        assert torch.equal(a["image"], never[i]["image"])  # p = 0 is no augmentation at all
+        assert torch.equal(a["box_center"], b["box_center"]) and torch.equal(a["code_bits"], b["code_bits"])
+        alpha = flat.source.visib_alpha(int(flat.sample_rows[i]), b["box_center"].numpy().astype(np.float64),
+                                        float(b["box_size"]), S_IN, None)
+        inside, outside = alpha > 0.999, alpha < 1e-6
+        assert inside.any() and outside.any()
+        assert torch.allclose(a["image"][:, torch.from_numpy(inside)], b["image"][:, torch.from_numpy(inside)], atol=1e-3)
+        assert np.ptp(b["image"].numpy()[:, outside], axis=1).max() < 1e-6  # one colour
+    with pytest.raises(ValueError, match="plain_background_p"):
+        build_train_data(synth_ds, _cfg(plain_background_p=1.5), progress=False)
+
+
 def test_color_augment_is_vectorised_and_bounded():
     rng = np.random.default_rng(0)
     img = rng.random((S_IN, S_IN, 3)).astype(np.float32)

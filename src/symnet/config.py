@@ -63,6 +63,7 @@ class DataConfig(_Section):
     color_aug: bool = True
     occlusion_aug: float = 0.0  # probability of pasting another instance over the crop
     background_aug: bool = False  # replace background (for non-PBR real images)
+    plain_background_p: float = 0.0  # probability of a flat colour outside the target's visible mask
     sym_aware_labels: bool = False  # ZebraPoseSAT: map GT to the symmetric pose closest to canonical
     num_workers: int = 0
     label_source: Literal["auto", "cache", "render"] = "auto"  # auto: the cache if present, else render

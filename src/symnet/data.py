@@ -28,7 +28,8 @@ of ``TrainDataset.__getitem__``: box -> image crop -> labels (both from the data
 4. Background replacement (``background_aug``, for real images; :class:`ReplaceBackground`):
    pixels outside the visible mask (soft alpha) are replaced by a procedural background (smooth
    colour field plus noise) or by a random crop of another image of the split (procedural only
-   in pre-render mode).
+   in pre-render mode). Plain background (``plain_background_p`` = probability;
+   :class:`PlainBackground`): everything outside the visible mask becomes one flat colour.
 5. Occlusion (``occlusion_aug`` = probability; :class:`Occlude`): another instance's visible
    pixels, cut out with its visible mask, are pasted over the crop at a random place and scale;
    the visible mask target loses the covered pixels (amodal mask and codes stay: they are amodal
@@ -636,6 +637,26 @@ class ReplaceBackground:
 
 
 @dataclass(frozen=True)
+class PlainBackground:
+    """``data.plain_background_p`` = ``p``: with probability ``p`` every pixel outside the
+    target's visible mask (soft alpha; other instances too) takes one flat random colour, so that
+    part of the batches shows the target on its own."""
+
+    p: float
+
+    def __post_init__(self) -> None:
+        if not 0.0 <= self.p <= 1.0:
+            raise ValueError(f"data.plain_background_p must be in [0, 1], got {self.p}")
+
+    def __call__(self, crop: Crop, rng: np.random.Generator, data: TrainDataset) -> Crop:
+        if rng.random() < self.p:
+            alpha = data.source.visib_alpha(crop.row, crop.center, crop.side, data.s_in, crop.labels)[..., None]
+            colour = rng.uniform(0.2, 0.8, size=3).astype(np.float32)
+            crop.image = (alpha * crop.image + (1.0 - alpha) * colour).astype(np.float32)
+        return crop
+
+
+@dataclass(frozen=True)
 class Occlude:
     """``data.occlusion_aug`` = ``p``: another instance's visible pixels, cut out with its visible
     mask (box ``pad`` x its visible box), are pasted over the crop at ``scale`` x the crop's zoom
@@ -682,10 +703,13 @@ class Occlude:
 
 
 def build_augmentations(d: DataConfig) -> list[Augmentation]:
-    """The sample augmentations of a config, in the order they apply: background, occlusion, colour."""
+    """The sample augmentations of a config, in the order they apply: background, plain
+    background, occlusion, colour."""
     augs: list[Augmentation] = []
     if d.background_aug:
         augs.append(ReplaceBackground())
+    if d.plain_background_p > 0:
+        augs.append(PlainBackground(float(d.plain_background_p)))
     if d.occlusion_aug > 0:
         augs.append(Occlude(float(d.occlusion_aug)))
     if d.color_aug:
@@ -896,7 +920,7 @@ def build_val_crops(dataset_dir: str | os.PathLike, cfg: Config, *, progress: bo
     d = cfg.data
     vcfg = replace(cfg, data={"split": cfg.train.val_split, "dzi_scale": 0.0, "dzi_shift": 0.0,
                               "color_aug": False, "occlusion_aug": 0.0, "background_aug": False,
-                              "label_source": "auto" if d.label_source == "cache" else d.label_source,
+                              "plain_background_p": 0.0, "label_source": "auto" if d.label_source == "cache" else d.label_source,
                               "pre_render": 0})
     data = build_train_data(dataset_dir, vcfg, progress=progress)
     n = min(int(cfg.train.val_crops), len(data.dataset.index))
@@ -909,5 +933,5 @@ def build_val_crops(dataset_dir: str | os.PathLike, cfg: Config, *, progress: bo
 __all__ = ["TrainData", "TrainDataset", "build_train_data", "build_val_crops", "make_sample",
            "code_centre_lut", "build_index", "nearest_crop", "Labels", "LabelSource", "RenderSource",
            "CacheSource", "PreRenderedSource", "BaseCrop", "disk_label_source", "Crop", "Augmentation",
-           "ReplaceBackground", "Occlude", "ColorJitter", "RandomApply", "build_augmentations",
+           "ReplaceBackground", "PlainBackground", "Occlude", "ColorJitter", "RandomApply", "build_augmentations",
            "color_augment", "procedural_background"]
