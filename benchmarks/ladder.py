@@ -2,7 +2,10 @@
 sample, plain grey background, centred, no DZI jitter, no augmentation; rung 2 adds the scene
 factors of ``symnet synth`` one at a time (``--background scene``: its procedural backgrounds;
 ``--occluders``: other instances placed around the target as a synth scene places them;
-``--scene-light``: its 1-3 lights, ambient range, colour jitter and pixel noise).
+``--scene-light``: its 1-3 lights, ambient range, colour jitter and pixel noise); rung 3 adds
+the demo's training path (``--augment``: DZI jitter of the box and colour augmentation from the
+config; ``--full-frame``: the box rendered at the 640x480 image's resolution, then resampled to the
+input like a dataset crop, instead of rendering the crop directly at the input size).
 
     python benchmarks/ladder.py --dataset DS --objects 5 --steps 600 --out runs/rung0 [key=value ...]
     python benchmarks/ladder.py --dataset DS --steps 600 --background scene --out runs/rung2_bg
@@ -38,12 +41,14 @@ class AloneRenders(torch.utils.data.Dataset):
 
     def __init__(self, root: Path, tables: dict, objects: dict, obj_ids: list[int], cfg, seed: int,
                  length: int = 200_000, z_range: tuple[float, float] = (500.0, 900.0),
-                 background: str = "grey", occluders: tuple[int, int] = (0, 0), scene_light: bool = False):
+                 background: str = "grey", occluders: tuple[int, int] = (0, 0), scene_light: bool = False,
+                 augment: bool = False, full_frame: bool = False):
         from symnet.synth import camera_matrix, object_colour
 
         self.root, self.tables, self.objects, self.obj_ids = root, tables, objects, obj_ids
         self.cfg, self.seed, self.length, self.z_range = cfg, seed, length, z_range
         self.background, self.occluders, self.scene_light = background, occluders, scene_light
+        self.augment, self.full_frame = augment, full_frame
         self.radii = {i: float(np.linalg.norm(objects[i].vertices, axis=1).max()) for i in obj_ids}
         self.K = camera_matrix(640, 480)
         self.colours = {i: object_colour(i) for i in obj_ids}  # the objects of `symnet synth`
@@ -61,7 +66,8 @@ class AloneRenders(torch.utils.data.Dataset):
             from symnet.render import Renderer
 
             s_in, s_out = self.cfg.model.input_size, self.cfg.model.output_size
-            img_r, lab_r = Renderer(s_in, s_in), Renderer(s_out, s_out)
+            img_r = Renderer(s_in, s_in)
+            lab_r = Renderer(s_out, s_out)
             for i in self.obj_ids:
                 img_r.add_model(i, self.objects[i].vertices, self.objects[i].faces)
             lbl.add_meshes(lab_r, self.tables, label_mode=self.cfg.data.label_mode)
@@ -82,7 +88,9 @@ class AloneRenders(torch.utils.data.Dataset):
         t[:2] = (np.linalg.inv(self.K) @ np.array([320.0, 240.0, 1.0]))[:2] * t[2]
         uv = geometry.project_points(obj.vertices, self.K, R, t)
         lo, hi = uv.min(0), uv.max(0)
-        center, side = geometry.dzi_box(np.array([lo[0], lo[1], *(hi - lo)]), None, pad=self.cfg.data.dzi_pad)
+        d = self.cfg.data
+        center, side = geometry.dzi_box(np.array([lo[0], lo[1], *(hi - lo)]), rng if self.augment else None,
+                                        d.dzi_scale, d.dzi_shift, d.dzi_pad)
         s_in, s_out = self.cfg.model.input_size, self.cfg.model.output_size
         img_r, lab_r = self._renderers()
         instances = [(oid, R, t), *self._occluders(rng, oid, t)]
@@ -94,13 +102,21 @@ class AloneRenders(torch.utils.data.Dataset):
             ambient = float(rng.uniform(0.2, 0.45))
         else:
             light, ambient = np.array([[rng.normal(), rng.normal(), -abs(rng.normal()) - 0.5]]), 0.3
-        out = img_r.render(instances, geometry.crop_camera(self.K, center, side, s_in), modes=("mask", "rgb"),
-                           light_dirs=light, obj_colors=colours, ambient=ambient)
-        img = self._background(rng, side, s_in)
+        px = int(np.clip(round(side), s_in, 640)) if self.full_frame else s_in  # the box's pixels in the image
+        out = img_r.render(instances, geometry.crop_camera(self.K, center, side, px), width=px, height=px,
+                           modes=("mask", "rgb"), light_dirs=light, obj_colors=colours, ambient=ambient)
+        img = self._background(rng, side, px)
         fg = out.inst_index >= 0
         img[fg] = out.rgb[fg].astype(np.float32) / 255.0
         if self.scene_light:
             img = np.clip(np.round(img * 255 + 2.0 * rng.standard_normal(img.shape)), 0, 255).astype(np.float32) / 255
+        if self.full_frame:  # uint8 like a dataset image, resampled to the input like a dataset crop
+            img_u8 = np.round(img * 255).astype(np.uint8)
+            img = geometry.crop_image(img_u8, np.array([px / 2, px / 2]), px, s_in, "linear").astype(np.float32) / 255
+        if self.augment:
+            from symnet.data import ColorJitter
+
+            img = ColorJitter.from_config(d).apply(img, rng)
         w = lbl.render_windows(lab_r, self.tables, instances, geometry.crop_camera(self.K, center, side, s_out),
                                s_out, s_out, targets=[0], visib=True, full=True,
                                label_mode=self.cfg.data.label_mode)[0]
@@ -155,6 +171,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--background", choices=("grey", "scene"), default="grey")
     ap.add_argument("--occluders", default="0,0", help="LO,HI other instances per sample (synth scenes: 2,7)")
     ap.add_argument("--scene-light", action="store_true")
+    ap.add_argument("--augment", action="store_true", help="the config's DZI jitter and colour augmentation")
+    ap.add_argument("--full-frame", action="store_true", help="render 640x480 and crop like a dataset image")
     a = ap.parse_args(argv)
     torch.set_num_threads(a.threads)
     import roma  # noqa: F401  (before any GL context: see docs/interfaces.md)
@@ -172,14 +190,15 @@ def main(argv: list[str] | None = None) -> int:
     obj_ids = sorted(tables)
     objects = bop.load_object_models(bop.find_models_dir(a.dataset), obj_ids)
     lo, hi = (int(x) for x in a.occluders.split(","))
-    scene = {"background": a.background, "occluders": (lo, hi), "scene_light": a.scene_light}
-    train_ds = AloneRenders(a.dataset, tables, objects, obj_ids, cfg, seed=a.seed, **scene)
-    val_ds = AloneRenders(a.dataset, tables, objects, obj_ids, cfg, seed=10_000 + a.seed, **scene)
+    scene = {"background": a.background, "occluders": (lo, hi), "scene_light": a.scene_light,
+             "full_frame": a.full_frame}
+    train_ds = AloneRenders(a.dataset, tables, objects, obj_ids, cfg, seed=a.seed, augment=a.augment, **scene)
+    val_ds = AloneRenders(a.dataset, tables, objects, obj_ids, cfg, seed=10_000 + a.seed, **scene)  # no augmentation
     val = [val_ds[i] for i in range(256)]
     data = SimpleNamespace(dataset=train_ds, obj_ids=obj_ids, objects=objects, code_dir=None,
                            scheme=cfg.data.scheme, bits=int(next(iter(tables.values())).bits))
     res = fit(data, cfg, a.out, val_crops=val)
-    print(f"# rung objects {obj_ids}, {scene}, {' '.join(a.overrides) or 'cpu_small'}, seed {a.seed}")
+    print(f"# rung objects {obj_ids}, {scene}, augment {a.augment}, {' '.join(a.overrides) or 'cpu_small'}, seed {a.seed}")
     print_curves(a.out / "metrics.csv", cfg.model.bits)
     print_per_object(res.model, val, objects, obj_ids)
     return 0
