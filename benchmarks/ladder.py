@@ -172,7 +172,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--occluders", default="0,0", help="LO,HI other instances per sample (synth scenes: 2,7)")
     ap.add_argument("--scene-light", action="store_true")
     ap.add_argument("--augment", action="store_true", help="the config's DZI jitter and colour augmentation")
-    ap.add_argument("--full-frame", action="store_true", help="render 640x480 and crop like a dataset image")
+    ap.add_argument("--full-frame", action="store_true", help="render the box at the 640x480 image's resolution and resample it like a dataset crop")
     a = ap.parse_args(argv)
     torch.set_num_threads(a.threads)
     import roma  # noqa: F401  (before any GL context: see docs/interfaces.md)
