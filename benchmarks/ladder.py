@@ -161,6 +161,23 @@ class AloneRenders(torch.utils.data.Dataset):
         return cv2.resize(bg, (s_in, s_in), interpolation=cv2.INTER_LINEAR).astype(np.float32) / 255.0
 
 
+def switch_to_scene_at(ds: AloneRenders, step: int):
+    """A ``symnet.train.Hook``: ``ds`` renders rung 1 (grey background, alone, one light, no
+    augmentation) until ``step``, then its own factors (``num_workers`` 0: the loader reads ``ds``)."""
+    from symnet.train import Hook
+
+    scene = (ds.background, ds.occluders, ds.scene_light, ds.augment)
+    ds.background, ds.occluders, ds.scene_light, ds.augment = "grey", (0, 0), False, False
+
+    class SwitchToScene(Hook):
+        def after_step(self, state) -> None:
+            if state.step == step:
+                ds.background, ds.occluders, ds.scene_light, ds.augment = scene
+                print(f"# curriculum: scene factors from step {step + 1}", flush=True)
+
+    return SwitchToScene()
+
+
 def main(argv: list[str] | None = None) -> int:
     sys.path.insert(0, str(Path(__file__).resolve().parent))
     from learning import add_common_args, print_curves, print_per_object
@@ -172,6 +189,9 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--occluders", default="0,0", help="LO,HI other instances per sample (synth scenes: 2,7)")
     ap.add_argument("--scene-light", action="store_true")
     ap.add_argument("--augment", action="store_true", help="the config's DZI jitter and colour augmentation")
+    ap.add_argument("--curriculum", type=int, default=0,
+                    help="train on rung-1 renders (grey, alone, one light) for the first N steps, then on the "
+                         "chosen factors (validation always on the chosen factors)")
     ap.add_argument("--full-frame", action="store_true", help="render the box at the 640x480 image's resolution and resample it like a dataset crop")
     a = ap.parse_args(argv)
     torch.set_num_threads(a.threads)
@@ -195,10 +215,13 @@ def main(argv: list[str] | None = None) -> int:
     train_ds = AloneRenders(a.dataset, tables, objects, obj_ids, cfg, seed=a.seed, augment=a.augment, **scene)
     val_ds = AloneRenders(a.dataset, tables, objects, obj_ids, cfg, seed=10_000 + a.seed, **scene)  # no augmentation
     val = [val_ds[i] for i in range(256)]
+    hooks = []
+    if a.curriculum:
+        hooks.append(switch_to_scene_at(train_ds, a.curriculum))
     data = SimpleNamespace(dataset=train_ds, obj_ids=obj_ids, objects=objects, code_dir=None,
                            scheme=cfg.data.scheme, bits=int(next(iter(tables.values())).bits))
-    res = fit(data, cfg, a.out, val_crops=val)
-    print(f"# rung objects {obj_ids}, {scene}, augment {a.augment}, {' '.join(a.overrides) or 'cpu_small'}, seed {a.seed}")
+    res = fit(data, cfg, a.out, val_crops=val, hooks=hooks)
+    print(f"# rung objects {obj_ids}, {scene}, augment {a.augment}, curriculum {a.curriculum}, {' '.join(a.overrides) or 'cpu_small'}, seed {a.seed}")
     print_curves(a.out / "metrics.csv", cfg.model.bits)
     print_per_object(res.model, val, objects, obj_ids)
     return 0
