@@ -5,7 +5,8 @@ factors of ``symnet synth`` one at a time (``--background scene``: its procedura
 ``--scene-light``: its 1-3 lights, ambient range, colour jitter and pixel noise); rung 3 adds
 the demo's training path (``--augment``: DZI jitter of the box and colour augmentation from the
 config; ``--full-frame``: the box rendered at the 640x480 image's resolution, then resampled to the
-input like a dataset crop, instead of rendering the crop directly at the input size).
+input like a dataset crop, instead of rendering the crop directly at the input size);
+``--curriculum N`` trains on rung-1 renders for the first N steps, on the chosen factors after.
 
     python benchmarks/ladder.py --dataset DS --objects 5 --steps 600 --out runs/rung0 [key=value ...]
     python benchmarks/ladder.py --dataset DS --steps 600 --background scene --out runs/rung2_bg
