@@ -103,10 +103,11 @@ class AloneRenders(torch.utils.data.Dataset):
             ambient = float(rng.uniform(0.2, 0.45))
         else:
             light, ambient = np.array([[rng.normal(), rng.normal(), -abs(rng.normal()) - 0.5]]), 0.3
-        px = int(np.clip(round(side), s_in, 640)) if self.full_frame else s_in  # the box's pixels in the image
+        box_px = int(np.clip(round(side), s_in, 640))  # the box's pixels in the 640x480 image
+        px = box_px if self.full_frame else s_in
         out = img_r.render(instances, geometry.crop_camera(self.K, center, side, px), width=px, height=px,
                            modes=("mask", "rgb"), light_dirs=light, obj_colors=colours, ambient=ambient)
-        img = self._background(rng, side, px)
+        img = self._background(rng, box_px, px)
         fg = out.inst_index >= 0
         img[fg] = out.rgb[fg].astype(np.float32) / 255.0
         if self.scene_light:
@@ -149,17 +150,19 @@ class AloneRenders(torch.utils.data.Dataset):
             out.append((int(i), geometry.random_rotation(rng), t))
         return out
 
-    def _background(self, rng: np.random.Generator, side: float, s_in: int) -> np.ndarray:
-        """(s_in, s_in, 3) float32 in [0, 1]: grey, or a synth background seen through the crop."""
+    def _background(self, rng: np.random.Generator, box_px: int, size: int) -> np.ndarray:
+        """(size, size, 3) float32 in [0, 1]: grey, or a synth background made at the box's
+        ``box_px`` pixels and resized to ``size`` like a crop."""
         if self.background == "grey":
-            return np.full((s_in, s_in, 3), 0.5, np.float32)
+            return np.full((size, size, 3), 0.5, np.float32)
         import cv2
 
         from symnet.synth import background
 
-        px = int(np.clip(round(side), s_in, 640))
-        bg = background(rng, px, px)
-        return cv2.resize(bg, (s_in, s_in), interpolation=cv2.INTER_LINEAR).astype(np.float32) / 255.0
+        bg = background(rng, box_px, box_px)
+        if box_px != size:
+            bg = cv2.resize(bg, (size, size), interpolation=cv2.INTER_LINEAR)
+        return bg.astype(np.float32) / 255.0
 
 
 def switch_to_scene_at(ds: AloneRenders, step: int):

@@ -269,6 +269,9 @@ def validate_config(cfg: Config, source: str = "config") -> None:
     if m.input_size % 32 or m.output_size <= 0 or m.input_size % m.output_size:
         raise ValueError(f"{source}: model.input_size must be a multiple of 32 and of model.output_size "
                          f"(got {m.input_size}, {m.output_size})")
+    if not 0.0 <= cfg.data.plain_background_p <= 1.0:
+        raise ValueError(f"{source}: data.plain_background_p must be a probability in [0, 1], "
+                         f"got {cfg.data.plain_background_p}")
     if cfg.loss.xyz_weight > 0 and not m.xyz_head:
         raise ValueError(f"{source}: loss.xyz_weight = {cfg.loss.xyz_weight} needs model.xyz_head=true "
                          f"(the maps it supervises)")

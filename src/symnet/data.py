@@ -644,10 +644,6 @@ class PlainBackground:
 
     p: float
 
-    def __post_init__(self) -> None:
-        if not 0.0 <= self.p <= 1.0:
-            raise ValueError(f"data.plain_background_p must be in [0, 1], got {self.p}")
-
     def __call__(self, crop: Crop, rng: np.random.Generator, data: TrainDataset) -> Crop:
         if rng.random() < self.p:
             alpha = data.source.visib_alpha(crop.row, crop.center, crop.side, data.s_in, crop.labels)[..., None]
@@ -920,7 +916,8 @@ def build_val_crops(dataset_dir: str | os.PathLike, cfg: Config, *, progress: bo
     d = cfg.data
     vcfg = replace(cfg, data={"split": cfg.train.val_split, "dzi_scale": 0.0, "dzi_shift": 0.0,
                               "color_aug": False, "occlusion_aug": 0.0, "background_aug": False,
-                              "plain_background_p": 0.0, "label_source": "auto" if d.label_source == "cache" else d.label_source,
+                              "plain_background_p": 0.0,
+                              "label_source": "auto" if d.label_source == "cache" else d.label_source,
                               "pre_render": 0})
     data = build_train_data(dataset_dir, vcfg, progress=progress)
     n = min(int(cfg.train.val_crops), len(data.dataset.index))
