@@ -131,24 +131,20 @@ class AloneRenders(torch.utils.data.Dataset):
 
 
     def _occluders(self, rng: np.random.Generator, target_id: int, t_target: np.ndarray) -> list[tuple]:
-        """Other instances around the target: ids drawn with repetition, pixel offsets N(0, 0.22 W),
-        depths in ``z_range``, no two bounding spheres meeting (``synth.sample_poses``' rules)."""
+        """Other instances around the target: ids drawn with repetition, centres placed by
+        ``synth.place_centres`` around the target's image point (avoiding the target), rotations
+        uniform, as ``synth.sample_poses`` places a scene's instances."""
         from symnet import geometry
+        from symnet.synth import place_centres
 
         n = int(rng.integers(self.occluders[0], self.occluders[1] + 1))
-        ids = rng.choice(np.asarray(self.obj_ids), size=n, replace=True) if n else []
-        placed = [(self.radii[target_id], t_target)]
-        out = []
-        for i in ids:
-            for _ in range(200):
-                uv = np.array([320.0, 240.0]) + rng.normal(0.0, 0.22 * 640, size=2)
-                z = rng.uniform(*self.z_range)
-                t = z * (np.linalg.inv(self.K) @ np.array([uv[0], uv[1], 1.0]))
-                if all(np.linalg.norm(t - tj) >= self.radii[int(i)] + rj for rj, tj in placed):
-                    break
-            placed.append((self.radii[int(i)], t))
-            out.append((int(i), geometry.random_rotation(rng), t))
-        return out
+        if n == 0:
+            return []
+        ids = [int(i) for i in rng.choice(np.asarray(self.obj_ids), size=n, replace=True)]
+        uv = self.K @ t_target
+        ts = place_centres(rng, np.array([self.radii[i] for i in ids]), uv[:2] / uv[2], self.K, 640, 480,
+                           self.z_range, placed=[(self.radii[target_id], t_target)])
+        return list(zip(ids, geometry.random_rotation(rng, n), ts))
 
     def _background(self, rng: np.random.Generator, box_px: int, size: int) -> np.ndarray:
         """(size, size, 3) float32 in [0, 1]: grey, or a synth background made at the box's

@@ -253,3 +253,21 @@ def test_object_colour_is_a_property_of_the_object_not_of_the_seed():
     a, b = object_colour(5), object_colour(5)
     assert np.array_equal(a, b) and a.shape == (3,) and ((0.25 <= a) & (a <= 0.95)).all()
     assert not np.allclose(object_colour(1), object_colour(2))
+
+
+def test_placed_centres_keep_spheres_apart_and_avoid_what_is_placed():
+    K = synth.camera_matrix(640, 480)
+    rng = np.random.default_rng(5)
+    target = (60.0, np.array([0.0, 0.0, 700.0]))
+    radii = rng.uniform(20.0, 50.0, 6)
+    ts = synth.place_centres(rng, radii, np.array([320.0, 240.0]), K, 640, 480, placed=[target])
+    assert ts.shape == (6, 3)
+    spheres = [target, *zip(radii, ts)]
+    for i, (ri, ti) in enumerate(spheres):
+        for rj, tj in spheres[:i]:
+            assert np.linalg.norm(ti - tj) >= ri + rj
+    uv = ts @ K.T
+    uv = uv[:, :2] / uv[:, 2:]
+    assert np.all(uv >= [-0.05 * 640 - 1e-6, -0.05 * 480 - 1e-6]) and np.all(uv <= [1.05 * 640 + 1e-6, 1.05 * 480 + 1e-6])
+    assert np.all((ts[:, 2] >= 500.0) & (ts[:, 2] <= 900.0))
+    assert synth.place_centres(rng, np.zeros(0), np.array([320.0, 240.0]), K, 640, 480).shape == (0, 3)

@@ -324,26 +324,40 @@ def sample_poses(rng: np.random.Generator, radii: np.ndarray, K: np.ndarray, wid
                  z_range: tuple[float, float] = (500.0, 900.0)) -> tuple[np.ndarray, np.ndarray]:
     """Poses of instances with bounding-sphere radii ``radii`` (n,) mm: R (n, 3, 3), t (n, 3).
 
-    Centres are projected around a random cluster centre (pixel spread 0.22 x image width, so
-    that instances overlap and some leave the image), depths uniform in ``z_range``; a
-    placement whose sphere meets an earlier one is drawn again (up to 200 times).
+    Centres are placed by :func:`place_centres` around a random cluster centre (uniform in the
+    middle 40% of the image in each direction); rotations are uniform.
     """
     from symnet.geometry import random_rotation
 
-    n = len(radii)
-    Kinv = np.linalg.inv(K)
     centre = np.array([rng.uniform(0.3, 0.7) * width, rng.uniform(0.3, 0.7) * height])
+    ts = place_centres(rng, radii, centre, K, width, height, z_range)
+    return random_rotation(rng, len(radii)), ts
+
+
+def place_centres(rng: np.random.Generator, radii: np.ndarray, centre_px: np.ndarray, K: np.ndarray,
+                  width: int, height: int, z_range: tuple[float, float] = (500.0, 900.0),
+                  placed: list[tuple[float, np.ndarray]] = ()) -> np.ndarray:
+    """Camera-frame centres t (n, 3) mm of instances with bounding-sphere radii ``radii`` (n,) mm.
+
+    Each centre projects to ``centre_px`` (2,) px plus N(0, 0.22 x width) px in each direction
+    (clipped to 5% beyond the image, so that instances overlap and some leave it), at a depth
+    uniform in ``z_range``; a placement whose sphere meets an earlier one, or one of ``placed``
+    ((radius mm, t (3,) mm) pairs already in the scene), is drawn again (up to 200 times).
+    """
+    Kinv = np.linalg.inv(K)
+    occupied = [(float(r), np.asarray(t, float)) for r, t in placed]
     ts: list[np.ndarray] = []
-    for i in range(n):
+    for r_i in np.asarray(radii, float):
         for _ in range(200):
-            uv = centre + rng.normal(0.0, 0.22 * width, size=2)
+            uv = centre_px + rng.normal(0.0, 0.22 * width, size=2)
             uv = np.clip(uv, [-0.05 * width, -0.05 * height], [1.05 * width, 1.05 * height])
             z = rng.uniform(*z_range)
             t = z * (Kinv @ np.array([uv[0], uv[1], 1.0]))
-            if all(np.linalg.norm(t - tj) >= radii[i] + radii[j] for j, tj in enumerate(ts)):
+            if all(np.linalg.norm(t - tj) >= r_i + rj for rj, tj in occupied):
                 break
+        occupied.append((r_i, t))
         ts.append(t)
-    return random_rotation(rng, n), np.array(ts)
+    return np.array(ts).reshape(len(ts), 3)
 
 
 def _bbox(xs: np.ndarray, ys: np.ndarray) -> list[int]:
