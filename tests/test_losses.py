@@ -122,9 +122,10 @@ def test_hierarchical_bit_weights():
     prob = torch.zeros(1, 3, 4, 4)
     prob[0, 1, :2] = 1.0  # bit 1: half wrong -> H = 0.5; bit 0 right; bit 2 a quarter wrong
     prob[0, 2, :1] = 1.0
-    w = bit_weights(prob, bits, torch.ones(1, 1, 4, 4), sigma=0.5)
+    w = bit_weights(prob, bits, torch.ones(1, 1, 4, 4))  # sigma 3, ZebraPose's
+    raw = torch.exp(3.0 * torch.tensor([0.0, 0.0, 0.25]))  # exp(sigma * min(H, 0.5 - H))
+    assert torch.allclose(w, raw / raw.mean(), atol=1e-6)
     assert w.mean() == pytest.approx(1.0)
-    assert w[2] > w[0] and w[2] > w[1] and w[0] == pytest.approx(w[1])
 
 
 def test_gradients_reach_every_prediction(rng):

@@ -94,7 +94,7 @@ class LossConfig(_Section):
     code_loss: Literal["l1", "bce"] = "l1"  # l1: the paper
     code_mask: Literal["amodal", "visible", "predicted"] = "amodal"
     bit_weighting: bool = False  # ZebraPose hierarchical per-bit weighting
-    bit_weight_sigma: float = 0.5  # sigma of the ZebraPose weights exp(sigma * min(H, 0.5 - H))
+    bit_weight_sigma: float = 3.0  # sigma of the weights exp(sigma * min(H, 0.5 - H)); ZebraPose's code uses 3
     rot_weight: float = 1.0
     trans_weight: float = 1.0
     pm_weight: float = 1.0  # symmetry-aware point matching (ADD-S style)

@@ -11,7 +11,8 @@ the four terms without weights):
   GDR-Net / ZebraPose supervise the full silhouette), the GT visible mask, or the predicted
   visible mask (``code_mask``). Optional ZebraPose hierarchical per-bit weighting
   (``bit_weighting``): ``lambda_i = exp(sigma * min(H_i, 0.5 - H_i))`` with ``H_i`` the batch
-  error rate of bit i, normalised to mean 1 (no gradient). Weight ``code_weight``.
+  error rate of bit i, normalised to mean 1 (no gradient; ZebraPose's code uses sigma 3 and smooths
+  ``H_i`` over batches with an EMA of 0.95, here each batch's own ``H_i``). Weight ``code_weight``.
 - ``L_params``: L1 on R6d (allocentric) and on t_SITE (GDR-Net / CDPN). The rotation target is
   the symmetric equivalent of the GT closest to the prediction (GDR-Net): ``R_allo_gt @ S_k``
   over the object's discrete symmetries and its continuous ones discretised at
@@ -72,7 +73,7 @@ def _pad_stack(tensors: list[torch.Tensor]) -> torch.Tensor:
 
 
 def bit_weights(code_prob: torch.Tensor, code_bits: torch.Tensor, mask: torch.Tensor,
-                sigma: float = 0.5) -> torch.Tensor:
+                sigma: float = 3.0) -> torch.Tensor:
     """ZebraPose hierarchical weights (d,): ``exp(sigma * min(H_i, 0.5 - H_i))`` normalised to mean 1.
 
     code_prob, code_bits (B,d,H,W); mask (B,1,H,W). ``H_i``: fraction of wrong bit i in the mask.
@@ -97,7 +98,7 @@ class SymNetLoss(nn.Module):
 
     def __init__(self, cfg: LossConfig, sym_R: list[torch.Tensor], points: list[torch.Tensor],
                  extents: list[float], z_scale: float, sym_t: list[torch.Tensor] | None = None,
-                 bit_weight_sigma: float = 0.5):
+                 bit_weight_sigma: float = 3.0):
         super().__init__()
         if not (len(sym_R) == len(points) == len(extents)):
             raise ValueError("SymNetLoss: sym_R, points and extents need one entry per object")
