@@ -42,7 +42,7 @@ def _inputs(b: int, s: int, seed: int = 0):
 
 @pytest.mark.parametrize("kw", [
     {}, {"obj_conditioning": "embedding"}, {"output_size": 64}, {"output_size": 16, "cpr_coords": False},
-    {"dilated": True, "backbone_layers": 4}, {"backbone": "resnet50", "backbone_layers": 2},
+    {"dilated": True, "backbone_layers": 4}, {"backbone": "resnet50", "backbone_layers": 2}, {"norm": "group"},
 ])
 def test_shapes_and_gradients_of_every_output(kw):
     torch.manual_seed(0)
@@ -68,6 +68,22 @@ def test_shapes_and_gradients_of_every_output(kw):
     R = out["R"].detach()
     assert torch.allclose(R @ R.transpose(1, 2), torch.eye(3).expand(b, 3, 3), atol=1e-5)
     assert torch.allclose(torch.linalg.det(R), torch.ones(b), atol=1e-5)
+
+
+def test_group_norm_makes_each_sample_independent_of_its_batch():
+    # model.norm=group: no BatchNorm left, so in training mode a sample's outputs are the same
+    # alone or in a batch (with BatchNorm they depend on the batch's statistics)
+    torch.manual_seed(0)
+    model = SymNet(ModelConfig(**TINY, norm="group"), [1, 5, 7]).train()
+    assert not any(isinstance(m, torch.nn.BatchNorm2d) for m in model.modules())
+    img, obj, c, s, K = _inputs(3, TINY["input_size"])
+    full = model(img, obj, c, s, K)
+    alone = model(img[1:2], obj[1:2], c[1:2], s[1:2], K[1:2])
+    for key in ("code_logits", "mask_amodal_logits", "r6d", "t_mm"):
+        assert torch.allclose(full[key][1:2], alone[key], atol=1e-4), key
+    bn = SymNet(ModelConfig(**TINY), [1, 5, 7]).train()
+    assert not torch.allclose(bn(img, obj, c, s, K)["code_logits"][1:2],
+                              bn(img[1:2], obj[1:2], c[1:2], s[1:2], K[1:2])["code_logits"], atol=1e-4)
 
 
 def test_pose_outputs_are_decoded_from_r6d_and_site():

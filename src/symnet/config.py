@@ -47,6 +47,7 @@ class ModelConfig(_Section):
     cpr_coords: bool = True  # add 2D pixel coordinates to the CPR input
     decoder_coords: bool = False  # CoordConv: crop pixel coordinates appended to every decoder fuse input
     channels_last: bool = True
+    norm: Literal["batch", "group"] = "batch"  # encoder/decoder normalisation; group: GroupNorm (small per-GPU batches)
     xyz_head: bool = False  # 3 more output channels per object: the code-cell centre of each pixel (loss.xyz_weight)
 
 

@@ -81,7 +81,7 @@ class Encoder(nn.Module):
         super().__init__()
         ctor = {"resnet18": torchvision.models.resnet18, "resnet34": torchvision.models.resnet34,
                 "resnet50": torchvision.models.resnet50}[cfg.backbone]
-        net = ctor(weights=None)  # never download: weights only from a local file
+        net = ctor(weights=None, norm_layer=norm_layer(cfg.norm))  # never download: weights only from a local file
         if cfg.pretrained_path:
             load_pretrained_backbone(net, cfg.pretrained_path)
         if not 2 <= cfg.backbone_layers <= 4:
@@ -134,8 +134,18 @@ def load_pretrained_backbone(net: nn.Module, path: str | Path) -> None:
 # Decoder
 
 
-def _conv_bn_relu(cin: int, cout: int) -> nn.Sequential:
-    return nn.Sequential(nn.Conv2d(cin, cout, 3, padding=1, bias=False), nn.BatchNorm2d(cout),
+def norm_layer(kind: str):
+    """``channels -> module`` for ``model.norm``: BatchNorm2d, or GroupNorm with groups of 8
+    channels (at most 32 groups), which does not depend on the batch size."""
+    if kind == "batch":
+        return nn.BatchNorm2d
+    if kind == "group":
+        return lambda c: nn.GroupNorm(max(1, min(32, c // 8)), c)
+    raise ValueError(f"model.norm must be 'batch' or 'group', got {kind!r}")
+
+
+def _conv_bn_relu(cin: int, cout: int, norm: str = "batch") -> nn.Sequential:
+    return nn.Sequential(nn.Conv2d(cin, cout, 3, padding=1, bias=False), norm_layer(norm)(cout),
                          nn.ReLU(inplace=True))
 
 
@@ -150,12 +160,12 @@ class Decoder(nn.Module):
 
     At every encoder level with stride >= out_stride (deep to shallow) the running map is
     upsampled bilinearly to the level's size, concatenated with the skip feature and fused by a
-    3x3 conv + BN + ReLU. Below the stem's stride (out_stride 1) it upsamples without skips.
-    Output: (B, out_channels, S/out_stride, S/out_stride).
+    3x3 conv + norm (``norm``: ``model.norm``) + ReLU. Below the stem's stride (out_stride 1) it
+    upsamples without skips. Output: (B, out_channels, S/out_stride, S/out_stride).
     """
 
     def __init__(self, enc_channels: list[int], enc_strides: list[int], out_stride: int, base: int,
-                 coords: bool = False):
+                 coords: bool = False, norm: str = "batch"):
         super().__init__()
         self.coords = coords
         k = 2 if coords else 0  # CoordConv: crop pixel coordinates appended to every fuse input
@@ -163,13 +173,13 @@ class Decoder(nn.Module):
             raise ValueError(f"input_size / output_size must be 1, 2, 4 or 8, got {out_stride}")
         deep = len(enc_channels) - 1
         cur = _decoder_width(enc_strides[deep], base)
-        self.entry = nn.Sequential(nn.Conv2d(enc_channels[deep], cur, 1, bias=False), nn.BatchNorm2d(cur),
+        self.entry = nn.Sequential(nn.Conv2d(enc_channels[deep], cur, 1, bias=False), norm_layer(norm)(cur),
                                    nn.ReLU(inplace=True))
         self.skip_ids = [i for i in range(deep - 1, -1, -1) if enc_strides[i] >= out_stride]
         fuse = []
         for i in self.skip_ids:
             w = _decoder_width(enc_strides[i], base)
-            fuse.append(_conv_bn_relu(cur + enc_channels[i] + k, w))
+            fuse.append(_conv_bn_relu(cur + enc_channels[i] + k, w, norm))
             cur = w
         self.fuse = nn.ModuleList(fuse)
         last_stride = enc_strides[self.skip_ids[-1]] if self.skip_ids else enc_strides[deep]
@@ -178,7 +188,7 @@ class Decoder(nn.Module):
         while s > out_stride:
             s //= 2
             w = _decoder_width(s, base)
-            extra.append(_conv_bn_relu(cur + k, w))
+            extra.append(_conv_bn_relu(cur + k, w, norm))
             cur = w
         self.extra = nn.ModuleList(extra)
         self.out_channels = cur
@@ -284,10 +294,10 @@ class SymNet(nn.Module):
         self.encoder = Encoder(cfg)
         out_stride = cfg.input_size // cfg.output_size
         self.decoder = Decoder(self.encoder.channels, self.encoder.strides, out_stride, cfg.decoder_channels,
-                               coords=cfg.decoder_coords)
+                               coords=cfg.decoder_coords, norm=cfg.norm)
         c = self.decoder.out_channels
         n_head = self.out_per_obj * (self.n_objects if cfg.obj_conditioning == "channels" else 1)
-        self.head = nn.Sequential(_conv_bn_relu(c, c), nn.Conv2d(c, n_head, 1))
+        self.head = nn.Sequential(_conv_bn_relu(c, c, cfg.norm), nn.Conv2d(c, n_head, 1))
         if cfg.obj_conditioning == "embedding":
             self.film = nn.Embedding(self.n_objects, 2 * c)
             nn.init.zeros_(self.film.weight)  # start as the identity modulation
