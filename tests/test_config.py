@@ -32,7 +32,7 @@ def test_every_str_field_is_enumerated_or_declared_free_form():
 def test_choices_are_the_literal_annotations():
     """One home for the allowed values: CHOICES is read off the Literal annotations."""
     literal = {k: typing.get_args(h) for k, h in _field_hints().items() if typing.get_origin(h) is typing.Literal}
-    assert C.CHOICES == literal and len(literal) == 13  # 12 before train.schedule_span
+    assert C.CHOICES == literal and len(literal) == 14  # 12 before train.schedule_span, 13 before model.norm
     assert literal["train.schedule_span"] == ("steps", "minutes")
 
 
