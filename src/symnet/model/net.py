@@ -144,7 +144,7 @@ def norm_layer(kind: str):
     raise ValueError(f"model.norm must be 'batch' or 'group', got {kind!r}")
 
 
-def _conv_bn_relu(cin: int, cout: int, norm: str = "batch") -> nn.Sequential:
+def _conv_norm_relu(cin: int, cout: int, norm: str = "batch") -> nn.Sequential:
     return nn.Sequential(nn.Conv2d(cin, cout, 3, padding=1, bias=False), norm_layer(norm)(cout),
                          nn.ReLU(inplace=True))
 
@@ -179,7 +179,7 @@ class Decoder(nn.Module):
         fuse = []
         for i in self.skip_ids:
             w = _decoder_width(enc_strides[i], base)
-            fuse.append(_conv_bn_relu(cur + enc_channels[i] + k, w, norm))
+            fuse.append(_conv_norm_relu(cur + enc_channels[i] + k, w, norm))
             cur = w
         self.fuse = nn.ModuleList(fuse)
         last_stride = enc_strides[self.skip_ids[-1]] if self.skip_ids else enc_strides[deep]
@@ -188,7 +188,7 @@ class Decoder(nn.Module):
         while s > out_stride:
             s //= 2
             w = _decoder_width(s, base)
-            extra.append(_conv_bn_relu(cur + k, w, norm))
+            extra.append(_conv_norm_relu(cur + k, w, norm))
             cur = w
         self.extra = nn.ModuleList(extra)
         self.out_channels = cur
@@ -297,7 +297,7 @@ class SymNet(nn.Module):
                                coords=cfg.decoder_coords, norm=cfg.norm)
         c = self.decoder.out_channels
         n_head = self.out_per_obj * (self.n_objects if cfg.obj_conditioning == "channels" else 1)
-        self.head = nn.Sequential(_conv_bn_relu(c, c, cfg.norm), nn.Conv2d(c, n_head, 1))
+        self.head = nn.Sequential(_conv_norm_relu(c, c, cfg.norm), nn.Conv2d(c, n_head, 1))
         if cfg.obj_conditioning == "embedding":
             self.film = nn.Embedding(self.n_objects, 2 * c)
             nn.init.zeros_(self.film.weight)  # start as the identity modulation
