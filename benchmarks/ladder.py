@@ -141,8 +141,8 @@ class AloneRenders(torch.utils.data.Dataset):
         if n == 0:
             return []
         ids = [int(i) for i in rng.choice(np.asarray(self.obj_ids), size=n, replace=True)]
-        uv = self.K @ t_target
-        ts = place_centres(rng, np.array([self.radii[i] for i in ids]), uv[:2] / uv[2], self.K, 640, 480,
+        uv = geometry.project_points(t_target[None], self.K)[0]  # the target's image point
+        ts = place_centres(rng, np.array([self.radii[i] for i in ids]), uv, self.K, 640, 480,
                            self.z_range, placed=[(self.radii[target_id], t_target)])
         return list(zip(ids, geometry.random_rotation(rng, n), ts))
 

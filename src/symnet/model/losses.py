@@ -97,8 +97,7 @@ class SymNetLoss(nn.Module):
     """
 
     def __init__(self, cfg: LossConfig, sym_R: list[torch.Tensor], points: list[torch.Tensor],
-                 extents: list[float], z_scale: float, sym_t: list[torch.Tensor] | None = None,
-                 bit_weight_sigma: float = 3.0):
+                 extents: list[float], z_scale: float, sym_t: list[torch.Tensor] | None = None):
         super().__init__()
         if not (len(sym_R) == len(points) == len(extents)):
             raise ValueError("SymNetLoss: sym_R, points and extents need one entry per object")
@@ -106,7 +105,6 @@ class SymNetLoss(nn.Module):
             sym_t = [torch.zeros(r.shape[0], 3) for r in sym_R]
         self.cfg = cfg
         self.z_scale = float(z_scale)
-        self.bit_weight_sigma = bit_weight_sigma
         ext = torch.as_tensor(extents, dtype=torch.float32).clamp_min(1e-6)
         self.register_buffer("sym_R", _pad_stack([torch.as_tensor(r, dtype=torch.float32) for r in sym_R]))
         self.register_buffer("sym_t", _pad_stack([torch.as_tensor(t, dtype=torch.float32) for t in sym_t])
@@ -158,7 +156,7 @@ class SymNetLoss(nn.Module):
             per_px = nn.functional.binary_cross_entropy_with_logits(logits, bits, reduction="none")
         per_bit = (per_px * m).sum(dim=(0, 2, 3)) / m.sum().clamp_min(1.0)  # (d,)
         if c.bit_weighting:
-            per_bit = per_bit * bit_weights(p_code, bits, m, self.bit_weight_sigma)
+            per_bit = per_bit * bit_weights(p_code, bits, m, c.bit_weight_sigma)
         l_code = per_bit.mean()
 
         R_allo_gt = batch["R_allo"].float()
@@ -184,5 +182,4 @@ class SymNetLoss(nn.Module):
 def build_loss(cfg: LossConfig, objects: list, z_scale: float) -> SymNetLoss:
     """:class:`SymNetLoss` for ``objects`` (``bop.ObjectModel``, in the run's obj_ids order)."""
     sym_R, sym_t, points, extents = object_tables(objects, cfg.sym_disc_step, cfg.pm_points)
-    return SymNetLoss(cfg, sym_R, points, extents, z_scale, sym_t=sym_t,
-                      bit_weight_sigma=cfg.bit_weight_sigma)
+    return SymNetLoss(cfg, sym_R, points, extents, z_scale, sym_t=sym_t)

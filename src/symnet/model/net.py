@@ -137,11 +137,8 @@ def load_pretrained_backbone(net: nn.Module, path: str | Path) -> None:
 def norm_layer(kind: str):
     """``channels -> module`` for ``model.norm``: BatchNorm2d, or GroupNorm with groups of 8
     channels (at most 32 groups), which does not depend on the batch size."""
-    if kind == "batch":
-        return nn.BatchNorm2d
-    if kind == "group":
-        return lambda c: nn.GroupNorm(max(1, min(32, c // 8)), c)
-    raise ValueError(f"model.norm must be 'batch' or 'group', got {kind!r}")
+    # the allowed values are checked where every config is (ModelConfig's Literal annotation)
+    return {"batch": nn.BatchNorm2d, "group": lambda c: nn.GroupNorm(max(1, min(32, c // 8)), c)}[kind]
 
 
 def _conv_norm_relu(cin: int, cout: int, norm: str = "batch") -> nn.Sequential:
