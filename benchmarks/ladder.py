@@ -180,7 +180,7 @@ def switch_to_scene_at(ds: AloneRenders, step: int):
 
 def main(argv: list[str] | None = None) -> int:
     sys.path.insert(0, str(Path(__file__).resolve().parent))
-    from learning import add_common_args, print_curves, print_per_object
+    from learning import add_common_args, print_curves, print_overall, print_per_object
 
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     add_common_args(ap, steps=600, val_every=200)
@@ -193,6 +193,9 @@ def main(argv: list[str] | None = None) -> int:
                     help="train on rung-1 renders (grey, alone, one light) for the first N steps, then on the "
                          "chosen factors (validation always on the chosen factors)")
     ap.add_argument("--full-frame", action="store_true", help="render the box at the 640x480 image's resolution and resample it like a dataset crop")
+    ap.add_argument("--synth-val", type=Path, default=None,
+                    help="after training, also validate on the GT-box crops of this dataset's test split (symnet "
+                         "synth scenes: what learning.py and the demo are judged on)")
     a = ap.parse_args(argv)
     torch.set_num_threads(a.threads)
     import roma  # noqa: F401  (before any GL context: see docs/interfaces.md)
@@ -224,6 +227,13 @@ def main(argv: list[str] | None = None) -> int:
     print(f"# rung objects {obj_ids}, {scene}, augment {a.augment}, curriculum {a.curriculum}, {' '.join(a.overrides) or 'cpu_small'}, seed {a.seed}")
     print_curves(a.out / "metrics.csv", cfg.model.bits)
     print_per_object(res.model, val, objects, obj_ids)
+    if a.synth_val:
+        from symnet.data import build_val_crops
+
+        synth_val = build_val_crops(a.synth_val, cfg, progress=False)
+        print(f"# synth test crops of {a.synth_val} ({len(synth_val)}):")
+        print_per_object(res.model, synth_val, objects, obj_ids)
+        print_overall(res.model, synth_val, objects, obj_ids)
     return 0
 
 

@@ -34,6 +34,15 @@ def print_per_object(model, val: list[dict], objects: dict, obj_ids: list[int]) 
                   f"{v['rot_err_med_deg']:.1f} {v['adds_recall']:.3f}")
 
 
+def print_overall(model, val: list[dict], objects: dict, obj_ids: list[int]) -> None:
+    """One row of validation figures of ``model`` over all the crops ``val``."""
+    from symnet.train import validate
+
+    v = validate(model, val, objects, obj_ids)
+    print(f"all: amodal_iou {v['amodal_iou']:.3f} b1 {v['bit_err_1']:.3f} b2 {v['bit_err_2']:.3f} "
+          f"b3 {v['bit_err_3']:.3f} rot_med_deg {v['rot_err_med_deg']:.1f} adds {v['adds_recall']:.3f}")
+
+
 def stop_at_step(step: int):
     """A ``symnet.train.Hook`` that ends the run after ``step`` steps (the schedule is not changed)."""
     from symnet.train import Hook
