@@ -115,7 +115,7 @@ class AloneRenders(torch.utils.data.Dataset):
         if self.full_frame:  # uint8 like a dataset image, resampled to the input like a dataset crop
             img_u8 = np.round(img * 255).astype(np.uint8)
             img = geometry.crop_image(img_u8, np.array([px / 2, px / 2]), px, s_in, "linear").astype(np.float32) / 255
-        if self.augment:
+        if self.augment and d.color_aug:  # data.color_aug=false: the DZI jitter alone
             from symnet.data import ColorJitter
 
             img = ColorJitter.from_config(d).apply(img, rng)
