@@ -10,12 +10,16 @@ input like a dataset crop, instead of rendering the crop directly at the input s
 
     python benchmarks/ladder.py --dataset DS --objects 5 --steps 600 --out runs/rung0 [key=value ...]
     python benchmarks/ladder.py --dataset DS --steps 600 --background scene --out runs/rung2_bg
+    python benchmarks/ladder.py --dataset DS --steps 3000 --background scene --occluders 2,7 \
+        --scene-light --synth-val FRESH_DS --out runs/rung2_all optim.lr=1e-3
 
 Uses the models and SymCode tables of ``--dataset`` (``symnet synth`` + ``symnet encode``).
 Every training sample is a new render (the dataset never repeats), validation uses 256 fixed
 renders of the same kind with another seed. Prints bit errors, IoU, rotation error and ADD(-S)
 per validation step, like ``benchmarks/learning.py``: if codes are not learned here, the fault is
-in the model, the loss or the optimisation, not in the data (issue 9's ladder).
+in the model, the loss or the optimisation, not in the data (issue 9's ladder). ``--synth-val DS``
+then also validates on the GT-box test crops of a ``symnet synth`` dataset (what the demo is
+judged on).
 """
 
 from __future__ import annotations
@@ -180,7 +184,7 @@ def switch_to_scene_at(ds: AloneRenders, step: int):
 
 def main(argv: list[str] | None = None) -> int:
     sys.path.insert(0, str(Path(__file__).resolve().parent))
-    from learning import add_common_args, print_curves, print_overall, print_per_object
+    from learning import add_common_args, print_curves, print_per_object
 
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     add_common_args(ap, steps=600, val_every=200)
@@ -233,7 +237,6 @@ def main(argv: list[str] | None = None) -> int:
         synth_val = build_val_crops(a.synth_val, cfg, progress=False)
         print(f"# synth test crops of {a.synth_val} ({len(synth_val)}):")
         print_per_object(res.model, synth_val, objects, obj_ids)
-        print_overall(res.model, synth_val, objects, obj_ids)
     return 0
 
 

@@ -20,27 +20,23 @@ from pathlib import Path
 import torch
 
 
+def _figures(v: dict) -> str:
+    """A validation result (``symnet.train.validate``) as one row: IoU, bits 1-3, bit 1 in the
+    visible mask, rotation median, ADD(-S) recall."""
+    return (f"{v['amodal_iou']:.3f} {v['bit_err_1']:.3f} {v['bit_err_2']:.3f} {v['bit_err_3']:.3f} "
+            f"{v['bit_err_1_visib']:.3f} {v['rot_err_med_deg']:.1f} {v['adds_recall']:.3f}")
+
+
 def print_per_object(model, val: list[dict], objects: dict, obj_ids: list[int]) -> None:
-    """Validation figures of ``model`` per object on the crops ``val``."""
+    """Validation figures of ``model`` per object on the crops ``val``, then over all of them."""
     from symnet.train import validate
 
     print("per object (val crops): obj type n amodal_iou b1 b2 b3 b1v rot_med_deg adds")
     for k, oid in enumerate(obj_ids):
         sub = [c for c in val if int(c["obj_index"]) == k]
         if sub:
-            v = validate(model, sub, objects, obj_ids)
-            print(f"  {oid} {objects[oid].symmetry_type:>10} {len(sub):>3} {v['amodal_iou']:.3f} "
-                  f"{v['bit_err_1']:.3f} {v['bit_err_2']:.3f} {v['bit_err_3']:.3f} {v['bit_err_1_visib']:.3f} "
-                  f"{v['rot_err_med_deg']:.1f} {v['adds_recall']:.3f}")
-
-
-def print_overall(model, val: list[dict], objects: dict, obj_ids: list[int]) -> None:
-    """One row of validation figures of ``model`` over all the crops ``val``."""
-    from symnet.train import validate
-
-    v = validate(model, val, objects, obj_ids)
-    print(f"all: amodal_iou {v['amodal_iou']:.3f} b1 {v['bit_err_1']:.3f} b2 {v['bit_err_2']:.3f} "
-          f"b3 {v['bit_err_3']:.3f} rot_med_deg {v['rot_err_med_deg']:.1f} adds {v['adds_recall']:.3f}")
+            print(f"  {oid} {objects[oid].symmetry_type:>10} {len(sub):>3} {_figures(validate(model, sub, objects, obj_ids))}")
+    print(f"  all {'':>10} {len(val):>3} {_figures(validate(model, val, objects, obj_ids))}")
 
 
 def stop_at_step(step: int):
