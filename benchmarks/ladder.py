@@ -6,7 +6,9 @@ factors of ``symnet synth`` one at a time (``--background scene``: its procedura
 the demo's training path (``--augment``: DZI jitter of the box and colour augmentation from the
 config; ``--full-frame``: the box rendered at the 640x480 image's resolution, then resampled to the
 input like a dataset crop, instead of rendering the crop directly at the input size);
-``--curriculum N`` trains on rung-1 renders for the first N steps, on the chosen factors after.
+``--curriculum N`` trains on rung-1 renders for the first N steps, on the chosen factors after;
+``--pool N`` renders N samples once and trains on them (the demo's fixed set of crops, made the
+ladder's way).
 
     python benchmarks/ladder.py --dataset DS --objects 5 --steps 600 --out runs/rung0 [key=value ...]
     python benchmarks/ladder.py --dataset DS --steps 600 --background scene --out runs/rung2_bg
@@ -165,6 +167,30 @@ class AloneRenders(torch.utils.data.Dataset):
         return bg.astype(np.float32) / 255.0
 
 
+class PooledRenders(torch.utils.data.Dataset):
+    """A fixed pool of ``n`` renders of ``renders`` made once, like the demo's pre-rendered crops:
+    sample k is render ``k % n`` (DZI jitter, if any, drawn once per render); ``colour`` (a
+    ``symnet.data.ColorJitter`` or None) is drawn afresh for every k, as the demo does per epoch."""
+
+    def __init__(self, renders: AloneRenders, n: int, colour, seed: int, length: int = 200_000):
+        self.samples = [renders[k] for k in range(n)]
+        self.colour, self.seed, self.length = colour, seed, length
+
+    def __len__(self) -> int:
+        return self.length
+
+    def set_epoch(self, epoch: int) -> None:  # samples are a function of k only
+        pass
+
+    def __getitem__(self, k: int) -> dict:
+        s = dict(self.samples[int(k) % len(self.samples)])
+        if self.colour is not None:
+            img = s["image"].permute(1, 2, 0).numpy().copy()
+            img = self.colour.apply(img, np.random.default_rng((self.seed, 1, int(k))))
+            s["image"] = torch.from_numpy(img).permute(2, 0, 1).contiguous()
+        return s
+
+
 def switch_to_scene_at(ds: AloneRenders, step: int):
     """A ``symnet.train.Hook``: ``ds`` renders rung 1 (grey background, alone, one light, no
     augmentation) until ``step``, then its own factors (``num_workers`` 0: the loader reads ``ds``)."""
@@ -197,6 +223,9 @@ def main(argv: list[str] | None = None) -> int:
                     help="train on rung-1 renders (grey, alone, one light) for the first N steps, then on the "
                          "chosen factors (validation always on the chosen factors)")
     ap.add_argument("--full-frame", action="store_true", help="render the box at the 640x480 image's resolution and resample it like a dataset crop")
+    ap.add_argument("--pool", type=int, default=0,
+                    help="render N samples once and train on them (the colour augmentation of --augment drawn "
+                         "per sample), instead of a fresh render for every sample")
     ap.add_argument("--synth-val", type=Path, default=None,
                     help="after training, also validate on the GT-box crops of this dataset's test split (symnet "
                          "synth scenes: what learning.py and the demo are judged on)")
@@ -219,7 +248,18 @@ def main(argv: list[str] | None = None) -> int:
     lo, hi = (int(x) for x in a.occluders.split(","))
     scene = {"background": a.background, "occluders": (lo, hi), "scene_light": a.scene_light,
              "full_frame": a.full_frame}
-    train_ds = AloneRenders(a.dataset, tables, objects, obj_ids, cfg, seed=a.seed, augment=a.augment, **scene)
+    if a.pool and a.curriculum:
+        raise SystemExit("--pool and --curriculum: choose one (a pool is rendered once, with the chosen factors)")
+    if a.pool:
+        from symnet.config import replace
+        from symnet.data import ColorJitter
+
+        colour = ColorJitter.from_config(cfg.data) if a.augment and cfg.data.color_aug else None
+        once = AloneRenders(a.dataset, tables, objects, obj_ids, replace(cfg, data={"color_aug": False}),
+                            seed=a.seed, augment=a.augment, **scene)
+        train_ds = PooledRenders(once, a.pool, colour, a.seed)
+    else:
+        train_ds = AloneRenders(a.dataset, tables, objects, obj_ids, cfg, seed=a.seed, augment=a.augment, **scene)
     val_ds = AloneRenders(a.dataset, tables, objects, obj_ids, cfg, seed=10_000 + a.seed, **scene)  # no augmentation
     val = [val_ds[i] for i in range(256)]
     hooks = []
@@ -228,7 +268,7 @@ def main(argv: list[str] | None = None) -> int:
     data = SimpleNamespace(dataset=train_ds, obj_ids=obj_ids, objects=objects, code_dir=None,
                            scheme=cfg.data.scheme, bits=int(next(iter(tables.values())).bits))
     res = fit(data, cfg, a.out, val_crops=val, hooks=hooks)
-    print(f"# rung objects {obj_ids}, {scene}, augment {a.augment}, curriculum {a.curriculum}, {' '.join(a.overrides) or 'cpu_small'}, seed {a.seed}")
+    print(f"# rung objects {obj_ids}, {scene}, augment {a.augment}, curriculum {a.curriculum}, pool {a.pool}, {' '.join(a.overrides) or 'cpu_small'}, seed {a.seed}")
     print_curves(a.out / "metrics.csv", cfg.model.bits)
     print_per_object(res.model, val, objects, obj_ids)
     if a.synth_val:

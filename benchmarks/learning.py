@@ -1,12 +1,13 @@
 """Learning experiments: train on a BOP dataset and print validation curves on fixed crops.
 
     python benchmarks/learning.py --dataset DS --val-dataset DS2 --steps 500 --val-every 250 \
-        --out runs/exp_name [--seed 0] [key=value ...]
+        --out runs/exp_name [--seed 0] [--val-jitter 0.25] [key=value ...]
 
 Trains ``cpu_small`` (plus the overrides) on ``--dataset`` with validation (per-bit error in the
 GT amodal mask, amodal IoU, median symmetric rotation error, ADD(-S) recall) on crops of
 ``--val-dataset``'s test split (GT boxes, no augmentation: crops the training never saw), and
-prints one row per validation step. The figures of BENCHMARKS.md "Learning" come from it.
+prints one row per validation step; ``--val-jitter S`` then also validates with the GT boxes
+jittered by S (a detector's boxes). The figures of BENCHMARKS.md "Learning" come from it.
 """
 
 from __future__ import annotations
@@ -81,6 +82,9 @@ def main(argv: list[str] | None = None) -> int:
     add_common_args(ap, steps=500, val_every=250)
     ap.add_argument("--val-dataset", type=Path, default=None, help="default: --dataset")
     ap.add_argument("--val-crops", type=int, default=256)
+    ap.add_argument("--val-jitter", type=float, default=None, metavar="S",
+                    help="at the end, also validate on the same instances with boxes jittered by scale and "
+                         "shift S (geometry.dzi_box): how the model takes a detector's imprecise boxes")
     ap.add_argument("--stop-at", type=int, default=None,
                     help="stop after this many steps while the LR schedule spans --steps (what the demo's "
                          "time budget does when it stops before train.max_steps)")
@@ -102,6 +106,11 @@ def main(argv: list[str] | None = None) -> int:
     print(f"# {' '.join(a.overrides) or 'baseline'} seed {a.seed}: data {t1 - t0:.0f} s, train {t2 - t1:.0f} s")
     print_curves(a.out / "metrics.csv", cfg.model.bits)
     print_per_object(res.model, val, data.objects, data.obj_ids)
+    if a.val_jitter is not None:
+        jittered = build_val_crops(a.val_dataset or a.dataset, cfg, progress=False,
+                                   box_jitter=(a.val_jitter, a.val_jitter))
+        print(f"# boxes jittered by scale and shift {a.val_jitter}:")
+        print_per_object(res.model, jittered, data.objects, data.obj_ids)
     return 0
 
 

@@ -408,3 +408,33 @@ def test_pre_render_with_a_partial_auto_cache_makes_no_gl_context_here(synth_ds,
     out = subprocess.run([sys.executable, "-c", script, str(root)], capture_output=True, text=True, timeout=600)
     assert out.returncode == 0, out.stderr
     assert "gl context in parent: False" in out.stdout
+
+
+def test_val_crops_gt_boxes_or_seeded_jitter_within_its_bounds(synth_ds):
+    from symnet.data import build_val_crops
+
+    cfg = replace(_cfg(), train={"val_split": "train_pbr", "val_crops": 6})
+    gt = build_val_crops(synth_ds, cfg, progress=False)
+    jit = build_val_crops(synth_ds, cfg, progress=False, box_jitter=(0.2, 0.1))
+    assert len(gt) == len(jit) == 6
+    index = build_train_data(synth_ds, _cfg(), progress=False).dataset.index
+    pad = cfg.data.dzi_pad
+    by_centre = {}
+    for r in range(len(index.obj_id)):
+        x, y, w, h = index.bbox_visib[r]
+        by_centre[(round(x + w / 2, 3), round(y + h / 2, 3))] = (w, h)
+    moved = 0
+    for g, j in zip(gt, jit):
+        c = g["box_center"].double()
+        w, h = by_centre[tuple(round(float(v), 3) for v in c)]  # GT crops: the visible box's centre
+        assert float(g["box_size"]) == pytest.approx(max(w, h) * pad, rel=1e-5)
+        assert torch.equal(g["t_mm"], j["t_mm"])  # the same instances, in the same order
+        d = (j["box_center"].double() - c).abs()
+        assert d[0] <= 0.1 * w + 1e-3 and d[1] <= 0.1 * h + 1e-3
+        assert 0.8 - 1e-5 <= float(j["box_size"]) / float(g["box_size"]) <= 1.2 + 1e-5
+        moved += int(not torch.equal(g["box_center"], j["box_center"]))
+    assert moved == len(gt)
+    again = build_val_crops(synth_ds, cfg, progress=False, box_jitter=(0.2, 0.1))
+    assert all(torch.equal(a["image"], b["image"]) for a, b in zip(jit, again))
+    with pytest.raises(ValueError, match="box_jitter"):
+        build_val_crops(synth_ds, cfg, progress=False, box_jitter=(1.5, 0.0))

@@ -907,14 +907,20 @@ def build_train_data(dataset_dir: str | os.PathLike, cfg: Config, *, progress: b
                      scheme=d.scheme, bits=table_bits, label_cache=cache_dir)
 
 
-def build_val_crops(dataset_dir: str | os.PathLike, cfg: Config, *, progress: bool = True) -> list[dict]:
+def build_val_crops(dataset_dir: str | os.PathLike, cfg: Config, *, progress: bool = True,
+                    box_jitter: tuple[float, float] = (0.0, 0.0)) -> list[dict]:
     """Fixed validation samples: ``cfg.train.val_crops`` instances of ``cfg.train.val_split`` (a
     seeded draw without repeats; all of them when the split has fewer), each cropped at its GT
-    visible box padded by ``data.dzi_pad`` with no jitter and no augmentation, labels rendered at
-    the GT pose. Returns the sample dicts of docs/interfaces.md "A training sample"; the same
-    dataset and config give the same crops."""
+    visible box padded by ``data.dzi_pad`` with no augmentation, labels rendered at the GT pose.
+    ``box_jitter`` (scale, shift): the boxes are jittered as ``geometry.dzi_box`` does in training,
+    seeded by ``train.seed`` (a detector's imprecise boxes); default (0, 0), the GT boxes. Returns
+    the sample dicts of docs/interfaces.md "A training sample"; the same dataset, config and
+    jitter give the same crops."""
     d = cfg.data
-    vcfg = replace(cfg, data={"split": cfg.train.val_split, "dzi_scale": 0.0, "dzi_shift": 0.0,
+    scale, shift = (float(v) for v in box_jitter)
+    if not (0.0 <= scale < 1.0 and 0.0 <= shift):
+        raise ValueError(f"box_jitter: expected (scale in [0, 1), shift >= 0), got {box_jitter}")
+    vcfg = replace(cfg, data={"split": cfg.train.val_split, "dzi_scale": scale, "dzi_shift": shift,
                               "color_aug": False, "occlusion_aug": 0.0, "background_aug": False,
                               "plain_background_p": 0.0,
                               "label_source": "auto" if d.label_source == "cache" else d.label_source,
