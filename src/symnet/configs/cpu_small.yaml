@@ -25,10 +25,11 @@ data:
   scheme: symcode
   split: train_pbr
   visib_fract_min: 0.1
-  # DZI jitter +-10% (GDR-Net and tless_pbr: 25%). Issue-9 runs D0/D0m (demo schedule, two seeds,
-  # two fresh test sets): at GT boxes ADD(-S) +0.02 / +0.04, IoU +0.01; on boxes jittered 10% equal
-  # or better; on boxes jittered 25% ADD(-S) -0.04 (BENCHMARKS "A milder DZI jitter"). At this
-  # budget the 25% jitter slows learning more than it buys; for a loose detector set 0.25 back.
+  # DZI jitter +-10% (GDR-Net and tless_pbr: 25%). Issue-9 runs D0/D0m (demo schedule, three
+  # seeds, three fresh test sets): at GT boxes ADD(-S) +0.02 / +0.04 / +0.015, IoU +0.01 on each;
+  # on boxes jittered 10% ADD(-S) 0 / +0.04 / -0.07; jittered 25% -0.035 / -0.044 / -0.025
+  # (BENCHMARKS "A milder DZI jitter"). Tuned for GT or tight boxes (the demo); for a detector's
+  # looser boxes set 0.25 back.
   dzi_scale: 0.1
   dzi_shift: 0.1
   dzi_pad: 1.5
