@@ -323,6 +323,67 @@ def test_schedule_span_minutes_fits_the_cosine_to_the_time_budget(tmp_path, one_
     _assert_same_weights(ckpt["model"], _weights(tmp_path / "plain" / "checkpoints" / "last.pt"), atol=0.0)
 
 
+def _drive_schedule_hook(monkeypatch, seconds_per_step, max_minutes: float, **hook_kw):
+    """Run ScheduleToBudgetHook alone over a fake loop: step s takes ``seconds_per_step(s)``
+    seconds of a patched clock. Returns (the horizon it left, the clock when the loop ended on
+    that horizon or on the budget, the horizons it set)."""
+    from types import SimpleNamespace
+
+    import symnet.train as train_mod
+    from symnet.train import DistInfo, ScheduleToBudgetHook, lr_lambda_factory
+
+    clock = [0.0]
+    monkeypatch.setattr(train_mod.time, "monotonic", lambda: clock[0])
+    cfg = replace(tiny_config(100_000, max_minutes=max_minutes, schedule_span="minutes"), optim={"warmup_steps": 20})
+    opt = torch.optim.SGD([torch.nn.Parameter(torch.zeros(1))], lr=1.0)
+    sched = torch.optim.lr_scheduler.LambdaLR(opt, lr_lambda_factory(20, 100_000, "cosine"))
+    state = SimpleNamespace(cfg=cfg, scheduler=sched, total=100_000, start=0, step=0,
+                            dinfo=DistInfo(rank=0, world=1, local_rank=0), device=torch.device("cpu"))
+    hook = ScheduleToBudgetHook(max_minutes, last=20, **hook_kw)
+    hook.before_train(state)
+    horizons = []
+    while state.step < state.total and clock[0] <= 60.0 * max_minutes:
+        clock[0] += seconds_per_step(state.step)
+        state.step += 1
+        before = state.total
+        hook.after_step(state)
+        if state.total != before:
+            horizons.append(state.total)
+    return state.total, clock[0], horizons
+
+
+def test_schedule_span_minutes_refits_the_horizon_when_the_steps_speed_up(monkeypatch):
+    """The first 20 steps take 1 s, the rest 0.25 s, 10 minutes in all: the fit inside the
+    warm-up predicts 582 steps (done after 160 s, 440 s unused); the refits at 10% and 25% of
+    the horizon in force move it up until the run ends annealed and close to the budget."""
+    def speed_up(step):
+        return 1.0 if step < 20 else 0.25
+
+    total, clock, horizons = _drive_schedule_hook(monkeypatch, speed_up, 10.0, refit_fractions=())
+    assert horizons == [20 + int(0.97 * (600 - 20) / 1.0)] and clock == pytest.approx(20 + (582 - 20) * 0.25)
+    total, clock, horizons = _drive_schedule_hook(monkeypatch, speed_up, 10.0)
+    assert len(horizons) >= 2 and horizons[0] == 582 and horizons == sorted(horizons)
+    assert total == horizons[-1] and 0.85 * 600 < clock <= 600  # ended on its schedule, within the budget
+
+
+def test_schedule_span_minutes_refits_down_when_the_steps_slow_down(monkeypatch):
+    # 1 s per step, then 2 s from step 30: without a refit the time stops the run at ~60% of its
+    # cosine (LR still high); with them the horizon comes down and the run ends on it
+    def slow_down(step):
+        return 1.0 if step < 30 else 2.0
+
+    total, clock, _ = _drive_schedule_hook(monkeypatch, slow_down, 10.0, refit_fractions=())
+    assert clock > 600 and total == 582  # stopped by the time budget, far from the horizon
+    total, clock, horizons = _drive_schedule_hook(monkeypatch, slow_down, 10.0)
+    assert horizons[0] == 582 and horizons[-1] < 582 and clock <= 600
+
+
+def test_schedule_span_minutes_keeps_the_horizon_of_a_steady_clock(monkeypatch):
+    # refits within refit_tolerance change nothing: a steady machine gets the first fit's schedule
+    total, clock, horizons = _drive_schedule_hook(monkeypatch, lambda s: 1.0, 10.0)
+    assert horizons == [582] and total == 582 and clock == pytest.approx(582.0)
+
+
 def test_schedule_span_steps_keeps_max_steps_when_time_stops_the_run(tmp_path, one_second_per_step):
     res = fit(tiny_data(8), tiny_config(1000, max_minutes=1.0, ckpt_every=1000), tmp_path, hooks=[one_second_per_step])
     assert res.stopped_on_time and res.step == 62  # time read after the 61st tick exceeds 60 s

@@ -425,36 +425,58 @@ class ScheduleToBudgetHook(Hook):
     checkpoints hold it and a resumed run keeps it. Fixed inside the warm-up (``last`` <=
     ``optim.warmup_steps``), where the LR factor does not depend on the horizon, the schedule is
     exactly that of a run started with this ``max_steps`` (default_hooks: ``last`` = the warm-up
-    clipped to 15..40 steps). Validation time is not in the timed
-    steps: ``margin`` leaves room for it, and TimeBudgetHook still stops the run on time."""
+    clipped to 15..40 steps).
 
-    def __init__(self, max_minutes: float, first: int = 5, last: int = 40, margin: float = 0.97):
+    A few dozen steps time a noisy machine badly (the demo's steps 5-40 took 0.27 s each, its
+    whole run 0.22 s, so it ended 2.4 of its 12 minutes early), so the horizon is refitted
+    whenever the run reaches ``refit_fractions`` of the horizon in force, from the mean step time
+    since the previous fit (validation included; a machine that slows down is seen sooner than
+    in the mean since ``first``), when that moves it by more than ``refit_tolerance``.
+    Refits stop at a quarter of the run: there a cosine's factor changes by at most ~6% when its
+    horizon moves by 25%, so the LR does not jump. ``margin`` leaves room for what the timing does not predict, and TimeBudgetHook
+    still stops the run on time. A run resumed from a checkpoint keeps the horizon that
+    checkpoint holds and is not refitted."""
+
+    def __init__(self, max_minutes: float, first: int = 5, last: int = 40, margin: float = 0.97,
+                 refit_fractions: tuple[float, ...] = (0.1, 0.25), refit_tolerance: float = 0.03):
         self.max_s, self.first, self.last, self.margin = 60.0 * float(max_minutes), int(first), int(last), margin
+        self.refit_fractions, self.refit_tolerance = tuple(refit_fractions), float(refit_tolerance)
         self.t_first: float | None = None
 
     def before_train(self, state: LoopState) -> None:
         self.t0, self.active = time.monotonic(), state.start == 0
+        self.cap, self.next_refit = state.total, 0
 
     def after_step(self, state: LoopState) -> None:
         if not self.active:
             return
         if state.step == self.first:
-            self.t_first = time.monotonic()
+            self.t_first, self.step_first = time.monotonic(), state.step
         elif state.step == self.last and self.t_first is not None:
-            now = time.monotonic()
-            per_step = (now - self.t_first) / (self.last - self.first)
-            fit_steps = state.step + int(self.margin * max(0.0, self.max_s - (now - self.t0)) / per_step)
-            horizon = torch.tensor([float(min(state.total, max(fit_steps, state.step + 1)))], device=state.device)
-            if state.dinfo.world > 1:
-                dist.all_reduce(horizon, op=dist.ReduceOp.MIN)
-            state.total = state.cfg.train.max_steps = int(horizon.item())
+            self._fit(state, first_fit=True)
+        elif self.next_refit and state.step == self.next_refit:
+            self._fit(state, first_fit=False)
+
+    def _fit(self, state: LoopState, first_fit: bool) -> None:
+        now = time.monotonic()
+        per_step = (now - self.t_first) / (state.step - self.step_first)
+        window = f"{self.step_first}-{state.step}"
+        self.t_first, self.step_first = now, state.step  # the next fit times the steps from here
+        fit_steps = state.step + int(self.margin * max(0.0, self.max_s - (now - self.t0)) / per_step)
+        horizon = torch.tensor([float(min(self.cap, max(fit_steps, state.step + 1)))], device=state.device)
+        if state.dinfo.world > 1:
+            dist.all_reduce(horizon, op=dist.ReduceOp.MIN)
+        new_total = int(horizon.item())
+        if first_fit or abs(new_total - state.total) > self.refit_tolerance * state.total:
+            state.total = state.cfg.train.max_steps = new_total
             o = state.cfg.optim
             state.scheduler.lr_lambdas = [lr_lambda_factory(int(o.warmup_steps), state.total, o.schedule)
                                           for _ in state.scheduler.lr_lambdas]
-            self.active = False
             if state.dinfo.main:
-                print(f"train.schedule_span=minutes: {per_step:.3f} s/step over steps {self.first}-{self.last}; "
+                print(f"train.schedule_span=minutes: {per_step:.3f} s/step over steps {window}; "
                       f"the LR schedule spans {state.total} steps", flush=True)
+        later = [s for s in (int(f * state.total) for f in self.refit_fractions) if s > state.step]
+        self.next_refit = min(later) if later else 0
 
 
 def bit_error_counts(code_logits: torch.Tensor, code_bits: torch.Tensor, mask: torch.Tensor
