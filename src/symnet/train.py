@@ -433,9 +433,9 @@ class ScheduleToBudgetHook(Hook):
     since the previous fit (validation included; a machine that slows down is seen sooner than
     in the mean since ``first``), when that moves it by more than ``refit_tolerance``.
     Refits stop at a quarter of the run: there a cosine's factor changes by at most ~6% when its
-    horizon moves by 25%, so the LR does not jump. ``margin`` leaves room for what the timing does not predict, and TimeBudgetHook
-    still stops the run on time. A run resumed from a checkpoint keeps the horizon that
-    checkpoint holds and is not refitted."""
+    horizon moves by 25%, so the LR does not jump. ``margin`` leaves room for what the timing
+    does not predict, and TimeBudgetHook still stops the run on time. A run resumed from a
+    checkpoint keeps the horizon that checkpoint holds and is not refitted."""
 
     def __init__(self, max_minutes: float, first: int = 5, last: int = 40, margin: float = 0.97,
                  refit_fractions: tuple[float, ...] = (0.1, 0.25), refit_tolerance: float = 0.03):
