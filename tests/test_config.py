@@ -132,3 +132,11 @@ def test_shipped_configs_are_valid(name):
     cfg = C.load_config(name)
     C.validate_config(cfg)
     assert C.config_from_dict(cfg.to_dict()) == cfg
+
+
+def test_deep_supervision_needs_both_its_heads_and_its_weight():
+    assert C.load_config(None, ["model.deep_heads=true", "loss.deep_weight=1"]).model.deep_heads is True
+    with pytest.raises(ValueError, match=r"loss.deep_weight = 1.0 needs model.deep_heads=true"):
+        C.load_config(None, ["loss.deep_weight=1"])
+    with pytest.raises(ValueError, match=r"model.deep_heads=true needs loss.deep_weight > 0 \(got 0.0\)"):
+        C.load_config(None, ["model.deep_heads=true"])

@@ -12,7 +12,7 @@ from _synth_crops import SYM_R, BoxObject
 from symnet.bop import symmetry_transformations
 from symnet.config import LossConfig
 from symnet.geometry import matrix_to_rot6d, random_rotation
-from symnet.model.losses import SymNetLoss, bit_weights, build_loss
+from symnet.model.losses import SymNetLoss, bit_weights, build_loss, deep_code_loss
 
 
 class _Cylinder:
@@ -138,6 +138,59 @@ def test_gradients_reach_every_prediction(rng):
     _loss()(out, batch)["loss"].backward()
     for k in ("mask_visib_logits", "mask_amodal_logits", "code_logits", "r6d", "site", "R_allo"):
         assert out[k].grad is not None and out[k].grad.abs().sum() > 0, k
+
+
+def _deep_reference(logits: torch.Tensor, bits: torch.Tensor, amodal: torch.Tensor) -> float:
+    """deep_code_loss of one level written cell by cell."""
+    b, d, h, w = logits.shape
+    f = bits.shape[-1] // w
+    num = den = 0.0
+    for i in range(b):
+        for y in range(h):
+            for x in range(w):
+                m = amodal[i, 0, y * f:(y + 1) * f, x * f:(x + 1) * f]
+                cover = float(m.float().mean())
+                if cover == 0:
+                    continue
+                den += cover
+                for k in range(d):
+                    target = float((bits[i, k, y * f:(y + 1) * f, x * f:(x + 1) * f] * m).sum() / m.sum())
+                    p = float(torch.sigmoid(logits[i, k, y, x]))
+                    num += cover * -(target * math.log(p) + (1 - target) * math.log(1 - p))
+    return num / (den * d)
+
+
+def test_deep_code_loss_matches_a_cell_by_cell_reference():
+    g = torch.Generator().manual_seed(3)
+    bits = (torch.rand(2, 3, 16, 16, generator=g) > 0.5).float()
+    amodal = torch.zeros(2, 1, 16, 16)
+    amodal[0, 0, 2:11, 3:14] = 1.0
+    amodal[1, 0, 5:16, 0:7] = 1.0
+    levels = [torch.randn(2, 3, 4, 4, generator=g), torch.randn(2, 3, 8, 8, generator=g)]
+    got = deep_code_loss(levels, bits, amodal)
+    want = sum(_deep_reference(lv, bits, amodal) for lv in levels)
+    assert float(got) == pytest.approx(want, rel=1e-5)
+    # cells without object pixels do not count
+    empty = torch.nn.functional.adaptive_avg_pool2d(amodal, 4) == 0
+    moved = torch.where(empty, levels[0] + 7.0, levels[0])
+    assert float(deep_code_loss([moved], bits, amodal)) == pytest.approx(float(deep_code_loss(levels[:1], bits, amodal)))
+    # the minimum is at the logits of each cell's fraction of 1-bits: zero gradient there
+    frac = (torch.nn.functional.adaptive_avg_pool2d(bits * amodal, 4)
+            / torch.nn.functional.adaptive_avg_pool2d(amodal, 4).clamp_min(1e-6)).clamp(1e-4, 1 - 1e-4)
+    best = torch.logit(frac).requires_grad_(True)
+    deep_code_loss([best], bits, amodal).backward()
+    assert best.grad.abs().max() < 1e-5
+
+
+def test_deep_weight_adds_the_deep_term_to_the_loss():
+    R = torch.eye(3)[None].repeat(2, 1, 1)
+    out, batch = _batch_out(R, R)
+    so = out["code_logits"].shape[-1]
+    out["deep_code_logits"] = [torch.zeros(2, out["code_logits"].shape[1], so // 4, so // 4)]
+    plain = _loss()(out, batch)
+    deep = _loss(LossConfig(pm_points=256, deep_weight=2.0))(out, batch)
+    assert float(deep["deep"]) > 0 and float(plain["deep"]) == 0.0
+    assert float(deep["loss"]) == pytest.approx(float(plain["loss"]) + 2.0 * float(deep["deep"]), rel=1e-6)
 
 
 def test_table_length_mismatch_is_an_error():

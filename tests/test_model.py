@@ -124,6 +124,34 @@ def test_object_channels_select_each_samples_object():
         assert torch.allclose(model.dense(img2, torch.tensor([0, 1])), gathered, atol=1e-5)
 
 
+@pytest.mark.parametrize("conditioning", ["channels", "embedding"])
+def test_deep_heads_add_coarse_code_maps_and_change_nothing_else(conditioning):
+    torch.manual_seed(0)
+    cfg = ModelConfig(**TINY, obj_conditioning=conditioning, deep_heads=True)
+    model = SymNet(cfg, [1, 5, 7]).eval()
+    plain = SymNet(ModelConfig(**TINY, obj_conditioning=conditioning), [1, 5, 7]).eval()
+    missing, unexpected = plain.load_state_dict(model.state_dict(), strict=False)
+    assert not missing and all(k.startswith("deep_heads.") for k in unexpected) and unexpected
+    img, obj, c, s, K = _inputs(3, cfg.input_size)
+    with torch.no_grad():
+        out, ref = model(img, obj, c, s, K), plain(img, obj, c, s, K)
+    for key in ("code_logits", "mask_amodal_logits", "r6d", "t_mm"):
+        assert torch.equal(out[key], ref[key]), key
+    # TINY: encoder to layer3 (stride 16) -> the decoder's entry (4x4) and its stride-8 level (8x8)
+    deep = out["deep_code_logits"]
+    assert [tuple(d.shape) for d in deep] == [(3, BITS, 4, 4), (3, BITS, 8, 8)]
+    # each sample gets its own object's channels of the multi-object 1x1 conv
+    with torch.no_grad():
+        levels = model.decoder.levels(model.encoder((img - model.mean) / model.std))
+        for d, j, head in zip(deep, model.deep_levels, model.deep_heads):
+            full = head(levels[j]).view(3, 3, BITS, *d.shape[-2:])
+            assert torch.allclose(d, full[torch.arange(3), obj], atol=1e-6)
+    # and their loss trains the encoder
+    model.train()
+    model(img, obj, c, s, K)["deep_code_logits"][0].pow(2).sum().backward()
+    assert model.encoder.stem[0].weight.grad.abs().sum() > 0
+
+
 def test_missing_pretrained_file_is_a_clear_error(tmp_path):
     with pytest.raises(FileNotFoundError, match="pretrained_path"):
         SymNet(ModelConfig(**TINY, pretrained_path=str(tmp_path / "none.pth")), [1])

@@ -49,6 +49,7 @@ class ModelConfig(_Section):
     channels_last: bool = True
     norm: Literal["batch", "group"] = "batch"  # encoder/decoder normalisation; group: GroupNorm (small per-GPU batches)
     xyz_head: bool = False  # 3 more output channels per object: the code-cell centre of each pixel (loss.xyz_weight)
+    deep_heads: bool = False  # code-bit heads on the decoder's stride >= 8 maps: deep supervision (loss.deep_weight)
 
 
 @dataclass
@@ -103,6 +104,9 @@ class LossConfig(_Section):
     # auxiliary (not in the paper): L1 between model.xyz_head's maps and the centre of each pixel's
     # code cell (code_main_points, in object extents) inside the GT amodal mask; 0 = off
     xyz_weight: float = 0.0
+    # deep supervision (not in the paper): BCE between model.deep_heads' coarse code maps and the
+    # fraction of each cell's GT amodal pixels whose bit is 1, weighted by the cell's coverage; 0 = off
+    deep_weight: float = 0.0
     sym_disc_step: float = 0.05  # discretisation of continuous symmetries for the losses (rad)
 
 
@@ -276,6 +280,12 @@ def validate_config(cfg: Config, source: str = "config") -> None:
     if cfg.loss.xyz_weight > 0 and not m.xyz_head:
         raise ValueError(f"{source}: loss.xyz_weight = {cfg.loss.xyz_weight} needs model.xyz_head=true "
                          f"(the maps it supervises)")
+    if cfg.loss.deep_weight > 0 and not m.deep_heads:
+        raise ValueError(f"{source}: loss.deep_weight = {cfg.loss.deep_weight} needs model.deep_heads=true "
+                         f"(the coarse code maps it supervises)")
+    if m.deep_heads and not cfg.loss.deep_weight > 0:
+        raise ValueError(f"{source}: model.deep_heads=true needs loss.deep_weight > 0 (got "
+                         f"{cfg.loss.deep_weight}); without it the heads are never trained")
 
 
 def apply_overrides(cfg: Config, overrides: list[str]) -> Config:

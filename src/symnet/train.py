@@ -50,7 +50,7 @@ from symnet.model import SymNet, build_model
 from symnet.model.losses import build_loss
 
 CKPT_KEYS = ("model", "step", "config", "obj_ids")
-METRIC_KEYS = ("loss", "mask", "code", "rot", "trans", "pm", "xyz")
+METRIC_KEYS = ("loss", "mask", "code", "rot", "trans", "pm", "xyz", "deep")
 
 
 # --------------------------------------------------------------------------------------

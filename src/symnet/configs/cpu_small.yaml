@@ -21,6 +21,10 @@ model:
   cpr_fc: 256
   cpr_coords: true
   channels_last: true
+  # deep supervision of the code bits on the decoder's 4x4 and 8x8 maps (loss.deep_weight). Issue-9
+  # runs DS1 (1,150 steps, three seeds, three fresh test sets): bit 1 -0.022 / -0.018 / -0.025,
+  # ADD(-S) +0.09 / +0.03 / +0.02, IoU and bits 2-3 within 0.01, ~3% slower a step
+  deep_heads: true
 data:
   scheme: symcode
   split: train_pbr
@@ -43,6 +47,7 @@ loss:
   code_weight: 1.0
   code_loss: bce          # issue-9 ladder rung 0 (600 steps): bit 1 0.33 -> 0.27, bit 2 0.25 -> 0.24 (BENCHMARKS "Learning")
   code_mask: amodal
+  deep_weight: 1.0        # DS3 (weight 3): bit 1 -0.031 on seed 0 but +0.0 on seed 1, the IoU -0.006 on both
   rot_weight: 1.0
   trans_weight: 1.0
   pm_weight: 1.0

@@ -18,6 +18,9 @@ model:
   cpr_fc: 256
   cpr_coords: true
   channels_last: true
+  # deep_heads (cpu_small: on) stays off here: its gain was measured only at CPU budgets and 64 px
+  # inputs, where the codes sit near their prior; with 256 px inputs and long schedules it is untested
+  deep_heads: false
 data:
   scheme: symcode
   split: train_pbr

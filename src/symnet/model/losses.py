@@ -22,6 +22,8 @@ the four terms without weights):
   ``model.xyz_head`` maps and the centre of each pixel's code cell (``code_main_points`` of the
   table, centred and divided by the object's extent), averaged over the GT amodal mask and the
   three channels. A smooth target for the same surface partition the bits encode.
+- ``L_deep`` (deep supervision, not in the paper; ``deep_weight``, default 0): BCE between the
+  ``model.deep_heads`` coarse code logits and soft targets, see :func:`deep_code_loss`.
 - ``L_ADD-S`` (PoseCNN's ShapeMatch-Loss): symmetry-aware point matching, the minimum over the
   symmetric GT poses of the mean distance between model points under the predicted and the GT
   rotation, points (and symmetry offsets) divided by the object's extent so that every object
@@ -85,6 +87,25 @@ def bit_weights(code_prob: torch.Tensor, code_bits: torch.Tensor, mask: torch.Te
         h = wrong.sum(dim=(0, 2, 3)) / mask.sum().clamp_min(1.0)
         w = torch.exp(sigma * torch.minimum(h, 0.5 - h))
         return w / w.mean()
+
+
+def deep_code_loss(deep_logits: list[torch.Tensor], code_bits: torch.Tensor, amodal: torch.Tensor) -> torch.Tensor:
+    """Deep supervision of the coarse code maps (scalar, summed over the levels).
+
+    deep_logits: [(B, d, h, w) logits]; code_bits (B, d, H, W) {0, 1}; amodal (B, 1, H, W) {0, 1},
+    H a multiple of every h. For each level, with average pooling to h x w,
+    ``c = pool(amodal)`` (the cell's object coverage) and ``y = pool(bits * amodal) / c`` (the
+    fraction of the cell's object pixels whose bit is 1):
+    ``L = sum_cells,bits c * BCE(logit, y) / (d * sum_cells c)`` per level, summed over levels.
+    """
+    total = code_bits.new_zeros(())
+    for logits in deep_logits:
+        h, w = logits.shape[-2:]
+        cover = nn.functional.adaptive_avg_pool2d(amodal, (h, w))
+        target = (nn.functional.adaptive_avg_pool2d(code_bits * amodal, (h, w)) / cover.clamp_min(1e-6)).clamp(0.0, 1.0)
+        bce = nn.functional.binary_cross_entropy_with_logits(logits.float(), target, reduction="none")
+        total = total + (bce * cover).sum() / (cover.sum().clamp_min(1.0) * logits.shape[1])
+    return total
 
 
 class SymNetLoss(nn.Module):
@@ -173,10 +194,14 @@ class SymNetLoss(nn.Module):
         if c.xyz_weight > 0:
             l_xyz = ((out["xyz"].float() - batch["code_xyz"].float()).abs() * amo).sum() / (3.0 * amo.sum().clamp_min(1.0))
 
+        l_deep = logits.new_zeros(())
+        if c.deep_weight > 0:
+            l_deep = deep_code_loss(out["deep_code_logits"], bits, amo)
+
         loss = (c.mask_weight * l_mask + c.code_weight * l_code + c.rot_weight * l_rot
-                + c.trans_weight * l_trans + c.pm_weight * l_pm + c.xyz_weight * l_xyz)
+                + c.trans_weight * l_trans + c.pm_weight * l_pm + c.xyz_weight * l_xyz + c.deep_weight * l_deep)
         return {"loss": loss, "mask": l_mask.detach(), "code": l_code.detach(), "rot": l_rot.detach(),
-                "trans": l_trans.detach(), "pm": l_pm.detach(), "xyz": l_xyz.detach()}
+                "trans": l_trans.detach(), "pm": l_pm.detach(), "xyz": l_xyz.detach(), "deep": l_deep.detach()}
 
 
 def build_loss(cfg: LossConfig, objects: list, z_scale: float) -> SymNetLoss:

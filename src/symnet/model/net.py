@@ -20,6 +20,10 @@ One network serves many objects (the public reference code trains one per object
 In both modes the CPR gets a learned object embedding appended to its flattened features, so
 it knows which object's code book the maps refer to.
 
+``model.deep_heads`` (deep supervision, not in the paper) adds a 1x1 conv with ``d`` channels per
+object on every decoder level of stride >= 8; their coarse code maps are a training target only
+(``losses.deep_code_loss``), never an input of CPR.
+
 Images are normalised with the ImageNet mean/std inside the model: callers pass RGB in [0, 1].
 """
 
@@ -38,6 +42,7 @@ from symnet.geometry import allo_to_ego, rot6d_to_matrix, site_decode
 IMAGENET_MEAN = (0.485, 0.456, 0.406)
 IMAGENET_STD = (0.229, 0.224, 0.225)
 OBJ_EMBED_DIM = 32
+DEEP_MIN_STRIDE = 8  # model.deep_heads: the decoder levels at this stride or coarser
 
 
 def site_z_scale(output_size: int) -> float:
@@ -159,6 +164,8 @@ class Decoder(nn.Module):
     upsampled bilinearly to the level's size, concatenated with the skip feature and fused by a
     3x3 conv + norm (``norm``: ``model.norm``) + ReLU. Below the stem's stride (out_stride 1) it
     upsamples without skips. Output: (B, out_channels, S/out_stride, S/out_stride).
+    :meth:`levels` returns the running map after the entry and after every block (deep to shallow),
+    of strides ``level_strides`` and widths ``level_channels``; the last one is the output.
     """
 
     def __init__(self, enc_channels: list[int], enc_strides: list[int], out_stride: int, base: int,
@@ -172,35 +179,46 @@ class Decoder(nn.Module):
         cur = _decoder_width(enc_strides[deep], base)
         self.entry = nn.Sequential(nn.Conv2d(enc_channels[deep], cur, 1, bias=False), norm_layer(norm)(cur),
                                    nn.ReLU(inplace=True))
+        self.level_strides, self.level_channels = [enc_strides[deep]], [cur]
         self.skip_ids = [i for i in range(deep - 1, -1, -1) if enc_strides[i] >= out_stride]
         fuse = []
         for i in self.skip_ids:
             w = _decoder_width(enc_strides[i], base)
             fuse.append(_conv_norm_relu(cur + enc_channels[i] + k, w, norm))
             cur = w
+            self.level_strides.append(enc_strides[i])
+            self.level_channels.append(w)
         self.fuse = nn.ModuleList(fuse)
-        last_stride = enc_strides[self.skip_ids[-1]] if self.skip_ids else enc_strides[deep]
         extra = []
-        s = last_stride
+        s = self.level_strides[-1]
         while s > out_stride:
             s //= 2
             w = _decoder_width(s, base)
             extra.append(_conv_norm_relu(cur + k, w, norm))
             cur = w
+            self.level_strides.append(s)
+            self.level_channels.append(w)
         self.extra = nn.ModuleList(extra)
         self.out_channels = cur
 
     def forward(self, feats: list[torch.Tensor]) -> torch.Tensor:
+        return self.levels(feats)[-1]
+
+    def levels(self, feats: list[torch.Tensor]) -> list[torch.Tensor]:
+        """[(B, level_channels[j], S/level_strides[j], ...)]: the map after the entry and every block."""
         x = self.entry(feats[-1])
+        out = [x]
         for i, fuse in zip(self.skip_ids, self.fuse):
             skip = feats[i]
             if x.shape[-1] != skip.shape[-1]:
                 x = F.interpolate(x, size=skip.shape[-2:], mode="bilinear", align_corners=False)
             x = fuse(torch.cat([x, skip, *self._coords(skip)], dim=1))
+            out.append(x)
         for block in self.extra:
             x = F.interpolate(x, scale_factor=2.0, mode="bilinear", align_corners=False)
             x = block(torch.cat([x, *self._coords(x)], dim=1))
-        return x
+            out.append(x)
+        return out
 
     def _coords(self, like: torch.Tensor) -> list[torch.Tensor]:
         """[(B,2,H,W) u, v in [-1, 1]] for the map ``like`` when coordinates are on, else []."""
@@ -298,6 +316,15 @@ class SymNet(nn.Module):
         if cfg.obj_conditioning == "embedding":
             self.film = nn.Embedding(self.n_objects, 2 * c)
             nn.init.zeros_(self.film.weight)  # start as the identity modulation
+        if cfg.deep_heads:
+            # deep supervision: the codes' first bits split the object into halves and quarters,
+            # which the coarse maps can carry; a loss there reaches the deep features without
+            # passing through the fine levels the masks' edges dominate (issue-9 runs DS1)
+            self.deep_levels = [j for j, st in enumerate(self.decoder.level_strides) if st >= DEEP_MIN_STRIDE]
+            if not self.deep_levels:
+                raise ValueError(f"model.deep_heads: the decoder has no level of stride >= {DEEP_MIN_STRIDE}")
+            self.deep_heads = nn.ModuleList([nn.Conv2d(self.decoder.level_channels[j], cfg.bits * self.n_objects, 1)
+                                             for j in self.deep_levels])
         cpr_in = 2 + cfg.bits + (2 if cfg.cpr_coords else 0)
         self.cpr = CPR(cpr_in, cfg.output_size, self.n_objects, cfg.cpr_channels, cfg.cpr_fc)
         self.z_scale = site_z_scale(cfg.output_size)
@@ -305,9 +332,27 @@ class SymNet(nn.Module):
     # -- pieces, usable alone (the benchmarks time them) --------------------------------
     def dense(self, image: torch.Tensor, obj_index: torch.Tensor) -> torch.Tensor:
         """Encoder + decoder + head: (B, 2 + d, So, So) logits of each sample's object."""
+        return self._dense_levels(image, obj_index)[0]
+
+    def _dense_levels(self, image: torch.Tensor, obj_index: torch.Tensor) -> tuple[torch.Tensor, list[torch.Tensor]]:
+        """:meth:`dense`'s logits and the decoder's levels (:meth:`Decoder.levels`)."""
         x = (image - self.mean) / self.std
-        feats = self.encoder(x)
-        y = self.head[0](self.decoder(feats))
+        levels = self.decoder.levels(self.encoder(x))
+        return self._head(levels[-1], obj_index), levels
+
+    def deep_code_logits(self, levels: list[torch.Tensor], obj_index: torch.Tensor) -> list[torch.Tensor]:
+        """``model.deep_heads``: [(B, d, S/s, S/s) float32 code-bit logits of each sample's object] at
+        the decoder levels of stride s >= 8 (deep to shallow)."""
+        b = obj_index.shape[0]
+        out = []
+        for j, head in zip(self.deep_levels, self.deep_heads):
+            y = head(levels[j]).float()
+            y = y.view(b, self.n_objects, self.bits, *y.shape[-2:])
+            out.append(y[torch.arange(b, device=y.device), obj_index])
+        return out
+
+    def _head(self, features: torch.Tensor, obj_index: torch.Tensor) -> torch.Tensor:
+        y = self.head[0](features)
         if self.cfg.obj_conditioning == "embedding":
             gamma, beta = self.film(obj_index).chunk(2, dim=1)
             y = y * (1.0 + gamma[:, :, None, None]) + beta[:, :, None, None]
@@ -340,7 +385,7 @@ class SymNet(nn.Module):
         """
         if self.cfg.channels_last and image.device.type in ("cpu", "cuda"):
             image = image.contiguous(memory_format=torch.channels_last)
-        dense = self.dense(image, obj_index)
+        dense, levels = self._dense_levels(image, obj_index)
         n_maps = 2 + self.bits  # the xyz maps (model.xyz_head) are an auxiliary target, not CPR input
         r6d, site_raw = self.cpr(self.cpr_input(dense[:, :n_maps]), obj_index)
         r6d = r6d.float()
@@ -357,6 +402,8 @@ class SymNet(nn.Module):
                "t_mm": t_mm}
         if self.cfg.xyz_head:
             out["xyz"] = dense[:, n_maps:]
+        if self.cfg.deep_heads:
+            out["deep_code_logits"] = self.deep_code_logits(levels, obj_index)
         return out
 
 
