@@ -47,7 +47,7 @@ loss:
   code_weight: 1.0
   code_loss: bce          # issue-9 ladder rung 0 (600 steps): bit 1 0.33 -> 0.27, bit 2 0.25 -> 0.24 (BENCHMARKS "Learning")
   code_mask: amodal
-  deep_weight: 1.0        # DS3 (weight 3): bit 1 -0.031 on seed 0 but +0.0 on seed 1, the IoU -0.006 on both
+  deep_weight: 1.0        # DS3 (weight 3): bit 1 -0.031 on seed 0 but -0.003 on seed 1, the IoU -0.006 on both
   rot_weight: 1.0
   trans_weight: 1.0
   pm_weight: 1.0

@@ -104,7 +104,7 @@ def deep_code_loss(deep_logits: list[torch.Tensor], code_bits: torch.Tensor, amo
         cover = nn.functional.adaptive_avg_pool2d(amodal, (h, w))
         target = (nn.functional.adaptive_avg_pool2d(code_bits * amodal, (h, w)) / cover.clamp_min(1e-6)).clamp(0.0, 1.0)
         bce = nn.functional.binary_cross_entropy_with_logits(logits.float(), target, reduction="none")
-        total = total + (bce * cover).sum() / (cover.sum().clamp_min(1.0) * logits.shape[1])
+        total = total + (bce * cover).sum() / (cover.sum().clamp_min(1e-6) * logits.shape[1])
     return total
 
 
