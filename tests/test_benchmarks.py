@@ -91,3 +91,41 @@ def test_ablation_compare_is_beyond_spread_only_without_overlap():
     diff, sa, sb, beyond = compare(runs(0.30, 0.32, 0.34), runs(0.10, 0.12, 0.14), ar)
     assert diff == pytest.approx(0.20) and beyond
     assert not compare(runs(0.10, 0.30), runs(0.15, 0.20), ar)[3]  # overlapping seed ranges
+
+
+def test_cpr_oracle_maps_keep_the_first_bits_and_flip_at_the_given_rates():
+    import numpy as np
+    import torch
+
+    sys.path.insert(0, str(ROOT / "benchmarks"))
+    from cpr_oracle import gt_maps
+
+    g = torch.Generator().manual_seed(0)
+    batch = {"mask_visib": (torch.rand(4, 40, 40, generator=g) > 0.5).float(),
+             "mask_amodal": (torch.rand(4, 40, 40, generator=g) > 0.3).float(),
+             "code_bits": (torch.rand(4, 5, 40, 40, generator=g) > 0.5).float()}
+    exact = gt_maps(batch, 5, [0.0], np.random.default_rng(0))
+    assert torch.equal(exact, torch.cat([batch["mask_visib"][:, None], batch["mask_amodal"][:, None],
+                                         batch["code_bits"]], 1))
+    maps = gt_maps(batch, 3, [0.0, 0.3], np.random.default_rng(0))
+    assert torch.equal(maps[:, :3], exact[:, :3])  # masks and bit 1 (rate 0) untouched
+    wrong = (maps[:, 3:5] != exact[:, 3:5]).float().mean(dim=(0, 2, 3))
+    assert abs(float(wrong[0]) - 0.3) < 0.03  # bits 2 and 3 flipped at the last rate
+    assert (maps[:, 5:] == 0.5).all()  # bits 4 and 5 carry nothing
+
+
+def test_cpr_oracle_smoke(tmp_path):
+    from symnet.encoding import encode_dataset
+    from symnet.synth import make_dataset
+
+    ds = tmp_path / "ds"
+    make_dataset(ds, n_train=2, n_test=2, seed=3, width=160, height=120)
+    encode_dataset(ds, bits=8, scheme="symcode", min_vertices=4096, verbose=False,
+                   parts_path=ds / "parts.json")
+    out = _run(["benchmarks/cpr_oracle.py", "--dataset", str(ds), "--steps", "4", "--val-every", "2",
+                "--val-crops", "6", "--batch", "4", "--threads", "1", "--flip", "0.1", "--bits-kept", "3",
+                "--out", str(tmp_path / "o"), "data.pre_render=8"], timeout=600)
+    rows = [ln.split() for ln in out.splitlines() if re.match(r"\d+ ", ln)]
+    assert [r[0] for r in rows] == ["2", "4"] and all(len(r) == 10 for r in rows)
+    csv_rows = (tmp_path / "o" / "oracle.csv").read_text().splitlines()
+    assert csv_rows[0].startswith("step,loss,rot_med_deg,adds,") and len(csv_rows) == 3

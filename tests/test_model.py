@@ -172,6 +172,26 @@ def test_pretrained_backbone_weights_are_loaded(tmp_path):
     assert torch.equal(model.encoder.layers[2][0].conv1.weight, ref.layer3[0].conv1.weight)
 
 
+@pytest.mark.parametrize("cpr_coords", [True, False])
+def test_pose_from_maps_is_the_forward_pose_of_the_dense_maps(cpr_coords):
+    """forward's pose is CPR on the sigmoid of its own mask and code logits (what
+    benchmarks/cpr_oracle.py replaces by the GT maps)."""
+    torch.manual_seed(0)
+    model = SymNet(ModelConfig(**{**TINY, "cpr_coords": cpr_coords}), [3, 5, 7]).eval()
+    img, obj, c, s, K = _inputs(4, 64, seed=2)
+    with torch.no_grad():
+        out = model(img, obj, c, s, K)
+        maps = torch.sigmoid(torch.cat([out["mask_visib_logits"], out["mask_amodal_logits"], out["code_logits"]], 1))
+        pose = model.pose_from_maps(maps, obj, c, s, K)
+    assert set(pose) == {"r6d", "site", "R_allo", "R", "t_mm"}
+    for k, v in pose.items():
+        assert torch.allclose(v, out[k], atol=1e-6), k
+    # and it depends on the maps: other maps, another pose
+    with torch.no_grad():
+        other = model.pose_from_maps(1.0 - maps, obj, c, s, K)
+    assert not torch.allclose(other["r6d"], pose["r6d"])
+
+
 def test_cpr_regresses_pose_of_rendered_code_maps():
     """CPR alone, fed GT masks + code bits of analytic renderings, learns the rotation
     (symmetry-aware) of crops it has not seen far better than chance."""

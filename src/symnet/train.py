@@ -594,6 +594,27 @@ class ValidationHook(Hook):
         self.run(state)
 
 
+def pose_errors(R_pred: torch.Tensor, t_pred_mm: torch.Tensor, batch: dict, objects: dict, obj_ids: list[int],
+                sym_R: dict[int, np.ndarray]) -> tuple[list[float], list[float], list[str]]:
+    """Per crop of a collated ``batch``: the angle (deg) from R_pred (B,3,3) to the closest GT
+    ``R @ S`` over ``sym_R[obj_id]`` (K,3,3), ADD(-S) (ADD-S for symmetric objects, ADD otherwise,
+    :mod:`symnet.eval`) of (R_pred, t_pred_mm (B,3)) in object diameters, and the symmetry type."""
+    from symnet.eval import add, adi
+    from symnet.geometry import rotation_angle_deg
+
+    R_p, t_p = R_pred.double().cpu().numpy(), t_pred_mm.double().cpu().numpy()
+    rot, e_rel, types = [], [], []
+    for j in range(len(R_p)):
+        oid = obj_ids[int(batch["obj_index"][j])]
+        obj = objects[oid]
+        R_g, t_g = batch["R"][j].double().cpu().numpy(), batch["t_mm"][j].double().cpu().numpy()
+        rot.append(float(np.min(rotation_angle_deg(R_p[j][None], R_g @ sym_R[oid]))))
+        e = (adi if obj.symmetry_type != "none" else add)(R_p[j], t_p[j], R_g, t_g, obj.vertices)
+        e_rel.append(float(e) / obj.diameter)
+        types.append(obj.symmetry_type)
+    return rot, e_rel, types
+
+
 def validate(model: SymNet, crops: list[dict], objects: dict, obj_ids: list[int], batch_size: int = 64,
              device: torch.device | str = "cpu") -> dict[str, float]:
     """Masks, codes and poses of ``model`` on fixed crops (sample dicts of docs/interfaces.md).
@@ -605,9 +626,6 @@ def validate(model: SymNet, crops: list[dict], objects: dict, obj_ids: list[int]
     ``adds_recall`` (ADD(-S) < 0.1 d: ADD-S for symmetric objects, ADD otherwise, the functions of
     :mod:`symnet.eval`), plus ``adds_recall_<type>`` per symmetry type present.
     """
-    from symnet.eval import add, adi
-    from symnet.geometry import rotation_angle_deg
-
     was_training = model.training
     model.eval()
     ious_a, ious_v, rot_err, ok, types = [], [], [], [], []
@@ -622,16 +640,10 @@ def validate(model: SymNet, crops: list[dict], objects: dict, obj_ids: list[int]
             for name in counts:
                 w, n = bit_error_counts(out["code_logits"], b["code_bits"], b[f"mask_{name}"])
                 counts[name] = [counts[name][0] + w.cpu(), counts[name][1] + float(n)]
-            R_p, t_p = out["R"].double().cpu().numpy(), out["t_mm"].double().cpu().numpy()
-            for j in range(len(R_p)):
-                oid = obj_ids[int(b["obj_index"][j])]
-                obj = objects[oid]
-                R_g, t_g = b["R"][j].double().cpu().numpy(), b["t_mm"][j].double().cpu().numpy()
-                rot_err.append(float(np.min(rotation_angle_deg(R_p[j][None], R_g @ sym_R[oid]))))
-                sym = obj.symmetry_type != "none"
-                e = (adi if sym else add)(R_p[j], t_p[j], R_g, t_g, obj.vertices)
-                ok.append(e < 0.1 * obj.diameter)
-                types.append(obj.symmetry_type)
+            rot, e_rel, typ = pose_errors(out["R"], out["t_mm"], b, objects, obj_ids, sym_R)
+            rot_err += rot
+            ok += [e < 0.1 for e in e_rel]
+            types += typ
     model.train(was_training)
     res = {"amodal_iou": float(torch.cat(ious_a).mean()), "visib_iou": float(torch.cat(ious_v).mean()),
            **{f"bit_err_{k + 1}{sfx}": float(v) / max(counts[name][1], 1.0)
@@ -938,5 +950,5 @@ def train(dataset_dir: str | os.PathLike, config: str | os.PathLike | Config | N
 
 __all__ = ["train", "fit", "load_checkpoint", "read_checkpoint", "save_checkpoint", "FitResult",
            "ResumableBatchSampler", "SeededSamples", "lr_lambda_factory", "Hook", "LoopState", "CheckpointHook",
-           "MetricsHook", "ValidationHook", "TimeBudgetHook", "ScheduleToBudgetHook", "NonFiniteGuard", "validate", "default_hooks",
+           "MetricsHook", "ValidationHook", "TimeBudgetHook", "ScheduleToBudgetHook", "NonFiniteGuard", "validate", "pose_errors", "default_hooks",
            "find_resume_checkpoint", "resume_config", "resume_request", "RESUME_SAFE_KEYS", "metric_fields"]

@@ -367,10 +367,29 @@ class SymNet(nn.Module):
 
     def cpr_input(self, dense_logits: torch.Tensor) -> torch.Tensor:
         """CPR input: sigmoid of the 2 mask + d code logits (+ crop pixel coordinates in [-1, 1])."""
-        x = torch.sigmoid(dense_logits)
-        if self.cfg.cpr_coords:
-            x = torch.cat([x, pixel_coords(x)], dim=1)
-        return x
+        return self._cpr_maps(torch.sigmoid(dense_logits))
+
+    def _cpr_maps(self, maps: torch.Tensor) -> torch.Tensor:
+        return torch.cat([maps, pixel_coords(maps)], dim=1) if self.cfg.cpr_coords else maps
+
+    def pose_from_maps(self, maps: torch.Tensor, obj_index: torch.Tensor, box_center: torch.Tensor,
+                       box_size: torch.Tensor, K: torch.Tensor) -> dict[str, torch.Tensor]:
+        """CPR and the pose decoding on maps (B, 2 + d, So, So) in [0, 1]: visible mask, amodal
+        mask, code bits (probabilities, or a GT's 0/1: ``benchmarks/cpr_oracle.py``).
+
+        obj_index, box_center, box_size, K as in :meth:`forward`. Returns float32 ``r6d`` (B,6)
+        allocentric, ``site`` (B,3), ``R_allo`` and ``R`` (B,3,3) (egocentric), ``t_mm`` (B,3).
+        """
+        r6d, site_raw = self.cpr(self._cpr_maps(maps), obj_index)
+        r6d = r6d.float()
+        site_raw = site_raw.float()
+        site = torch.cat([site_raw[:, :2], site_raw[:, 2:] * self.z_scale], dim=1)
+        with torch.autocast(device_type=maps.device.type, enabled=False):
+            K32, c32, s32 = K.float(), box_center.float(), box_size.float()
+            t_mm = site_decode(site, K32, c32, s32, self.cfg.output_size)
+            R_allo = rot6d_to_matrix(r6d)
+            R = allo_to_ego(R_allo, t_mm)
+        return {"r6d": r6d, "site": site, "R_allo": R_allo, "R": R, "t_mm": t_mm}
 
     def forward(self, image: torch.Tensor, obj_index: torch.Tensor, box_center: torch.Tensor,
                 box_size: torch.Tensor, K: torch.Tensor) -> dict[str, torch.Tensor]:
@@ -387,19 +406,10 @@ class SymNet(nn.Module):
             image = image.contiguous(memory_format=torch.channels_last)
         dense, levels = self._dense_levels(image, obj_index)
         n_maps = 2 + self.bits  # the xyz maps (model.xyz_head) are an auxiliary target, not CPR input
-        r6d, site_raw = self.cpr(self.cpr_input(dense[:, :n_maps]), obj_index)
-        r6d = r6d.float()
-        site_raw = site_raw.float()
-        site = torch.cat([site_raw[:, :2], site_raw[:, 2:] * self.z_scale], dim=1)
-        with torch.autocast(device_type=image.device.type, enabled=False):
-            K32, c32, s32 = K.float(), box_center.float(), box_size.float()
-            t_mm = site_decode(site, K32, c32, s32, self.cfg.output_size)
-            R_allo = rot6d_to_matrix(r6d)
-            R = allo_to_ego(R_allo, t_mm)
+        pose = self.pose_from_maps(torch.sigmoid(dense[:, :n_maps]), obj_index, box_center, box_size, K)
         dense = dense.float()
         out = {"mask_visib_logits": dense[:, 0:1], "mask_amodal_logits": dense[:, 1:2],
-               "code_logits": dense[:, 2:n_maps], "r6d": r6d, "site": site, "R_allo": R_allo, "R": R,
-               "t_mm": t_mm}
+               "code_logits": dense[:, 2:n_maps], **pose}
         if self.cfg.xyz_head:
             out["xyz"] = dense[:, n_maps:]
         if self.cfg.deep_heads:
