@@ -133,7 +133,7 @@ class AloneRenders(torch.utils.data.Dataset):
 
         lut = code_centre_lut(self.tables[oid]) if self.cfg.model.xyz_head else None
         return make_sample(img, w["code"], w["amodal"], w["visib"], R, t, self.K, center, side, obj_index, oid,
-                           bits, int(self.cfg.model.bits), s_out, lut)
+                           bits, int(self.cfg.model.bits), lut)
 
 
     def _occluders(self, rng: np.random.Generator, target_id: int, t_target: np.ndarray) -> list[tuple]:

@@ -232,7 +232,7 @@ def main(argv: list[str] | None = None) -> int:
         with torch.inference_mode():
             r6d, site_raw = net.cpr(net.cpr_input(dense_t[i:i + 1]), obj_index[:1])
             site = torch.cat([site_raw[:, :2], site_raw[:, 2:] * net.z_scale], dim=1)
-            t = geometry.site_decode(site, K_t[:1], mc_t[i:i + 1], ms_t[i:i + 1], S_out)
+            t = geometry.site_decode(site, K_t[:1], mc_t[i:i + 1], ms_t[i:i + 1])
             R = geometry.allo_to_ego(geometry.rot6d_to_matrix(r6d), t)
             R.cpu().numpy(), t.cpu().numpy()
 

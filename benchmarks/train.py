@@ -74,7 +74,7 @@ def _batch(cfg, b: int, n_obj: int, device: torch.device, seed: int = 0) -> dict
     batch = {"image": torch.rand(b, 3, s_in, s_in, generator=g), "obj_index": torch.arange(b) % n_obj,
              "mask_visib": mask, "mask_amodal": mask, "code_bits": (torch.rand(b, d, s_out, s_out, generator=g) > 0.5).float(),
              "R_allo": R, "R": R, "t_mm": t, "K": K, "box_center": c, "box_size": s,
-             "site": site_encode(t, K, c, s, s_out)}
+             "site": site_encode(t, K, c, s)}
     return {k: v.to(device) for k, v in batch.items()}
 
 

@@ -120,7 +120,7 @@ def make_sample(R: np.ndarray, t_mm: np.ndarray, s_in: int = 64, s_out: int = 32
     c = torch.as_tensor(center, dtype=torch.float32)
     s = torch.tensor(side, dtype=torch.float32)
     sample.update(obj_index=torch.tensor(obj_index), obj_id=torch.tensor(obj_id), R=Rt,
-                  R_allo=ego_to_allo(Rt, tt), t_mm=tt, site=site_encode(tt, Kt, c, s, s_out),
+                  R_allo=ego_to_allo(Rt, tt), t_mm=tt, site=site_encode(tt, Kt, c, s),
                   box_center=c, box_size=s, K=Kt)
     return sample
 

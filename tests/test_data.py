@@ -71,7 +71,7 @@ def test_site_target_decodes_to_translation(synth_ds):
     for i in range(min(len(ds), 5)):
         s = ds[i]
         t = geometry.site_decode(s["site"].double(), s["K"].double(), s["box_center"].double(),
-                                 s["box_size"].double(), S_OUT)
+                                 s["box_size"].double())
         assert torch.allclose(t, s["t_mm"].double(), rtol=1e-5, atol=1e-3)
 
 
@@ -358,12 +358,12 @@ def test_code_xyz_target_is_the_code_cell_centre():
     assert np.allclose(centres, [[-0.125, -0.25, -0.5], [0.125, 0.25, 0.5], [0.0, 0.0, 0.0]])
     code = np.array([[3, 7], [-1, 9]])
     s = make_sample(np.zeros((4, 4, 3), np.float32), code, code >= 0, code >= 0, np.eye(3), np.array([0, 0, 500.0]),
-                    np.diag([500.0, 500.0, 1.0]), np.array([2.0, 2.0]), 4.0, 0, 1, 4, 4, 2, (values, centres))
+                    np.diag([500.0, 500.0, 1.0]), np.array([2.0, 2.0]), 4.0, 0, 1, 4, 4, (values, centres))
     xyz = s["code_xyz"].numpy()
     assert xyz.shape == (3, 2, 2)
     assert np.allclose(xyz[:, 0, 1], centres[1]) and np.allclose(xyz[:, 1, 1], 0) and np.allclose(xyz[:, 1, 0], 0)
     assert "code_xyz" not in make_sample(np.zeros((4, 4, 3), np.float32), code, code >= 0, code >= 0, np.eye(3),
-                                         np.array([0, 0, 500.0]), np.eye(3), np.array([2.0, 2.0]), 4.0, 0, 1, 4, 4, 2)
+                                         np.array([0, 0, 500.0]), np.eye(3), np.array([2.0, 2.0]), 4.0, 0, 1, 4, 4)
 
 
 def test_color_augment_takes_its_probabilities_and_ranges_from_the_config():

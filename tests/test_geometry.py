@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 import torch
 
@@ -54,21 +56,42 @@ def test_site_round_trip_random_boxes_and_K(rng):
     t = torch.as_tensor(np.c_[rng.uniform(-200, 200, (n, 2)), rng.uniform(300, 1500, n)])
     c = torch.as_tensor(rng.uniform(0, 700, (n, 2)))
     s = torch.as_tensor(rng.uniform(20, 400, n))
-    for out in (32, 64, 128):
-        site = g.site_encode(t, K, c, s, out)
-        assert torch.allclose(g.site_decode(site, K, c, s, out), t, rtol=0, atol=1e-6 * 1500)
+    site = g.site_encode(t, K, c, s)
+    assert torch.allclose(g.site_decode(site, K, c, s), t, rtol=0, atol=1e-6 * 1500)
 
 
 def test_site_is_scale_invariant(rng):
-    """Zooming the crop (side s -> k s at the same centre) keeps the depth term t_z / r only
-    if t_z scales with it: SITE depth = t_z * s / out."""
+    """A box centred on the projected centre gives dx = dy = 0, and the depth term is the
+    metric side of the box at the object's depth: t_z * s / f."""
     K = torch.as_tensor(_random_K(rng))
     t = torch.tensor([10.0, -20.0, 800.0], dtype=torch.float64)
     uv = K @ t
     uv = uv[:2] / uv[2]
-    site = g.site_encode(t, K, uv, torch.tensor(100.0, dtype=torch.float64), 64)
+    site = g.site_encode(t, K, uv, torch.tensor(100.0, dtype=torch.float64))
     assert torch.allclose(site[:2], torch.zeros(2, dtype=torch.float64), atol=1e-9)
-    assert abs(float(site[2]) - 800.0 * 100 / 64) < 1e-9
+    f = math.sqrt(float(K[0, 0] * K[1, 1]))
+    assert abs(float(site[2]) - 800.0 * 100 / f) < 1e-9
+
+
+def test_site_of_the_same_crop_is_the_same_for_every_camera(rng):
+    """The crop an object makes (its pixels relative to the box) depends on f / t_z only: a camera
+    with k times the focal length sees the same crop at k times the depth (the box k times larger
+    at the same depth, equally). SITE, the regression target, must then not change: CPR sees
+    only the crop, never K."""
+    K = torch.as_tensor(_random_K(rng))
+    t = torch.tensor([30.0, -40.0, 700.0], dtype=torch.float64)
+    c, s = torch.tensor([300.0, 260.0], dtype=torch.float64), torch.tensor(120.0, dtype=torch.float64)
+    site = g.site_encode(t, K, c, s)
+    uv = K @ t
+    for k in (0.8, 1.125, 1.6):
+        K2 = K.clone()
+        K2[:2, :2] *= k  # focal lengths scaled, principal point kept
+        t2 = k * t  # k times farther: the same size in pixels
+        uv2 = K2 @ t2
+        shift = uv2[:2] / uv2[2] - uv[:2] / uv[2]  # the box follows the object's image
+        site2 = g.site_encode(t2, K2, c + shift, s)
+        assert torch.allclose(site2, site, atol=1e-9), k
+        assert torch.allclose(g.site_decode(site, K2, c + shift, s), t2, atol=1e-6)
 
 
 def test_project_and_backproject(rng):

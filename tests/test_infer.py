@@ -134,7 +134,7 @@ def tiny_run(tmp_path_factory, bop_fixture_dir):
     from symnet.config import load_config
     from symnet.encoding import encode_dataset
     from symnet.model.net import build_model
-    from symnet.train import save_checkpoint
+    from symnet.train import SITE_DEPTH, save_checkpoint
 
     data = bop_fixture_dir / "tless"
     root = tmp_path_factory.mktemp("infer")
@@ -147,7 +147,8 @@ def tiny_run(tmp_path_factory, bop_fixture_dir):
     model = build_model(cfg.model, obj_ids)
     ckpt = root / "last.pt"
     save_checkpoint(ckpt, {"model": model.state_dict(), "step": 0, "config": cfg.to_dict(),
-                           "obj_ids": obj_ids, "scheme": "symcode", "bits": 8, "code_dir": str(codes)})
+                           "obj_ids": obj_ids, "scheme": "symcode", "bits": 8, "code_dir": str(codes),
+                           "site_depth": SITE_DEPTH})
     return SimpleNamespace(data=data, ckpt=ckpt, root=root, split="test_primesense")
 
 

@@ -16,7 +16,7 @@ from _synth_crops import (
 
 from symnet.config import LossConfig, ModelConfig
 from symnet.geometry import allo_to_ego, rot6d_to_matrix, site_decode
-from symnet.model import CPR, SymNet, site_z_scale
+from symnet.model import CPR, SymNet
 from symnet.model.losses import build_loss
 
 
@@ -94,12 +94,11 @@ def test_pose_outputs_are_decoded_from_r6d_and_site():
     obj = torch.zeros(3, dtype=torch.long)
     with torch.no_grad():
         out = model(img, obj, c, s, K)
-    t = site_decode(out["site"], K, c, s, cfg.output_size)
+    t = site_decode(out["site"], K, c, s)
     assert torch.allclose(out["t_mm"], t)
     assert torch.allclose(out["R"], allo_to_ego(rot6d_to_matrix(out["r6d"]), t), atol=1e-6)
     # the head starts near a sensible pose: identity rotation, depth of a few hundred mm
     assert (out["t_mm"][:, 2] > 100).all()
-    assert site_z_scale(32) == pytest.approx(2000.0)
 
 
 def test_object_channels_select_each_samples_object():

@@ -96,6 +96,12 @@ def test_corrupt_or_truncated_checkpoint_is_a_clear_error(tmp_path):
         load_checkpoint(other)
     with pytest.raises(FileNotFoundError, match="missing.pt"):
         load_checkpoint(tmp_path / "missing.pt")
+    # a checkpoint of the camera-dependent SITE depth is refused, not decoded wrong
+    old = torch.load(tmp_path / "checkpoints" / "last.pt", weights_only=True)
+    del old["site_depth"]
+    torch.save(old, tmp_path / "old.pt")
+    with pytest.raises(ValueError, match="old.pt: the checkpoint's pose head regresses the depth as t_z \\* box / S_out"):
+        load_checkpoint(tmp_path / "old.pt")
 
 
 def test_batch_order_is_a_function_of_step_and_ranks_are_disjoint():

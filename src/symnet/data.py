@@ -193,8 +193,7 @@ def procedural_background(size: int, rng: np.random.Generator) -> np.ndarray:
 
 def make_sample(img: np.ndarray, code: np.ndarray, amodal: np.ndarray, visib: np.ndarray, R: np.ndarray,
                 t_mm: np.ndarray, K: np.ndarray, center: np.ndarray, side: float, obj_index: int, obj_id: int,
-                table_bits: int, bits: int, s_out: int,
-                xyz_lut: tuple[np.ndarray, np.ndarray] | None = None) -> dict:
+                table_bits: int, bits: int, xyz_lut: tuple[np.ndarray, np.ndarray] | None = None) -> dict:
     """The training sample dict (docs/interfaces.md "A training sample") of one crop.
 
     img (S_in, S_in, 3) float32 [0, 1]; code (S_out, S_out) int (-1 = no code) with
@@ -212,7 +211,7 @@ def make_sample(img: np.ndarray, code: np.ndarray, amodal: np.ndarray, visib: np
     t_t = torch.as_tensor(t_mm, dtype=torch.float32)
     c_t = torch.as_tensor(center, dtype=torch.float32)
     s_t = torch.tensor(float(side), dtype=torch.float32)
-    site = geometry.site_encode(t_t.double(), K_t.double(), c_t.double(), s_t.double(), s_out).float()
+    site = geometry.site_encode(t_t.double(), K_t.double(), c_t.double(), s_t.double()).float()
     sample = {
         "image": torch.from_numpy(np.ascontiguousarray(img.transpose(2, 0, 1), dtype=np.float32)),
         "obj_index": torch.tensor(int(obj_index), dtype=torch.int64),
@@ -785,7 +784,7 @@ class TrainDataset(torch.utils.data.Dataset):
         oid = int(self.index.obj_id[row])
         return make_sample(crop.image, crop.labels.code, crop.labels.amodal, crop.labels.visib, R, t,
                            self.index.K[row], center, side, int(self.index.obj_index[row]), oid, self.table_bits,
-                           self.bits, self.s_out, self._xyz_luts.get(oid))
+                           self.bits, self._xyz_luts.get(oid))
 
     # ---- pre-render ------------------------------------------------------------------------
 

@@ -121,23 +121,33 @@ def ego_to_allo_np(R_ego: np.ndarray, t: np.ndarray) -> np.ndarray:
 # SITE translation
 
 
+def site_focal(K: torch.Tensor) -> torch.Tensor:
+    """(...,) the focal length (px) SITE's depth is normalised by: sqrt(fx * fy) of K (..., 3, 3)."""
+    return torch.sqrt(K[..., 0, 0] * K[..., 1, 1])
+
+
 def site_encode(t_mm: torch.Tensor, K: torch.Tensor, box_center: torch.Tensor,
-                box_size: torch.Tensor, out_size: int) -> torch.Tensor:
-    """Translation (..., 3) mm -> SITE (..., 3) for square boxes (centre (..., 2), side (...,)) px."""
+                box_size: torch.Tensor) -> torch.Tensor:
+    """Translation (..., 3) mm -> SITE (..., 3) for square boxes (centre (..., 2), side (...,)) px.
+
+    (dx, dy) = (projected centre - box centre) / side, as CDPN / GDR-Net. The depth term is
+    ``t_z * side / f`` (mm; f = :func:`site_focal`): the metric side of the box at the object's
+    depth. GDR-Net's ``t_z / r`` with zoom ratio ``r = S_out / side`` is this times ``f / S_out``,
+    the same up to a constant for one camera; without the focal length the target would depend
+    on the camera, which the crop does not show (a test camera with another f than training's
+    got every depth wrong by the focal ratio: issue-9 run FOC, BENCHMARKS.md "Learning").
+    """
     uvw = (K @ t_mm.unsqueeze(-1)).squeeze(-1)
     uv = uvw[..., :2] / uvw[..., 2:3]
-    s = box_size.unsqueeze(-1)
-    d_uv = (uv - box_center) / s
-    zoom = out_size / box_size
-    return torch.cat([d_uv, (t_mm[..., 2] / zoom).unsqueeze(-1)], dim=-1)
+    d_uv = (uv - box_center) / box_size.unsqueeze(-1)
+    return torch.cat([d_uv, (t_mm[..., 2] * box_size / site_focal(K)).unsqueeze(-1)], dim=-1)
 
 
 def site_decode(site: torch.Tensor, K: torch.Tensor, box_center: torch.Tensor,
-                box_size: torch.Tensor, out_size: int) -> torch.Tensor:
+                box_size: torch.Tensor) -> torch.Tensor:
     """SITE (..., 3) -> translation (..., 3) mm; inverse of :func:`site_encode`."""
-    s = box_size.unsqueeze(-1)
-    uv = site[..., :2] * s + box_center
-    tz = site[..., 2] * (out_size / box_size)
+    uv = site[..., :2] * box_size.unsqueeze(-1) + box_center
+    tz = site[..., 2] * site_focal(K) / box_size
     uv1 = torch.cat([uv, torch.ones_like(uv[..., :1])], dim=-1)
     ray = (torch.linalg.inv(K) @ uv1.unsqueeze(-1)).squeeze(-1)
     return ray / ray[..., 2:3] * tz.unsqueeze(-1)

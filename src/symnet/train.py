@@ -50,6 +50,10 @@ from symnet.model import SymNet, build_model
 from symnet.model.losses import build_loss
 
 CKPT_KEYS = ("model", "step", "config", "obj_ids")
+# the pose head's depth target (geometry.site_encode): "focal" = t_z * box / f. Checkpoints without
+# this key regressed t_z * box / S_out, tied to their training camera's focal length: refused
+# rather than decoded wrong
+SITE_DEPTH = "focal"
 METRIC_KEYS = ("loss", "mask", "code", "rot", "trans", "pm", "xyz", "deep")
 
 
@@ -100,6 +104,10 @@ def read_checkpoint(path: str | os.PathLike, device: str | torch.device = "cpu")
     if not isinstance(ckpt, dict) or any(k not in ckpt for k in CKPT_KEYS):
         have = sorted(ckpt) if isinstance(ckpt, dict) else type(ckpt).__name__
         raise ValueError(f"{path}: not a SymNet checkpoint (expected keys {list(CKPT_KEYS)}, found {have})")
+    if ckpt.get("site_depth") != SITE_DEPTH:
+        raise ValueError(f"{path}: the checkpoint's pose head regresses the depth as t_z * box / S_out, which "
+                         f"ties it to the training camera's focal length; symnet now regresses t_z * box / f "
+                         f"(site_depth {SITE_DEPTH!r}, geometry.site_encode): retrain it")
     return ckpt
 
 
@@ -347,7 +355,8 @@ class LoopState:
         """The checkpoint dict (module docstring) at the current step."""
         return {"model": self.model.state_dict(), "optimizer": self.optimizer.state_dict(),
                 "scheduler": self.scheduler.state_dict(), "scaler": self.scaler.state_dict(),
-                "step": self.step, "rng": _rng_state(), "config": self.cfg.to_dict(), **self.payload_extra}
+                "step": self.step, "rng": _rng_state(), "config": self.cfg.to_dict(), "site_depth": SITE_DEPTH,
+                **self.payload_extra}
 
 
 class Hook:

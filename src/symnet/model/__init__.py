@@ -1,5 +1,5 @@
 """SymNet network (encoder, decoder, CPR pose head) and its losses; see :mod:`symnet.model.net`."""
 
-from symnet.model.net import CPR, SymNet, build_model, load_pretrained_backbone, site_z_scale
+from symnet.model.net import CPR, SymNet, build_model, load_pretrained_backbone, SITE_Z_UNIT_MM
 
-__all__ = ["SymNet", "CPR", "build_model", "load_pretrained_backbone", "site_z_scale"]
+__all__ = ["SymNet", "CPR", "build_model", "load_pretrained_backbone", "SITE_Z_UNIT_MM"]

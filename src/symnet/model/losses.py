@@ -114,7 +114,7 @@ class SymNetLoss(nn.Module):
     sym_R: list of (K_i,3,3) symmetry rotations per object (identity first); sym_t: list of
     (K_i,3) offsets in mm (None: zeros); points: list of (P,3) model points in mm (same P);
     extents: per-object scale in mm. z_scale: the SITE depth unit of the model
-    (``symnet.model.site_z_scale``).
+    (``symnet.model.SITE_Z_UNIT_MM``).
     """
 
     def __init__(self, cfg: LossConfig, sym_R: list[torch.Tensor], points: list[torch.Tensor],

@@ -45,13 +45,12 @@ OBJ_EMBED_DIM = 32
 DEEP_MIN_STRIDE = 8  # model.deep_heads: the decoder levels at this stride or coarser
 
 
-def site_z_scale(output_size: int) -> float:
-    """Scale (mm) between the SITE head's raw depth output and SITE z = ``t_z * s / S_out``.
-
-    ``raw = site_z / scale = t_z[m] * s / 64``: about 0.5-3 for T-LESS-like crops whatever the
-    output size, so the head and the L1 loss see numbers of order one.
-    """
-    return 1000.0 * 64.0 / float(output_size)
+SITE_Z_UNIT_MM = 64.0
+"""Unit (mm) of the SITE head's raw depth output: SITE z (``t_z * box side / f``, the metric side of
+the box at the object's depth, ``geometry.site_encode``) is about 50-400 mm for T-LESS-like
+objects, so the head and its L1 loss see numbers of order one. 64: for a camera of f = 1000 px
+the raw depth (and its weight in the L1 loss) is what the earlier, camera-dependent target gave
+(``t_z[m] * side / 64`` at every output size)."""
 
 
 # --------------------------------------------------------------------------------------
@@ -327,7 +326,7 @@ class SymNet(nn.Module):
                                              for j in self.deep_levels])
         cpr_in = 2 + cfg.bits + (2 if cfg.cpr_coords else 0)
         self.cpr = CPR(cpr_in, cfg.output_size, self.n_objects, cfg.cpr_channels, cfg.cpr_fc)
-        self.z_scale = site_z_scale(cfg.output_size)
+        self.z_scale = SITE_Z_UNIT_MM
 
     # -- pieces, usable alone (the benchmarks time them) --------------------------------
     def dense(self, image: torch.Tensor, obj_index: torch.Tensor) -> torch.Tensor:
@@ -386,7 +385,7 @@ class SymNet(nn.Module):
         site = torch.cat([site_raw[:, :2], site_raw[:, 2:] * self.z_scale], dim=1)
         with torch.autocast(device_type=maps.device.type, enabled=False):
             K32, c32, s32 = K.float(), box_center.float(), box_size.float()
-            t_mm = site_decode(site, K32, c32, s32, self.cfg.output_size)
+            t_mm = site_decode(site, K32, c32, s32)
             R_allo = rot6d_to_matrix(r6d)
             R = allo_to_ego(R_allo, t_mm)
         return {"r6d": r6d, "site": site, "R_allo": R_allo, "R": R, "t_mm": t_mm}
@@ -400,7 +399,7 @@ class SymNet(nn.Module):
         Returns ``mask_visib_logits``, ``mask_amodal_logits`` (B,1,So,So), ``code_logits``
         (B,d,So,So), with ``model.xyz_head`` ``xyz`` (B,3,So,So) (code-cell centres in object
         extents, an auxiliary output), ``r6d`` (B,6) allocentric, ``site`` (B,3) (dx, dy in box sides; z =
-        t_z * box_size / So in mm), ``R`` (B,3,3) egocentric, ``t_mm`` (B,3), all float32.
+        t_z * box_size / f in mm, ``geometry.site_encode``), ``R`` (B,3,3) egocentric, ``t_mm`` (B,3), all float32.
         """
         if self.cfg.channels_last and image.device.type in ("cpu", "cuda"):
             image = image.contiguous(memory_format=torch.channels_last)
