@@ -110,7 +110,7 @@ def main(argv: list[str] | None = None) -> int:
     torch.manual_seed(a.seed)
     t0 = time.perf_counter()
     data = build_train_data(a.dataset, cfg, progress=False)
-    val = build_val_crops(a.val_dataset or a.dataset, cfg, progress=False)
+    val = build_val_crops(a.val_dataset or a.dataset, cfg, progress=False, code_dir=data.code_dir)
     rng = np.random.default_rng(a.seed + 1)
     collate = torch.utils.data.default_collate
     val_batches = [(b, gt_maps(b, bits_kept, flip, rng)) for b in (collate(val[i:i + 256]) for i in range(0, len(val), 256))]

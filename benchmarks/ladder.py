@@ -274,7 +274,8 @@ def main(argv: list[str] | None = None) -> int:
     if a.synth_val:
         from symnet.data import build_val_crops
 
-        synth_val = build_val_crops(a.synth_val, cfg, progress=False)
+        synth_val = build_val_crops(a.synth_val, cfg, progress=False,
+                                    code_dir=lbl.default_code_dir(a.dataset, cfg.data.scheme))
         print(f"# synth test crops of {a.synth_val} ({len(synth_val)}):")
         print_per_object(res.model, synth_val, objects, obj_ids)
     return 0

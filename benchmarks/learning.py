@@ -99,7 +99,7 @@ def main(argv: list[str] | None = None) -> int:
     cfg.train.val_crops, cfg.train.max_minutes = a.val_crops, None
     t0 = time.perf_counter()
     data = build_train_data(a.dataset, cfg, progress=False)
-    val = build_val_crops(a.val_dataset or a.dataset, cfg, progress=False)
+    val = build_val_crops(a.val_dataset or a.dataset, cfg, progress=False, code_dir=data.code_dir)
     t1 = time.perf_counter()
     res = fit(data, cfg, a.out, val_crops=val, hooks=[stop_at_step(a.stop_at)] if a.stop_at else None)
     t2 = time.perf_counter()
@@ -107,7 +107,7 @@ def main(argv: list[str] | None = None) -> int:
     print_curves(a.out / "metrics.csv", cfg.model.bits)
     print_per_object(res.model, val, data.objects, data.obj_ids)
     if a.val_jitter is not None:
-        jittered = build_val_crops(a.val_dataset or a.dataset, cfg, progress=False,
+        jittered = build_val_crops(a.val_dataset or a.dataset, cfg, progress=False, code_dir=data.code_dir,
                                    box_jitter=(a.val_jitter, a.val_jitter))
         print(f"# boxes jittered by scale and shift {a.val_jitter}:")
         print_per_object(res.model, jittered, data.objects, data.obj_ids)

@@ -438,3 +438,22 @@ def test_val_crops_gt_boxes_or_seeded_jitter_within_its_bounds(synth_ds):
     assert all(torch.equal(a["image"], b["image"]) for a, b in zip(jit, again))
     with pytest.raises(ValueError, match="box_jitter"):
         build_val_crops(synth_ds, cfg, progress=False, box_jitter=(1.5, 0.0))
+
+
+def test_val_crops_take_the_given_code_tables(synth_ds, tmp_path):
+    """Validation on another dataset scores against the training code book (``code_dir``):
+    a ZebraPose code book of the same objects gives other bits for the same crops."""
+    from symnet.data import build_val_crops
+    from symnet.encoding import encode_dataset
+
+    cfg = replace(_cfg(), train={"val_split": "train_pbr", "val_crops": 4})
+    own = build_val_crops(synth_ds, cfg, progress=False)
+    other_dir = tmp_path / "zebra"
+    encode_dataset(synth_ds, bits=BITS, scheme="zebrapose", min_vertices=4096, verbose=False, out_dir=other_dir)
+    other = build_val_crops(synth_ds, replace(cfg, data={"scheme": "zebrapose"}), progress=False,
+                            code_dir=other_dir)
+    assert all(torch.equal(a["t_mm"], b["t_mm"]) and torch.equal(a["mask_amodal"], b["mask_amodal"])
+               for a, b in zip(own, other))  # the same instances and masks
+    assert any(not torch.equal(a["code_bits"], b["code_bits"]) for a, b in zip(own, other))
+    with pytest.raises(FileNotFoundError, match="missing_tables"):
+        build_val_crops(synth_ds, cfg, progress=False, code_dir=tmp_path / "missing_tables")

@@ -907,14 +907,19 @@ def build_train_data(dataset_dir: str | os.PathLike, cfg: Config, *, progress: b
 
 
 def build_val_crops(dataset_dir: str | os.PathLike, cfg: Config, *, progress: bool = True,
-                    box_jitter: tuple[float, float] = (0.0, 0.0)) -> list[dict]:
+                    box_jitter: tuple[float, float] = (0.0, 0.0),
+                    code_dir: str | os.PathLike | None = None) -> list[dict]:
     """Fixed validation samples: ``cfg.train.val_crops`` instances of ``cfg.train.val_split`` (a
     seeded draw without repeats; all of them when the split has fewer), each cropped at its GT
     visible box padded by ``data.dzi_pad`` with no augmentation, labels rendered at the GT pose.
     ``box_jitter`` (scale, shift): the boxes are jittered as ``geometry.dzi_box`` does in training,
     seeded by ``train.seed`` (a detector's imprecise boxes); default (0, 0), the GT boxes. Returns
     the sample dicts of docs/interfaces.md "A training sample"; the same dataset, config and
-    jitter give the same crops."""
+    jitter give the same crops. ``code_dir``: the code tables of the labels (default: as for
+    training, ``data.code_dir`` or the dataset's own). Validating on another dataset than the
+    training one, pass the training tables (``TrainData.code_dir``): ``symnet encode`` with
+    another ``--seed`` may split an object's surface differently (obj 4 of the built-in objects:
+    19% of its vertices get other codes), and the bits would be scored against another code book."""
     d = cfg.data
     scale, shift = (float(v) for v in box_jitter)
     if not (0.0 <= scale < 1.0 and 0.0 <= shift):
@@ -923,7 +928,7 @@ def build_val_crops(dataset_dir: str | os.PathLike, cfg: Config, *, progress: bo
                               "color_aug": False, "occlusion_aug": 0.0, "background_aug": False,
                               "plain_background_p": 0.0,
                               "label_source": "auto" if d.label_source == "cache" else d.label_source,
-                              "pre_render": 0})
+                              "pre_render": 0, **({"code_dir": str(code_dir)} if code_dir is not None else {})})
     data = build_train_data(dataset_dir, vcfg, progress=progress)
     n = min(int(cfg.train.val_crops), len(data.dataset.index))
     if n < 1:
