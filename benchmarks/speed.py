@@ -11,8 +11,8 @@ after ``--warmup`` images; ``torch.cuda.synchronize()`` around every timed block
   SymNet on the batch of 8 (masks, codes, CPR pose), poses to numpy: what ``symnet predict``
   does per image;
 - **per image, batch 1**: the same with one RoI per forward pass;
-- **pose step per RoI, on the same maps**: the CPR head (``cpr_input`` + CPR + SITE decode +
-  allocentric to egocentric) against ``correspondences_from_maps`` + OpenCV
+- **pose step per RoI, on the same maps**: the CPR head (``SymNet.pose_from_maps`` on the
+  sigmoid of the maps: CPR + SITE decode + allocentric to egocentric) against ``correspondences_from_maps`` + OpenCV
   ``solvePnPRansac`` (EPnP, 150 iterations, 3 px) + LM refinement — both on the SymCode maps
   (visible mask and code bits) rendered at the true pose of a real T-LESS object, so that
   RANSAC sees realistic correspondences (a randomly initialised network's maps would be noise).
@@ -230,11 +230,9 @@ def main(argv: list[str] | None = None) -> int:
         i = roi[0] % a.rois
         roi[0] += 1
         with torch.inference_mode():
-            r6d, site_raw = net.cpr(net.cpr_input(dense_t[i:i + 1]), obj_index[:1])
-            site = torch.cat([site_raw[:, :2], site_raw[:, 2:] * net.z_scale], dim=1)
-            t = geometry.site_decode(site, K_t[:1], mc_t[i:i + 1], ms_t[i:i + 1])
-            R = geometry.allo_to_ego(geometry.rot6d_to_matrix(r6d), t)
-            R.cpu().numpy(), t.cpu().numpy()
+            pose = net.pose_from_maps(torch.sigmoid(dense_t[i:i + 1]), obj_index[:1], mc_t[i:i + 1],
+                                      ms_t[i:i + 1], K_t[:1])
+            pose["R"].cpu().numpy(), pose["t_mm"].cpu().numpy()
 
     n_corr, n_iter, ratio = [], [], []
 

@@ -364,11 +364,8 @@ class SymNet(nn.Module):
             return torch.einsum("bchw,boc->bohw", y, w.to(y.dtype)) + bias[:, :, None, None].to(y.dtype)
         return conv(y)
 
-    def cpr_input(self, dense_logits: torch.Tensor) -> torch.Tensor:
-        """CPR input: sigmoid of the 2 mask + d code logits (+ crop pixel coordinates in [-1, 1])."""
-        return self._cpr_maps(torch.sigmoid(dense_logits))
-
     def _cpr_maps(self, maps: torch.Tensor) -> torch.Tensor:
+        """CPR input: the maps (+ crop pixel coordinates in [-1, 1] with ``model.cpr_coords``)."""
         return torch.cat([maps, pixel_coords(maps)], dim=1) if self.cfg.cpr_coords else maps
 
     def pose_from_maps(self, maps: torch.Tensor, obj_index: torch.Tensor, box_center: torch.Tensor,
