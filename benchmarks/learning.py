@@ -85,6 +85,10 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--val-jitter", type=float, default=None, metavar="S",
                     help="at the end, also validate on the same instances with boxes jittered by scale and "
                          "shift S (geometry.dzi_box): how the model takes a detector's imprecise boxes")
+    ap.add_argument("--minutes", type=float, default=None,
+                    help="train for this many minutes of wall time (train.max_minutes; with the config's "
+                         "train.schedule_span=minutes the cosine spans the steps that fit, --steps caps them): "
+                         "runs compared at equal time, as the demo trains")
     ap.add_argument("--stop-at", type=int, default=None,
                     help="stop after this many steps while the LR schedule spans --steps (what the demo's "
                          "time budget does when it stops before train.max_steps)")
@@ -96,14 +100,15 @@ def main(argv: list[str] | None = None) -> int:
 
     cfg = load_config(a.config, a.overrides)
     cfg.train.max_steps, cfg.train.seed, cfg.train.val_every = a.steps, a.seed, a.val_every
-    cfg.train.val_crops, cfg.train.max_minutes = a.val_crops, None
+    cfg.train.val_crops, cfg.train.max_minutes = a.val_crops, a.minutes
     t0 = time.perf_counter()
     data = build_train_data(a.dataset, cfg, progress=False)
     val = build_val_crops(a.val_dataset or a.dataset, cfg, progress=False, code_dir=data.code_dir)
     t1 = time.perf_counter()
     res = fit(data, cfg, a.out, val_crops=val, hooks=[stop_at_step(a.stop_at)] if a.stop_at else None)
     t2 = time.perf_counter()
-    print(f"# {' '.join(a.overrides) or 'baseline'} seed {a.seed}: data {t1 - t0:.0f} s, train {t2 - t1:.0f} s")
+    print(f"# {' '.join(a.overrides) or 'baseline'} seed {a.seed}: data {t1 - t0:.0f} s, train {t2 - t1:.0f} s, "
+          f"{res.step} steps")
     print_curves(a.out / "metrics.csv", cfg.model.bits)
     print_per_object(res.model, val, data.objects, data.obj_ids)
     if a.val_jitter is not None:

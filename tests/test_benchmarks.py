@@ -114,14 +114,21 @@ def test_cpr_oracle_maps_keep_the_first_bits_and_flip_at_the_given_rates():
     assert (maps[:, 5:] == 0.5).all()  # bits 4 and 5 carry nothing
 
 
-def test_cpr_oracle_smoke(tmp_path):
+@pytest.fixture(scope="module")
+def tiny_ds(tmp_path_factory) -> Path:
+    """A 2 + 2 image synth dataset with 8-bit SymCode tables."""
     from symnet.encoding import encode_dataset
     from symnet.synth import make_dataset
 
-    ds = tmp_path / "ds"
+    ds = tmp_path_factory.mktemp("bench") / "ds"
     make_dataset(ds, n_train=2, n_test=2, seed=3, width=160, height=120)
     encode_dataset(ds, bits=8, scheme="symcode", min_vertices=4096, verbose=False,
                    parts_path=ds / "parts.json")
+    return ds
+
+
+def test_cpr_oracle_smoke(tiny_ds, tmp_path):
+    ds = tiny_ds
     out = _run(["benchmarks/cpr_oracle.py", "--dataset", str(ds), "--steps", "4", "--val-every", "2",
                 "--val-crops", "6", "--batch", "4", "--threads", "1", "--flip", "0.1", "--bits-kept", "3",
                 "--out", str(tmp_path / "o"), "data.pre_render=8"], timeout=600)
@@ -129,3 +136,15 @@ def test_cpr_oracle_smoke(tmp_path):
     assert [r[0] for r in rows] == ["2", "4"] and all(len(r) == 10 for r in rows)
     csv_rows = (tmp_path / "o" / "oracle.csv").read_text().splitlines()
     assert csv_rows[0].startswith("step,loss,rot_med_deg,adds,") and len(csv_rows) == 3
+
+
+def test_learning_on_a_time_budget_stops_on_time_and_validates(tiny_ds, tmp_path):
+    # --minutes: the run is cut by wall time long before --steps, and still ends with a validation
+    out = _run(["benchmarks/learning.py", "--dataset", str(tiny_ds), "--steps", "100000", "--val-every", "100000",
+                "--val-crops", "6", "--threads", "1", "--minutes", "0.1", "--out", str(tmp_path / "o"),
+                "data.pre_render=8", "train.batch_size=4"], timeout=600)
+    steps = int(re.search(r"^# .* seed 0: .* (\d+) steps$", out, re.M).group(1))
+    assert 15 < steps < 100000
+    curves = out.split("per object (val crops)")[0].splitlines()
+    rows = [ln.split() for ln in curves if re.match(r"\s*\d+ ", ln)]
+    assert rows and int(rows[-1][0]) == steps  # the last row is the end-of-run validation
