@@ -1,10 +1,10 @@
 # cpu_small: a SymNet that learns in minutes on 2 CPU cores (the demo's config).
-# ResNet-18 truncated after layer3 (stride 16, 256 channels), 64x64 input, 32x32 output, d = 8
+# ResNet-18 truncated after layer3 (stride 16, 256 channels), 64x64 input, 32x32 output, d = 4
 # bits. Why these: a prototype on this machine ran ~110 samples/s with exactly this shape
-# (channels_last, batch 32, Adam 1e-3) and in 12 minutes learned only the first 3-4 code bits,
-# so more than 8 bits would be dead weight at CPU budgets; 32x32 output keeps the decoder and the
-# CPR cheap (CPR sees 4x4x128 after its three stride-2 convs). Needs SymCode tables with >= 8
-# bits (`symnet encode --bits 8` or more; the first 8 bits are the coarsest ones).
+# (channels_last, batch 32, Adam 1e-3) and in 12 minutes learned only the first 3-4 code bits;
+# 32x32 output keeps the decoder and the CPR cheap (CPR sees 4x4x64 after its three stride-2
+# convs). Needs SymCode tables with >= 4 bits (`symnet encode --bits 4` or more: the codes are
+# hierarchical, so the first 4 bits of any longer table are the same coarsest ones).
 # Loss, LR, batch and conditioning below: the issue-9 experiments (BENCHMARKS.md "Learning"),
 # BCE + lr 3e-3 + batch 16 + FiLM embedding beat L1 + 1e-3 + batch 32 + channels on every
 # validation figure at equal samples (two training seeds, two test sets).
@@ -15,7 +15,11 @@ model:
   input_size: 64
   output_size: 32
   decoder_channels: 64
-  bits: 8
+  # issue-9 runs T4 (10 minutes, two seeds, two fresh test sets): bits 1-3 -0.008 / -0.021 / -0.002
+  # and -0.040 / -0.015 / -0.012 against d = 8, whose bits 4-8 stay at 0.44-0.49 at this budget
+  # and only share the code loss and the head; pose within the seed spread. CPR on perfect maps
+  # loses 3 degrees with only 3 bits informative (ORC-b3). tless_pbr keeps the paper's 16.
+  bits: 4
   obj_conditioning: embedding  # FiLM + shared head; issue-9 runs E3/P1: +0.02 IoU, ADD(-S) 0.17 vs 0.13 at 600 steps
   cpr_channels: 64       # paper: 128; 64 keeps the CPU step within 20% of the bare network (benchmarks/train.py)
   cpr_fc: 256
