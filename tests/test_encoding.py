@@ -509,3 +509,14 @@ def test_rendered_code_maps_agree_at_symmetric_pose(tless_models_dir, obj_id, fi
         assert r["symcode_sym"] >= 0.98 and r["symcode"] >= 0.9 and r["symcode_frac"] > 0.5
         assert r["zebrapose"] <= 0.7
         assert r["symcode"] >= r["zebrapose"] + 0.25
+
+
+@pytest.mark.parametrize("balanced", [True, False])
+def test_a_shorter_code_is_the_prefix_of_a_longer_one(balanced):
+    # cpu_small trains 4 bits: its tables must be the first 4 bits of any longer table
+    x = np.random.default_rng(11).normal(size=(3000, 3)) * [3.0, 1.5, 0.5]
+    for seed in (0, 5):
+        long = hierarchical_codes(x, 9, balanced=balanced, seed=seed)
+        for bits in (1, 4, 7):
+            short = hierarchical_codes(x, bits, balanced=balanced, seed=seed)
+            np.testing.assert_array_equal(short, long >> (9 - bits))
