@@ -520,3 +520,12 @@ def test_a_shorter_code_is_the_prefix_of_a_longer_one(balanced):
         for bits in (1, 4, 7):
             short = hierarchical_codes(x, bits, balanced=balanced, seed=seed)
             np.testing.assert_array_equal(short, long >> (9 - bits))
+
+
+@pytest.mark.parametrize("obj_id", [1, 27])
+def test_a_shorter_table_is_the_prefix_of_a_longer_one(tless_models_dir, obj_id):
+    # the whole encode_object, not just the 2-means: a 4-bit table (cpu_small's) is the 16-bit one >> 12
+    long = _table(tless_models_dir, obj_id)
+    short = encode_object(_models(tless_models_dir)[obj_id], 4)
+    np.testing.assert_array_equal(short.vertices, long.vertices)
+    np.testing.assert_array_equal(short.codes, long.codes >> (BITS - 4))
