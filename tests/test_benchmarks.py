@@ -128,8 +128,7 @@ def tiny_ds(tmp_path_factory) -> Path:
 
 
 def test_cpr_oracle_smoke(tiny_ds, tmp_path):
-    ds = tiny_ds
-    out = _run(["benchmarks/cpr_oracle.py", "--dataset", str(ds), "--steps", "4", "--val-every", "2",
+    out = _run(["benchmarks/cpr_oracle.py", "--dataset", str(tiny_ds), "--steps", "4", "--val-every", "2",
                 "--val-crops", "6", "--batch", "4", "--threads", "1", "--flip", "0.1", "--bits-kept", "3",
                 "--out", str(tmp_path / "o"), "data.pre_render=8"], timeout=600)
     rows = [ln.split() for ln in out.splitlines() if re.match(r"\d+ ", ln)]
