@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import re
+
 import numpy as np
 import pytest
 import torch
@@ -43,6 +45,7 @@ def _inputs(b: int, s: int, seed: int = 0):
 @pytest.mark.parametrize("kw", [
     {}, {"obj_conditioning": "embedding"}, {"output_size": 64}, {"output_size": 16, "cpr_coords": False},
     {"dilated": True, "backbone_layers": 4}, {"backbone": "resnet50", "backbone_layers": 2}, {"norm": "group"},
+    {"backbone_width": 16}, {"backbone": "resnet50", "backbone_layers": 3, "backbone_width": 8},
 ])
 def test_shapes_and_gradients_of_every_output(kw):
     torch.manual_seed(0)
@@ -169,6 +172,43 @@ def test_pretrained_backbone_weights_are_loaded(tmp_path):
     model = SymNet(ModelConfig(**TINY, pretrained_path=str(tmp_path / "r18.pth")), [1])
     assert torch.equal(model.encoder.stem[0].weight, ref.conv1.weight)
     assert torch.equal(model.encoder.layers[2][0].conv1.weight, ref.layer3[0].conv1.weight)
+
+
+@pytest.mark.parametrize("backbone", ["resnet18", "resnet50"])
+def test_backbone_width_scales_every_stage_and_keeps_torchvisions_layout(backbone):
+    import torchvision
+
+    from symnet.model.net import Encoder
+
+    ref = getattr(torchvision.models, backbone)(weights=None)
+    ref_shapes = {k: v.shape for k, v in ref.state_dict().items() if not k.startswith("fc.")}
+    enc = Encoder(ModelConfig(**{**TINY, "backbone": backbone, "backbone_layers": 4, "backbone_width": 32}))
+    # same module tree (names, block counts); every weight's channel counts halved
+    def torchvision_name(key):
+        key = key.replace("stem.0.", "conv1.").replace("stem.1.", "bn1.")
+        return re.sub(r"^layers\.(\d)\.", lambda m: f"layer{int(m[1]) + 1}.", key)
+
+    shapes = {torchvision_name(k): v.shape for k, v in enc.state_dict().items()}
+    assert shapes.keys() == ref_shapes.keys()
+    for key, shape in ref_shapes.items():
+        half = tuple(n // 2 if n > 3 else n for n in shape[:2]) + tuple(shape[2:])
+        assert tuple(shapes[key]) == half, key
+    feats = enc(torch.randn(2, 3, 64, 64))
+    assert [f.shape[1] for f in feats] == enc.channels
+    assert enc.channels == [c // 2 for c in Encoder(ModelConfig(**{**TINY, "backbone": backbone,
+                                                                     "backbone_layers": 4})).channels]
+    # torchvision's initialisation: BatchNorm at identity, conv weights with kaiming fan_out std
+    conv = enc.layers[1][0].conv1
+    std = (2.0 / (conv.out_channels * conv.kernel_size[0] * conv.kernel_size[1])) ** 0.5
+    assert abs(conv.weight.std().item() / std - 1) < 0.1
+    assert torch.all(enc.stem[1].weight == 1) and torch.all(enc.stem[1].bias == 0)
+
+
+def test_bad_backbone_width_is_a_clear_error(tmp_path):
+    with pytest.raises(ValueError, match="backbone_width must be a positive multiple of 8, got 12"):
+        SymNet(ModelConfig(**{**TINY, "backbone_width": 12}), [1])
+    with pytest.raises(ValueError, match="pretrained_path needs model.backbone_width 64"):
+        SymNet(ModelConfig(**{**TINY, "backbone_width": 32}, pretrained_path=str(tmp_path / "r18.pth")), [1])
 
 
 @pytest.mark.parametrize("cpr_coords", [True, False])

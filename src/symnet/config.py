@@ -35,6 +35,7 @@ class _Section:
 class ModelConfig(_Section):
     backbone: Literal["resnet18", "resnet34", "resnet50"] = "resnet34"
     backbone_layers: int = 4  # keep layer1..layerN (3 truncates after layer3: faster on CPU)
+    backbone_width: int = 64  # channels of the stem and layer1, doubling per stage (torchvision: 64)
     dilated: bool = False  # stride-8 dilated variant (ZebraPose)
     pretrained_path: str | None = None  # local torchvision state_dict file; never downloaded
     input_size: int = 256

@@ -83,13 +83,14 @@ class Encoder(nn.Module):
 
     def __init__(self, cfg: ModelConfig):
         super().__init__()
-        ctor = {"resnet18": torchvision.models.resnet18, "resnet34": torchvision.models.resnet34,
-                "resnet50": torchvision.models.resnet50}[cfg.backbone]
-        net = ctor(weights=None, norm_layer=norm_layer(cfg.norm))  # never download: weights only from a local file
-        if cfg.pretrained_path:
-            load_pretrained_backbone(net, cfg.pretrained_path)
         if not 2 <= cfg.backbone_layers <= 4:
             raise ValueError(f"model.backbone_layers must be 2, 3 or 4, got {cfg.backbone_layers}")
+        net = _resnet(cfg.backbone, cfg.backbone_width, cfg.norm)
+        if cfg.pretrained_path:
+            if cfg.backbone_width != 64:
+                raise ValueError(f"model.pretrained_path needs model.backbone_width 64 (torchvision's), "
+                                 f"got {cfg.backbone_width}")
+            load_pretrained_backbone(net, cfg.pretrained_path)
         self.stem = nn.Sequential(net.conv1, net.bn1, net.relu)
         self.pool = net.maxpool
         layers = [net.layer1, net.layer2, net.layer3, net.layer4][: cfg.backbone_layers]
@@ -102,8 +103,8 @@ class Encoder(nn.Module):
                     strides[i] = 8
         self.layers = nn.ModuleList(layers)
         self.strides = [2, *strides]
-        widths = [64, 64, 128, 256, 512] if cfg.backbone != "resnet50" else [64, 256, 512, 1024, 2048]
-        self.channels = widths[: 1 + cfg.backbone_layers]
+        w, expansion = cfg.backbone_width, 4 if cfg.backbone == "resnet50" else 1
+        self.channels = [w, *(w * expansion * 2**i for i in range(4))][: 1 + cfg.backbone_layers]
 
     def forward(self, x: torch.Tensor) -> list[torch.Tensor]:
         x = self.stem(x)
@@ -113,6 +114,35 @@ class Encoder(nn.Module):
             x = layer(x)
             feats.append(x)
         return feats
+
+
+def _resnet(backbone: str, width: int, norm: str) -> torchvision.models.ResNet:
+    """A torchvision ResNet whose stem and layer1 have ``width`` channels (64: torchvision's own),
+    doubling per stage, with torchvision's initialisation and module names (so a width-64 net
+    loads torchvision state_dicts)."""
+    if width < 8 or width % 8:
+        raise ValueError(f"model.backbone_width must be a positive multiple of 8, got {width}")
+    ctor = {"resnet18": torchvision.models.resnet18, "resnet34": torchvision.models.resnet34,
+            "resnet50": torchvision.models.resnet50}[backbone]
+    net = ctor(weights=None, norm_layer=norm_layer(norm))  # never download: weights only from a local file
+    if width == 64:
+        return net
+    # torchvision fixes 64; rebuild the trunk through its own _make_layer (same blocks, same names)
+    block = type(net.layer1[0])
+    depths = [len(net.layer1), len(net.layer2), len(net.layer3), len(net.layer4)]
+    net.inplanes = width
+    net.conv1 = nn.Conv2d(3, width, kernel_size=7, stride=2, padding=3, bias=False)
+    net.bn1 = norm_layer(norm)(width)
+    for i, depth in enumerate(depths):
+        setattr(net, f"layer{i + 1}", net._make_layer(block, width * 2**i, depth, stride=1 if i == 0 else 2))
+    net.fc = nn.Linear(width * 8 * block.expansion, net.fc.out_features)
+    for m in net.modules():  # torchvision ResNet.__init__'s initialisation
+        if isinstance(m, nn.Conv2d):
+            nn.init.kaiming_normal_(m.weight, mode="fan_out", nonlinearity="relu")
+        elif isinstance(m, (nn.BatchNorm2d, nn.GroupNorm)):
+            nn.init.constant_(m.weight, 1)
+            nn.init.constant_(m.bias, 0)
+    return net
 
 
 def load_pretrained_backbone(net: nn.Module, path: str | Path) -> None:
