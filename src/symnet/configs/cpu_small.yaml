@@ -1,6 +1,6 @@
 # cpu_small: a SymNet that learns in minutes on 2 CPU cores (the demo's config).
-# ResNet-18 truncated after layer3 (stride 16, 256 channels), 64x64 input, 32x32 output, d = 4
-# bits. Why these: a prototype on this machine ran ~110 samples/s with exactly this shape
+# ResNet-18 at half width truncated after layer3 (stride 16, 128 channels), 64x64 input, 32x32 output, d = 4
+# bits. Why these: a prototype on this machine ran ~110 samples/s with this shape at full width
 # (channels_last, batch 32, Adam 1e-3) and in 12 minutes learned only the first 3-4 code bits;
 # 32x32 output keeps the decoder and the CPR cheap (CPR sees 4x4x64 after its three stride-2
 # convs). Needs SymCode tables with >= 4 bits (`symnet encode --bits 4` or more: the codes are
@@ -11,6 +11,11 @@
 model:
   backbone: resnet18
   backbone_layers: 3
+  # half of torchvision's widths (32-64-128 channels): 1.8x the steps in the same time on 2 cores.
+  # Issue-9 runs W32 (10 minutes, three seeds, three fresh test sets): rotation median -3.4 / -8.5 /
+  # -4.2 degrees, ADD(-S) +0.066 / +0.005 / +0.033, bits and IoU within the seed spread (+-0.02).
+  # With input 128 at this width (W32i128) bits 2-3 learn further but the pose loses: fewer steps.
+  backbone_width: 32
   dilated: false
   input_size: 64
   output_size: 32
