@@ -33,12 +33,13 @@ def gt_maps(batch: dict, bits_kept: int, flip: list[float], rng: np.random.Gener
     """(B, 2 + d, So, So) float32 CPR input maps from a collated batch's GT: visible mask, amodal
     mask, code bits, bit k flipped with probability ``flip[k]`` (:func:`speed.corrupt_bits`, draws
     from ``rng``), then the bits after the first ``bits_kept`` set to 0.5."""
-    bits = batch["code_bits"].numpy()
+    from symnet.model.net import gt_cpr_maps
+
+    maps = gt_cpr_maps(batch)
     if any(r > 0 for r in flip):
-        bits = corrupt_bits(bits, flip, rng)
-    bits = torch.from_numpy(np.array(bits, dtype=np.float32))
-    bits[:, bits_kept:] = 0.5
-    return torch.cat([batch["mask_visib"][:, None].float(), batch["mask_amodal"][:, None].float(), bits], dim=1)
+        maps[:, 2:] = torch.from_numpy(np.array(corrupt_bits(maps[:, 2:].numpy(), flip, rng), dtype=np.float32))
+    maps[:, 2 + bits_kept:] = 0.5
+    return maps
 
 
 def pose_figures(model, val_batches: list[tuple[dict, torch.Tensor]], objects: dict, obj_ids: list[int]) -> dict:

@@ -211,6 +211,32 @@ def test_bad_backbone_width_is_a_clear_error(tmp_path):
         SymNet(ModelConfig(**{**TINY, "backbone_width": 32}, pretrained_path=str(tmp_path / "r18.pth")), [1])
 
 
+def test_teacher_maps_replace_cprs_input_only_for_the_chosen_samples():
+    from symnet.model.net import gt_cpr_maps
+
+    torch.manual_seed(0)
+    cfg = ModelConfig(**TINY)
+    model = SymNet(cfg, [1, 5]).eval()  # BatchNorm in eval: each sample independent of the batch
+    img, obj, c, s, K = _inputs(2, cfg.input_size)
+    so, g = cfg.output_size, torch.Generator().manual_seed(3)
+    batch = {"mask_visib": (torch.rand(2, so, so, generator=g) > 0.5).float(),
+             "mask_amodal": (torch.rand(2, so, so, generator=g) > 0.3).float(),
+             "code_bits": (torch.rand(2, BITS, so, so, generator=g) > 0.5).float()}
+    gt = gt_cpr_maps(batch)
+    assert gt.shape == (2, 2 + BITS, so, so)
+    assert torch.equal(gt[:, 0], batch["mask_visib"]) and torch.equal(gt[:, 2:], batch["code_bits"])
+    with torch.no_grad():
+        plain = model(img, obj, c, s, K)
+        mixed = model(img, obj, c, s, K, teacher_maps=(gt, torch.tensor([True, False])))
+        on_gt = model.pose_from_maps(gt, obj, c, s, K)
+    for key in ("mask_visib_logits", "mask_amodal_logits", "code_logits"):
+        assert torch.equal(mixed[key], plain[key]), key  # the dense maps never change
+    for key in ("r6d", "site", "R", "t_mm"):
+        assert torch.allclose(mixed[key][0], on_gt[key][0], atol=1e-5), key  # sample 0 reads the GT
+        assert torch.allclose(mixed[key][1], plain[key][1], atol=1e-5), key  # sample 1 its predictions
+    assert not torch.allclose(plain["r6d"][0], on_gt["r6d"][0], atol=1e-3)
+
+
 @pytest.mark.parametrize("cpr_coords", [True, False])
 def test_pose_from_maps_is_the_forward_pose_of_the_dense_maps(cpr_coords):
     """forward's pose is CPR on the sigmoid of its own mask and code logits (what

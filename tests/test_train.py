@@ -14,7 +14,14 @@ from _synth_crops import sym_rotation_error_deg
 from _train_script import tiny_config, tiny_data
 
 from symnet.config import replace
-from symnet.train import ResumableBatchSampler, fit, load_checkpoint, read_checkpoint, train
+from symnet.train import (
+    ResumableBatchSampler,
+    cpr_teacher_maps,
+    fit,
+    load_checkpoint,
+    read_checkpoint,
+    train,
+)
 
 HERE = Path(__file__).resolve().parent
 SCRIPT = HERE / "_train_script.py"
@@ -250,6 +257,20 @@ def test_cli_takes_overrides_after_options(tmp_path, capsys):
     assert rc == 2 and "unknown key optim.nope" in capsys.readouterr().err
     rc = main(["train", str(tmp_path / "ds"), "--out", str(tmp_path / "run"), "optim.lr=1e-3"])
     assert rc == 2 and "symnet encode" in capsys.readouterr().err
+
+
+def test_cpr_teacher_draw_is_a_function_of_seed_step_and_rank():
+    b, so = 4000, 4
+    batch = {"obj_index": torch.zeros(b, dtype=torch.int64), "mask_visib": torch.ones(b, so, so),
+             "mask_amodal": torch.ones(b, so, so), "code_bits": torch.zeros(b, 3, so, so)}
+    assert cpr_teacher_maps(batch, 0.0, seed=0, step=5, rank=0) is None
+    maps, use = cpr_teacher_maps(batch, 0.3, seed=0, step=5, rank=0)
+    assert maps.shape == (b, 5, so, so) and use.dtype == torch.bool and use.shape == (b,)
+    assert abs(use.float().mean().item() - 0.3) < 0.03
+    # a resumed run draws the same at the same step; other steps, seeds and ranks draw otherwise
+    assert torch.equal(use, cpr_teacher_maps(batch, 0.3, seed=0, step=5, rank=0)[1])
+    for other in ({"seed": 1, "step": 5, "rank": 0}, {"seed": 0, "step": 6, "rank": 0}, {"seed": 0, "step": 5, "rank": 1}):
+        assert not torch.equal(use, cpr_teacher_maps(batch, 0.3, **other)[1]), other
 
 
 def test_bit_errors_and_iou_are_exact_on_constructed_maps():

@@ -108,6 +108,10 @@ class LossConfig(_Section):
     # deep supervision (not in the paper): BCE between model.deep_heads' coarse code maps and the
     # fraction of each cell's GT amodal pixels whose bit is 1, weighted by the cell's coverage; 0 = off
     deep_weight: float = 0.0
+    # teacher forcing of CPR (not in the paper): each training sample's CPR reads the GT maps
+    # (visible mask, amodal mask, code bits) instead of the predicted ones with this probability,
+    # so the pose head learns the geometry before the dense heads give it informative maps; 0 = off
+    cpr_gt_maps: float = 0.0
     sym_disc_step: float = 0.05  # discretisation of continuous symmetries for the losses (rad)
 
 

@@ -48,6 +48,7 @@ from symnet.bop import atomic_write, atomic_write_bytes
 from symnet.config import Config, check_choice, config_from_dict, load_config
 from symnet.model import SymNet, build_model
 from symnet.model.losses import build_loss
+from symnet.model.net import gt_cpr_maps
 
 CKPT_KEYS = ("model", "step", "config", "obj_ids")
 # the pose head's depth target (geometry.site_encode): "focal" = t_z * box / f. Checkpoints without
@@ -488,6 +489,18 @@ class ScheduleToBudgetHook(Hook):
         self.next_refit = min(later) if later else 0
 
 
+def cpr_teacher_maps(batch: dict, p: float, seed: int, step: int, rank: int
+                     ) -> tuple[torch.Tensor, torch.Tensor] | None:
+    """``loss.cpr_gt_maps`` = ``p``: SymNet's ``teacher_maps`` for a training batch (the GT maps,
+    and which samples' CPR reads them, each with probability p), or None when p is 0. The draw
+    depends only on (seed, step, rank), so a resumed run draws the same."""
+    if p <= 0:
+        return None
+    g = torch.Generator().manual_seed(int(np.random.SeedSequence([seed, step, rank, 4099]).generate_state(1)[0]))
+    use = torch.rand(batch["obj_index"].shape[0], generator=g) < p
+    return gt_cpr_maps(batch), use.to(batch["obj_index"].device)
+
+
 def bit_error_counts(code_logits: torch.Tensor, code_bits: torch.Tensor, mask: torch.Tensor
                      ) -> tuple[torch.Tensor, torch.Tensor]:
     """((d,) number of wrong bits inside ``mask``, () number of mask pixels), over the batch.
@@ -795,7 +808,8 @@ def fit(data, cfg: Config, out_dir: str | os.PathLike, resume: bool = False, *,
     while state.step < state.total and state.stop is None:
         state.batch = b = _to_device(next(it), device)
         with torch.autocast(device_type=device.type, dtype=amp_dtype, enabled=amp_dtype is not None):
-            state.out = net(b["image"], b["obj_index"], b["box_center"], b["box_size"], b["K"])
+            state.out = net(b["image"], b["obj_index"], b["box_center"], b["box_size"], b["K"],
+                            teacher_maps=cpr_teacher_maps(b, cfg.loss.cpr_gt_maps, cfg.train.seed, state.step, dinfo.rank))
         state.losses = loss_fn(state.out, b)
         for h in all_hooks:
             h.after_loss(state)

@@ -418,7 +418,8 @@ class SymNet(nn.Module):
         return {"r6d": r6d, "site": site, "R_allo": R_allo, "R": R, "t_mm": t_mm}
 
     def forward(self, image: torch.Tensor, obj_index: torch.Tensor, box_center: torch.Tensor,
-                box_size: torch.Tensor, K: torch.Tensor) -> dict[str, torch.Tensor]:
+                box_size: torch.Tensor, K: torch.Tensor,
+                teacher_maps: tuple[torch.Tensor, torch.Tensor] | None = None) -> dict[str, torch.Tensor]:
         """Predict masks, codes and the pose of each crop.
 
         image (B,3,S,S) float RGB in [0,1]; obj_index (B,) int64; box_center (B,2) px and
@@ -427,12 +428,19 @@ class SymNet(nn.Module):
         (B,d,So,So), with ``model.xyz_head`` ``xyz`` (B,3,So,So) (code-cell centres in object
         extents, an auxiliary output), ``r6d`` (B,6) allocentric, ``site`` (B,3) (dx, dy in box sides; z =
         t_z * box_size / f in mm, ``geometry.site_encode``), ``R`` (B,3,3) egocentric, ``t_mm`` (B,3), all float32.
+
+        ``teacher_maps`` (training with ``loss.cpr_gt_maps``): ``(maps (B, 2 + d, So, So), use (B,)
+        bool)``; CPR reads ``maps`` (:func:`gt_cpr_maps`) instead of the predicted maps where ``use``.
         """
         if self.cfg.channels_last and image.device.type in ("cpu", "cuda"):
             image = image.contiguous(memory_format=torch.channels_last)
         dense, levels = self._dense_levels(image, obj_index)
         n_maps = 2 + self.bits  # the xyz maps (model.xyz_head) are an auxiliary target, not CPR input
-        pose = self.pose_from_maps(torch.sigmoid(dense[:, :n_maps]), obj_index, box_center, box_size, K)
+        maps = torch.sigmoid(dense[:, :n_maps])
+        if teacher_maps is not None:
+            gt, use = teacher_maps
+            maps = torch.where(use[:, None, None, None], gt.to(maps.dtype), maps)
+        pose = self.pose_from_maps(maps, obj_index, box_center, box_size, K)
         dense = dense.float()
         out = {"mask_visib_logits": dense[:, 0:1], "mask_amodal_logits": dense[:, 1:2],
                "code_logits": dense[:, 2:n_maps], **pose}
@@ -441,6 +449,13 @@ class SymNet(nn.Module):
         if self.cfg.deep_heads:
             out["deep_code_logits"] = self.deep_code_logits(levels, obj_index)
         return out
+
+
+def gt_cpr_maps(batch: dict) -> torch.Tensor:
+    """(B, 2 + d, So, So) float32: a collated batch's GT in the layout of the maps CPR reads
+    (visible mask, amodal mask, code bits 0/1; bits are 0 where there is no code)."""
+    return torch.cat([batch["mask_visib"][:, None].float(), batch["mask_amodal"][:, None].float(),
+                      batch["code_bits"].float()], dim=1)
 
 
 def build_model(cfg: ModelConfig, obj_ids: list[int]) -> SymNet:
