@@ -15,6 +15,7 @@ model:
   # Issue-9 runs W32 (10 minutes, three seeds, three fresh test sets): rotation median -3.4 / -8.5 /
   # -4.2 degrees, ADD(-S) +0.066 / +0.005 / +0.033, bits and IoU within the seed spread (+-0.02).
   # With input 128 at this width (W32i128) bits 2-3 learn further but the pose loses: fewer steps.
+  # At the demo's 2 threads the gain shrinks (1.3x the steps: the data path is the same cost).
   backbone_width: 32
   dilated: false
   input_size: 64
