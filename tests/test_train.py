@@ -264,6 +264,9 @@ def test_cpr_teacher_draw_is_a_function_of_seed_step_and_rank():
     batch = {"obj_index": torch.zeros(b, dtype=torch.int64), "mask_visib": torch.ones(b, so, so),
              "mask_amodal": torch.ones(b, so, so), "code_bits": torch.zeros(b, 3, so, so)}
     assert cpr_teacher_maps(batch, 0.0, seed=0, step=5, rank=0) is None
+    for bad in (-0.1, 1.5):
+        with pytest.raises(ValueError, match="loss.cpr_gt_maps must be a probability"):
+            cpr_teacher_maps(batch, bad, seed=0, step=5, rank=0)
     maps, use = cpr_teacher_maps(batch, 0.3, seed=0, step=5, rank=0)
     assert maps.shape == (b, 5, so, so) and use.dtype == torch.bool and use.shape == (b,)
     assert abs(use.float().mean().item() - 0.3) < 0.03

@@ -494,7 +494,9 @@ def cpr_teacher_maps(batch: dict, p: float, seed: int, step: int, rank: int
     """``loss.cpr_gt_maps`` = ``p``: SymNet's ``teacher_maps`` for a training batch (the GT maps,
     and which samples' CPR reads them, each with probability p), or None when p is 0. The draw
     depends only on (seed, step, rank), so a resumed run draws the same."""
-    if p <= 0:
+    if not 0.0 <= p <= 1.0:
+        raise ValueError(f"loss.cpr_gt_maps must be a probability in [0, 1], got {p}")
+    if p == 0:
         return None
     g = torch.Generator().manual_seed(int(np.random.SeedSequence([seed, step, rank, 4099]).generate_state(1)[0]))
     use = torch.rand(batch["obj_index"].shape[0], generator=g) < p
