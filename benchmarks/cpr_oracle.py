@@ -37,7 +37,7 @@ def gt_maps(batch: dict, bits_kept: int, flip: list[float], rng: np.random.Gener
 
     maps = gt_cpr_maps(batch)
     if any(r > 0 for r in flip):
-        maps[:, 2:] = torch.from_numpy(np.array(corrupt_bits(maps[:, 2:].numpy(), flip, rng), dtype=np.float32))
+        maps[:, 2:] = torch.from_numpy(corrupt_bits(maps[:, 2:].numpy(), flip, rng))
     maps[:, 2 + bits_kept:] = 0.5
     return maps
 
