@@ -18,9 +18,11 @@ from scipy.spatial import cKDTree
 
 from symnet.bop import load_object_models
 from symnet.encoding import (
+    TYPE_CODES,
     code_bits,
     code_of_points,
     codes_of_points,
+    dataset_parts_path,
     encode_dataset,
     encode_object,
     hamming,
@@ -529,3 +531,27 @@ def test_a_shorter_table_is_the_prefix_of_a_longer_one(tless_models_dir, obj_id)
     short = encode_object(_models(tless_models_dir)[obj_id], 4)
     np.testing.assert_array_equal(short.vertices, long.vertices)
     np.testing.assert_array_equal(short.codes, long.codes >> (BITS - 4))
+
+
+def test_encode_command_uses_the_datasets_parts_file(tmp_path, capsys):
+    """A synthetic dataset's parts.json (the built-in mixture object 4) is the default of
+    ``symnet encode``, so its tables are the demo's; ``--no-parts`` encodes without it."""
+    from symnet import bop
+    from symnet.cli import main
+    from symnet.synth import builtin_parts, write_builtin_models
+
+    ds = tmp_path / "ds"
+    write_builtin_models(ds / "models", [4])
+    bop.save_json(ds / "parts.json", builtin_parts())
+    assert main(["encode", str(ds), "--bits", "4", "--out", str(tmp_path / "auto")]) in (0, None)
+    assert "parts.json" in capsys.readouterr().out
+    assert main(["encode", str(ds), "--bits", "4", "--no-parts", "--out", str(tmp_path / "none")]) in (0, None)
+    with_parts = load_code_table(tmp_path / "auto" / "obj_000004.npz")
+    without = load_code_table(tmp_path / "none" / "obj_000004.npz")
+    # the body is continuous with the parts file; models_info alone annotates no symmetry
+    assert (with_parts.sym_class == TYPE_CODES["continuous"]).mean() > 0.5
+    assert (without.sym_class == TYPE_CODES["continuous"]).sum() == 0
+    # the two options together are an error
+    assert main(["encode", str(ds), "--bits", "4", "--parts", str(ds / "parts.json"), "--no-parts"]) == 2
+    assert "exclude each other" in capsys.readouterr().err
+    assert dataset_parts_path(tmp_path) is None and dataset_parts_path(ds) == ds / "parts.json"

@@ -42,10 +42,15 @@ def cmd_synth(a: argparse.Namespace) -> None:
 
 
 def cmd_encode(a: argparse.Namespace) -> None:
-    from symnet.encoding import encode_dataset
+    from symnet.encoding import dataset_parts_path, encode_dataset
 
+    if a.parts is not None and a.no_parts:
+        raise ValueError("symnet encode: --parts and --no-parts exclude each other")
+    parts = None if a.no_parts else a.parts or dataset_parts_path(a.dataset_dir)
+    if parts is not None and a.parts is None:
+        print(f"parts file: {parts} (the dataset's own; --no-parts ignores it)")
     out = encode_dataset(a.dataset_dir, models_dir_name=a.models_dir, obj_ids=a.objects, bits=a.bits,
-                         scheme=a.scheme, parts_path=a.parts, out_dir=a.out, seed=a.seed,
+                         scheme=a.scheme, parts_path=parts, out_dir=a.out, seed=a.seed,
                          balanced=not a.plain_kmeans)
     print(f"code tables written to {out}")
 
@@ -139,7 +144,9 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--objects", type=_ids, default=None)
     s.add_argument("--bits", type=int, default=16)
     s.add_argument("--scheme", choices=["symcode", "zebrapose"], default="symcode")
-    s.add_argument("--parts", type=Path, default=None, help="parts file (JSON) for mixture objects")
+    s.add_argument("--parts", type=Path, default=None,
+                   help="parts file (JSON) for mixture objects (default: DATASET_DIR/parts.json when present)")
+    s.add_argument("--no-parts", action="store_true", help="ignore DATASET_DIR/parts.json")
     s.add_argument("--out", type=Path, default=None)
     s.add_argument("--seed", type=int, default=0)
     s.add_argument("--plain-kmeans", action="store_true", help="plain instead of balanced 2-means")

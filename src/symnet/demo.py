@@ -309,7 +309,7 @@ def run_demo(out_dir: str | Path = "demo_out", minutes: float | None = None, see
     ``encode_min_vertices`` the mesh densification of ``symnet encode`` (default: its own).
     """
     from symnet.data import build_train_data, build_val_crops
-    from symnet.encoding import encode_dataset
+    from symnet.encoding import dataset_parts_path, encode_dataset
     from symnet.eval import evaluate
     from symnet.infer import predict
     from symnet.synth import make_dataset
@@ -330,9 +330,9 @@ def run_demo(out_dir: str | Path = "demo_out", minutes: float | None = None, see
 
     cfg = load_config(config, overrides)
     _log(f"SymCode tables ({cfg.model.bits} bits)", t0)
-    parts = data_dir / "parts.json"  # the built-in mixture object's annotation (synth writes it)
+    # the built-in mixture object's annotation (synth writes it)
     encode_dataset(data_dir, bits=cfg.model.bits, scheme="symcode", seed=seed,
-                   parts_path=parts if parts.is_file() else None, verbose=False,
+                   parts_path=dataset_parts_path(data_dir), verbose=False,
                    **({} if encode_min_vertices is None else {"min_vertices": int(encode_min_vertices)}))
 
     # train() = build_train_data (pre-renders crops) + fit; called in two steps here so that the

@@ -486,6 +486,14 @@ def codes_of_points(table: CodeTable, points: np.ndarray) -> np.ndarray:
     return out
 
 
+def dataset_parts_path(dataset_dir: str | os.PathLike) -> Path | None:
+    """``DATASET_DIR/parts.json`` when that file exists (``symnet synth`` writes it for the
+    built-in mixture object), else None: the parts file ``symnet encode`` uses by default, so that
+    a synthetic dataset's tables are the demo's."""
+    path = Path(dataset_dir) / "parts.json"
+    return path if path.is_file() else None
+
+
 def encode_dataset(dataset_dir: str | os.PathLike, models_dir_name: str | None = None,
                    obj_ids: list[int] | None = None, bits: int = 16, scheme: str = "symcode",
                    parts_path: str | os.PathLike | None = None, out_dir: str | os.PathLike | None = None,
@@ -496,7 +504,8 @@ def encode_dataset(dataset_dir: str | os.PathLike, models_dir_name: str | None =
     dataset_dir: a BOP dataset folder (it may hold nothing but a models folder) or a models
     folder itself. Models folder: ``models_dir_name`` or the first of models, models_cad,
     models_eval with a models_info.json. Objects: ``obj_ids`` or all of models_info.json.
-    Default output folder: ``dataset_dir/symcode`` or ``dataset_dir/zebrapose``.
+    Default output folder: ``dataset_dir/symcode`` or ``dataset_dir/zebrapose``. ``parts_path``:
+    a parts file, or None for none (``symnet encode`` defaults to :func:`dataset_parts_path`).
     """
     bits = check_bits(bits)
     if scheme not in SCHEMES:
@@ -528,6 +537,6 @@ def encode_dataset(dataset_dir: str | os.PathLike, models_dir_name: str | None =
     return out
 
 
-__all__ = ["CodeTable", "encode_object", "encode_dataset", "load_code_table", "save_code_table",
+__all__ = ["CodeTable", "encode_object", "encode_dataset", "dataset_parts_path", "load_code_table", "save_code_table",
            "code_of_points", "codes_of_points", "group_fields", "hierarchical_codes", "code_bits", "hamming", "nn_hamming",
            "check_bits", "TYPE_CODES"]
