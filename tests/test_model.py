@@ -237,6 +237,26 @@ def test_teacher_maps_replace_cprs_input_only_for_the_chosen_samples():
     assert not torch.allclose(plain["r6d"][0], on_gt["r6d"][0], atol=1e-3)
 
 
+@pytest.mark.parametrize("detach", [False, True])
+def test_cpr_detach_maps_stops_only_the_pose_gradient_into_the_dense_heads(detach):
+    torch.manual_seed(0)
+    model = SymNet(ModelConfig(**{**TINY, "cpr_detach_maps": detach}), [1, 5])
+    img, obj, c, s, K = _inputs(2, 64, seed=1)
+    out = model(img, obj, c, s, K)
+    out["r6d"].square().sum().backward()  # a pose-only loss
+    head = [p for n, p in model.named_parameters() if n.startswith(("encoder.", "decoder.", "head."))]
+    cpr = [p for n, p in model.named_parameters() if n.startswith("cpr.")]
+    assert head and any(p.grad is not None and p.grad.abs().sum() > 0 for p in cpr)  # CPR always learns
+    reached = any(p.grad is not None and p.grad.abs().sum() > 0 for p in head)
+    assert reached != detach
+    # the forward outputs are the same either way
+    twin = SymNet(ModelConfig(**{**TINY, "cpr_detach_maps": not detach}), [1, 5])
+    twin.load_state_dict(model.state_dict())
+    with torch.no_grad():
+        a, b = model.eval()(img, obj, c, s, K), twin.eval()(img, obj, c, s, K)
+    assert all(torch.equal(a[k], b[k]) for k in a)
+
+
 @pytest.mark.parametrize("cpr_coords", [True, False])
 def test_pose_from_maps_is_the_forward_pose_of_the_dense_maps(cpr_coords):
     """forward's pose is CPR on the sigmoid of its own mask and code logits (what

@@ -51,6 +51,7 @@ class ModelConfig(_Section):
     norm: Literal["batch", "group"] = "batch"  # encoder/decoder normalisation; group: GroupNorm (small per-GPU batches)
     xyz_head: bool = False  # 3 more output channels per object: the code-cell centre of each pixel (loss.xyz_weight)
     deep_heads: bool = False  # code-bit heads on the decoder's stride >= 8 maps: deep supervision (loss.deep_weight)
+    cpr_detach_maps: bool = False  # CPR reads the maps without passing its gradient back into the dense heads
 
 
 @dataclass

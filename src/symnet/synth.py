@@ -24,7 +24,7 @@ group of proper rotations, the way BOP annotates symmetries):
    objects whose small feature breaks the symmetry, e.g. the YCB-V mug), so evaluation
    stays exact; the continuous body is described in ``OUT/parts.json`` (a parts file for
    :mod:`symnet.symmetry`: extra continuous candidate about z, the knob region ``none``) for
-   SymCode to use with ``symnet encode --parts OUT/parts.json``.
+   SymCode to use (``symnet encode OUT`` reads it by default; ``--no-parts`` ignores it).
 5. ``asymmetric``: an L-block with a notch cut from one corner: no symmetry.
 
 Scenes: 3-8 instances per image (objects drawn with repetition), poses uniformly random in

@@ -437,6 +437,8 @@ class SymNet(nn.Module):
         dense, levels = self._dense_levels(image, obj_index)
         n_maps = 2 + self.bits  # the xyz maps (model.xyz_head) are an auxiliary target, not CPR input
         maps = torch.sigmoid(dense[:, :n_maps])
+        if self.cfg.cpr_detach_maps:  # the pose losses then train CPR only, not the maps it reads
+            maps = maps.detach()
         if teacher_maps is not None:
             gt, use = teacher_maps
             maps = torch.where(use[:, None, None, None], gt.to(maps.dtype), maps)
