@@ -222,6 +222,18 @@ def test_same_seed_same_bytes(tmp_path):
     assert ha != hc and ha["models/models_info.json"] == hc["models/models_info.json"]
 
 
+def test_workers_write_the_same_bytes(tmp_path):
+    """Scenes written by spawned processes are the single process's, file for file (two train
+    scenes and one test scene spread over two workers)."""
+    kw = dict(n_train=27, n_test=2, width=48, height=36, obj_ids=[1, 4], seed=2)
+    one = synth.make_dataset(tmp_path / "one", **kw)
+    two = synth.make_dataset(tmp_path / "two", workers=2, **kw)
+    h1, h2 = _tree_hash(one), _tree_hash(two)
+    assert h1 == h2 and "train_pbr/000001/rgb/000001.png" in h1 and "test/000001/scene_gt.json" in h1
+    with pytest.raises(ValueError, match="workers must be >= 1, got 0"):
+        synth.make_dataset(tmp_path / "bad", workers=0, **kw)
+
+
 def test_bop_models_folder(tless_models_dir, tmp_path):
     out = synth.make_dataset(tmp_path / "tl", models_dir=tless_models_dir, obj_ids=[1, 5], n_train=2,
                              n_test=2, seed=0, width=W, height=H)

@@ -37,7 +37,7 @@ def cmd_synth(a: argparse.Namespace) -> None:
     from symnet.synth import make_dataset
 
     out = make_dataset(a.out_dir, models_dir=a.models, obj_ids=a.objects, n_train=a.train_images,
-                       n_test=a.test_images, seed=a.seed, width=a.width, height=a.height)
+                       n_test=a.test_images, seed=a.seed, width=a.width, height=a.height, workers=a.workers)
     print(f"synthetic BOP dataset written to {out}")
 
 
@@ -136,6 +136,8 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--width", type=int, default=720)
     s.add_argument("--height", type=int, default=540)
     s.add_argument("--seed", type=int, default=0)
+    s.add_argument("--workers", type=int, default=1,
+                   help="processes writing scenes of 25 images (the same bytes for any count)")
     s.set_defaults(func=cmd_synth)
 
     s = sub.add_parser("encode", help="build SymCode / ZebraPose code tables (symnet.encoding.encode_dataset)")

@@ -56,6 +56,7 @@ import math
 import os
 import time
 from collections.abc import Sequence
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
@@ -473,27 +474,52 @@ def _ray_lengths(K: np.ndarray, width: int, height: int) -> np.ndarray:
     return np.linalg.norm(rays, axis=-1).astype(np.float32)
 
 
-def _write_split(root: Path, split: str, split_index: int, n_images: int, renderer: Renderer,
-                 obj_ids: Sequence[int], models: dict[int, bop.ObjectModel], colours: dict,
-                 K: np.ndarray, width: int, height: int, seed: int, first_scene: int = 0) -> list[dict]:
-    """Write ``n_images`` images of one split in scenes numbered from ``first_scene``; returns
-    its test targets. Image contents depend on the image's index in the split, not on the
-    scene numbering."""
-    radii = {i: float(np.linalg.norm(m.vertices.astype(np.float64), axis=1).max()) for i, m in models.items()}
-    verts = {i: m.vertices.astype(np.float64) for i, m in models.items()}
-    targets = []
-    for scene_index in range(-(-n_images // IMAGES_PER_SCENE)):
-        scene_id = first_scene + scene_index
-        d = root / split / f"{scene_id:06d}"
-        cams, gts, infos = {}, {}, {}
-        first = scene_index * IMAGES_PER_SCENE
-        for im_id in range(min(IMAGES_PER_SCENE, n_images - first)):
-            rng = np.random.default_rng([seed, split_index, first + im_id])
-            im = render_image(renderer, rng, obj_ids, radii, colours, K, width, height)
+@dataclass(frozen=True)
+class SceneJob:
+    """One scene of a split to write: ``n_images`` is the split's image count (the scene holds
+    images ``scene_index * 25 ..`` of it), scenes numbered from ``first_scene``."""
+
+    split: str
+    split_index: int
+    scene_index: int
+    first_scene: int
+    n_images: int
+
+
+def scene_jobs(split: str, split_index: int, n_images: int, first_scene: int = 0) -> list[SceneJob]:
+    return [SceneJob(split, split_index, k, first_scene, n_images) for k in range(-(-n_images // IMAGES_PER_SCENE))]
+
+
+class SceneWriter:
+    """Renders and writes scenes of the dataset at ``root`` (its models folder already written);
+    one per process, each with its own renderer (GL context)."""
+
+    def __init__(self, root: str | os.PathLike, obj_ids: Sequence[int], width: int, height: int, seed: int):
+        self.root, self.ids, self.width, self.height, self.seed = Path(root), list(obj_ids), width, height, seed
+        models = bop.load_object_models(self.root / "models", self.ids)
+        self.K = camera_matrix(width, height)
+        self.renderer = Renderer(width, height)
+        for i, m in models.items():
+            self.renderer.add_model(i, m.vertices, m.faces)
+        self.colours = {int(i): object_colour(i) for i in self.ids}
+        self.radii = {i: float(np.linalg.norm(m.vertices.astype(np.float64), axis=1).max()) for i, m in models.items()}
+        self.verts = {i: m.vertices.astype(np.float64) for i, m in models.items()}
+
+    def __call__(self, job: SceneJob) -> list[dict]:
+        """Write the scene; returns its test targets. An image's content depends on its index in
+        the split, not on the scene numbering or on which process writes it."""
+        scene_id = job.first_scene + job.scene_index
+        d = self.root / job.split / f"{scene_id:06d}"
+        K, width, height = self.K, self.width, self.height
+        cams, gts, infos, targets = {}, {}, {}, []
+        first = job.scene_index * IMAGES_PER_SCENE
+        for im_id in range(min(IMAGES_PER_SCENE, job.n_images - first)):
+            rng = np.random.default_rng([self.seed, job.split_index, first + im_id])
+            im = render_image(self.renderer, rng, self.ids, self.radii, self.colours, K, width, height)
             depth_q = np.round(im["depth_mm"].astype(np.float64) / DEPTH_SCALE)
             depth_written = (depth_q * DEPTH_SCALE).astype(np.float32)
-            info, amodal, visib = gt_info_and_masks(renderer, im["instances"], K, width, height,
-                                                    im["inst_depth_mm"], depth_written, verts)
+            info, amodal, visib = gt_info_and_masks(self.renderer, im["instances"], K, width, height,
+                                                    im["inst_depth_mm"], depth_written, self.verts)
             _save_rgb_png(d / "rgb" / f"{im_id:06d}.png", im["rgb"])
             bop.save_depth(d / "depth" / f"{im_id:06d}.png", im["depth_mm"], DEPTH_SCALE)
             for gt_id in range(len(im["instances"])):
@@ -511,19 +537,48 @@ def _write_split(root: Path, split: str, split_index: int, n_images: int, render
         bop.save_scene_camera(d / "scene_camera.json", cams)
         bop.save_scene_gt(d / "scene_gt.json", gts)
         bop.save_scene_gt_info(d / "scene_gt_info.json", infos)
-    return targets
+        return targets
+
+
+_WRITER: SceneWriter | None = None
+
+
+def _writer_init(args: tuple) -> None:
+    global _WRITER
+    _WRITER = SceneWriter(*args)
+
+
+def _writer_run(job: SceneJob) -> list[dict]:
+    return _WRITER(job)
+
+
+def write_scenes(jobs: list[SceneJob], writer_args: tuple, workers: int = 1) -> list[list[dict]]:
+    """Run :class:`SceneWriter` (built from ``writer_args``) on ``jobs``, in this process or in
+    ``workers`` spawned ones (each its own GL context); returns each job's targets, in order."""
+    if workers <= 1 or len(jobs) <= 1:
+        writer = SceneWriter(*writer_args)
+        return [writer(j) for j in jobs]
+    import multiprocessing as mp
+
+    with mp.get_context("spawn").Pool(min(int(workers), len(jobs)), initializer=_writer_init,
+                                      initargs=(writer_args,)) as pool:
+        return pool.map(_writer_run, jobs, chunksize=1)
 
 
 def make_dataset(out_dir: str | os.PathLike, models_dir: str | os.PathLike | None = None,
                  obj_ids: Sequence[int] | None = None, n_train: int = 50, n_test: int = 10,
-                 seed: int = 0, width: int = 720, height: int = 540, verbose: bool = False) -> Path:
+                 seed: int = 0, width: int = 720, height: int = 540, verbose: bool = False,
+                 workers: int = 1) -> Path:
     """Write a synthetic BOP dataset to ``out_dir`` (module doc) and return its path.
 
     ``models_dir``: a BOP models folder (its PLYs and ``models_info.json`` annotations are
     copied); default: the built-in objects 1-5. ``obj_ids``: a subset (default all).
     ``n_train``/``n_test``: images in ``train_pbr``/``test`` (25 per scene; ``train_pbr``
-    scenes numbered from 0, ``test`` scenes from 1, as in BOP). Same arguments, same bytes.
+    scenes numbered from 0, ``test`` scenes from 1, as in BOP). ``workers`` > 1 writes the
+    scenes in that many spawned processes. Same arguments, same bytes, for any ``workers``.
     """
+    if workers < 1:
+        raise ValueError(f"workers must be >= 1, got {workers}")
     if n_train < 0 or n_test < 0:
         raise ValueError(f"image counts must be >= 0, got n_train={n_train}, n_test={n_test}")
     if width < 16 or height < 16:
@@ -540,20 +595,15 @@ def make_dataset(out_dir: str | os.PathLike, models_dir: str | os.PathLike | Non
     else:
         infos = copy_bop_models(models_dir, root / "models", obj_ids)
         ids = sorted(infos)
-    models = bop.load_object_models(root / "models", ids)
     K = camera_matrix(width, height)
     bop.save_json(root / "camera.json", {"cx": float(K[0, 2]), "cy": float(K[1, 2]), "depth_scale": DEPTH_SCALE,
                                          "fx": float(K[0, 0]), "fy": float(K[1, 1]),
                                          "height": int(height), "width": int(width)})
-    renderer = Renderer(width, height)
-    for i, m in models.items():
-        renderer.add_model(i, m.vertices, m.faces)
-    colours = {int(i): object_colour(i) for i in ids}
-    _write_split(root, "train_pbr", 0, n_train, renderer, ids, models, colours, K, width, height, seed)
     # BOP numbers test scenes from 1 (the toolkit hard-codes e.g. T-LESS's test scene ids);
     # train_pbr scenes from 0, as BOP's PBR splits do
-    targets = _write_split(root, "test", 1, n_test, renderer, ids, models, colours, K, width, height, seed,
-                           first_scene=1)
+    jobs = scene_jobs("train_pbr", 0, n_train) + scene_jobs("test", 1, n_test, first_scene=1)
+    results = write_scenes(jobs, (str(root), ids, width, height, seed), workers)
+    targets = [t for job, r in zip(jobs, results) if job.split == "test" for t in r]
     bop.save_test_targets(root / "test_targets_bop19.json", targets)
     if verbose:
         dt = time.perf_counter() - t0
