@@ -35,6 +35,14 @@ model:
   # runs DS1 (1,150 steps, three seeds, three fresh test sets): bit 1 -0.022 / -0.018 / -0.025,
   # ADD(-S) +0.09 / +0.03 / +0.02, IoU and bits 2-3 within 0.01, ~3% slower a step
   deep_heads: true
+  # CPR reading the maps detached (issue-9 runs DET, 3,600 steps, three seeds, three fresh sets): bits
+  # 1 / 2 -0.047 / -0.049, -0.021 / -0.049, -0.021 / -0.034, but ADD(-S) +0.046 / -0.024 / -0.061: the
+  # pose does not follow the better codes at this budget, so the pose losses still train the maps
+  cpr_detach_maps: false
+  # CPR reading the maps detached (issue-9 runs DET, 3,600 steps, three seeds, three fresh sets): bits
+  # 1 / 2 -0.047 / -0.049, -0.021 / -0.049, -0.021 / -0.034, but ADD(-S) +0.046 / -0.024 / -0.061: the
+  # pose does not follow the better codes at this budget, so the pose losses still train the maps
+  cpr_detach_maps: false
 data:
   scheme: symcode
   split: train_pbr
