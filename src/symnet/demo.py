@@ -26,6 +26,7 @@ from __future__ import annotations
 import csv
 import html
 import json
+import os
 import time
 from pathlib import Path
 
@@ -296,7 +297,7 @@ def _prepare_out_dir(out_dir: Path) -> None:
 
 
 def run_demo(out_dir: str | Path = "demo_out", minutes: float | None = None, seed: int = 0, *,
-             n_train: int = 200, n_test: int = 12, width: int = 640, height: int = 480,
+             n_train: int = 500, n_test: int = 12, width: int = 640, height: int = 480,
              config: str = "cpu_small", overrides: list[str] | None = None,
              total_minutes: float = DEMO_TOTAL_MINUTES, epnp: bool = True,
              max_overlays: int = 6, encode_min_vertices: int | None = None) -> Path:
@@ -324,8 +325,9 @@ def run_demo(out_dir: str | Path = "demo_out", minutes: float | None = None, see
     data_dir = out_dir / "dataset"
 
     _log(f"synthetic dataset: {n_train} train + {n_test} test images, {width}x{height}", t0)
+    # scenes written in two processes where there are two cores: the same bytes, sooner
     make_dataset(data_dir, models_dir=None, obj_ids=None, n_train=n_train, n_test=n_test, seed=seed,
-                 width=width, height=height)
+                 width=width, height=height, workers=min(2, os.cpu_count() or 1))
     from symnet.config import load_config
 
     cfg = load_config(config, overrides)

@@ -35,14 +35,13 @@ model:
   # runs DS1 (1,150 steps, three seeds, three fresh test sets): bit 1 -0.022 / -0.018 / -0.025,
   # ADD(-S) +0.09 / +0.03 / +0.02, IoU and bits 2-3 within 0.01, ~3% slower a step
   deep_heads: true
-  # CPR reading the maps detached (issue-9 runs DET, 3,600 steps, three seeds, three fresh sets): bits
-  # 1 / 2 -0.047 / -0.049, -0.021 / -0.049, -0.021 / -0.034, but ADD(-S) +0.046 / -0.024 / -0.061: the
-  # pose does not follow the better codes at this budget, so the pose losses still train the maps
-  cpr_detach_maps: false
-  # CPR reading the maps detached (issue-9 runs DET, 3,600 steps, three seeds, three fresh sets): bits
-  # 1 / 2 -0.047 / -0.049, -0.021 / -0.049, -0.021 / -0.034, but ADD(-S) +0.046 / -0.024 / -0.061: the
-  # pose does not follow the better codes at this budget, so the pose losses still train the maps
-  cpr_detach_maps: false
+  # CPR reads the maps detached: the pose losses train CPR only, the dense heads learn from their own
+  # losses. Issue-9 runs DET (demo data, 3,600 steps, three seeds, three fresh sets): bits 1 / 2 -0.047 /
+  # -0.049, -0.021 / -0.049, -0.021 / -0.034, but ADD(-S) +0.046 / -0.024 / -0.061 on 200 images. With
+  # 2.5x the images (DETMID, data.pre_render 5000 of 500 images, the demo's): bits 1 / 2 -0.069 / -0.077
+  # and -0.057 / -0.084, IoU +0.018 / +0.020, rotation +0.2 / -12.6 deg, ADD(-S) +0.005 / +0.029 against
+  # the 200-image baseline. tless_pbr keeps the paper's end-to-end gradient (not measured at GPU budgets).
+  cpr_detach_maps: true
 data:
   scheme: symcode
   split: train_pbr
@@ -59,7 +58,9 @@ data:
   occlusion_aug: 0.0
   num_workers: 0
   label_source: auto
-  pre_render: 2000       # crop once into memory: no GL in the training process, fast epochs
+  # crop once into memory: no GL in the training process, fast epochs. 5000: ten crops of each of the
+  # demo's 500 images (DETMID above; 200 images over-fit: training-batch bit 1 0.19-0.24 against 0.38)
+  pre_render: 5000
 loss:
   mask_weight: 1.0
   code_weight: 1.0
