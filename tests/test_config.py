@@ -140,3 +140,18 @@ def test_deep_supervision_needs_both_its_heads_and_its_weight():
         C.load_config(None, ["loss.deep_weight=1"])
     with pytest.raises(ValueError, match=r"model.deep_heads=true needs loss.deep_weight > 0 \(got 0.0\)"):
         C.load_config(None, ["model.deep_heads=true"])
+
+
+def test_a_key_given_twice_in_a_config_file_is_an_error(tmp_path):
+    """PyYAML keeps the last of two equal keys; a config file with one is refused, naming the
+    file, the key and both lines (a section given twice too)."""
+    path = tmp_path / "twice.yaml"
+    path.write_text("model:\n  bits: 4\n  deep_heads: true\n  bits: 8\n")
+    with pytest.raises(ValueError, match=rf"{re.escape(str(path))}: not valid YAML.*'bits' given twice \(lines 2 and 4\)"):
+        C.load_config(path)
+    path.write_text("train:\n  seed: 1\ntrain:\n  seed: 2\n")
+    with pytest.raises(ValueError, match="'train' given twice"):
+        C.load_config(path)
+    # the shipped configs have no repeated key
+    for name in ("cpu_small", "tless_pbr"):
+        assert C.load_config(name).model.bits > 0
