@@ -234,6 +234,17 @@ def test_workers_write_the_same_bytes(tmp_path):
         synth.make_dataset(tmp_path / "bad", workers=0, **kw)
 
 
+def test_no_jobs_no_renderer(tmp_path, monkeypatch):
+    """A split without images builds no renderer (no GL context) and writes nothing."""
+    def no_writer(*args):
+        raise AssertionError("a SceneWriter was built for an empty job list")
+
+    monkeypatch.setattr(synth, "SceneWriter", no_writer)
+    assert synth.write_scenes([], (str(tmp_path), [1], 48, 36, 0), workers=1) == []
+    assert synth.write_scenes([], (str(tmp_path), [1], 48, 36, 0), workers=2) == []
+    assert synth.scene_jobs("test", 1, 0) == [] and list(tmp_path.iterdir()) == []
+
+
 def test_bop_models_folder(tless_models_dir, tmp_path):
     out = synth.make_dataset(tmp_path / "tl", models_dir=tless_models_dir, obj_ids=[1, 5], n_train=2,
                              n_test=2, seed=0, width=W, height=H)

@@ -555,6 +555,8 @@ def _writer_run(job: SceneJob) -> list[dict]:
 def write_scenes(jobs: list[SceneJob], writer_args: tuple, workers: int = 1) -> list[list[dict]]:
     """Run :class:`SceneWriter` (built from ``writer_args``) on ``jobs``, in this process or in
     ``workers`` spawned ones (each its own GL context); returns each job's targets, in order."""
+    if not jobs:  # no GL context for a split without images
+        return []
     if workers <= 1 or len(jobs) <= 1:
         writer = SceneWriter(*writer_args)
         return [writer(j) for j in jobs]

@@ -72,6 +72,12 @@ loss:
   pm_weight: 1.0
   pm_points: 256
   sym_disc_step: 0.1
+  # teacher forcing: each sample's CPR reads the GT maps with this probability (with cpr_detach_maps
+  # the dense heads learn the same either way). Issue-9 runs TFD / TF8 / TF10 (500 images, 3,600 steps):
+  # 0.5: rotation median -17 / +1 / -17 deg, ADD(-S) +0.061 / +0.030 / +0.038 (three seeds, three fresh
+  # sets); 0.8: rotation -30 / -8 deg, ADD(-S) +0.066 / +0.020 (two seeds); 1.0 (never the predicted
+  # maps) collapses: ADD(-S) 0.000 / 0.010, CPR then misreads the soft predicted maps of a test crop.
+  cpr_gt_maps: 0.8
 optim:
   optimizer: adam
   lr: 3.0e-3              # rung 0 (600 steps): bit 1 0.33 -> 0.28, bit 2 0.25 -> 0.22
