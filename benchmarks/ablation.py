@@ -50,8 +50,9 @@ class Budget:
 
 
 BUDGETS = {
-    # a few images and steps: checks that every stage still runs (CI)
-    "smoke": Budget(train_images=4, test_images=2, width=320, height=240, steps=2, bits=8,
+    # a few images and steps: checks that every stage still runs (CI). One test image: the eval of
+    # the full-resolution T-LESS models (MSSD/MSPD over every symmetry) is most of the smoke's time
+    "smoke": Budget(train_images=4, test_images=1, width=320, height=240, steps=2, bits=8,
                     config="cpu_small", device="cpu",
                     extra=("train.batch_size=4", "train.log_every=1", "data.pre_render=0",
                            "train.ckpt_every=1000"),

@@ -17,6 +17,7 @@ from symnet.config import replace
 from symnet.train import (
     ResumableBatchSampler,
     cpr_teacher_maps,
+    cpr_teacher_probability,
     fit,
     load_checkpoint,
     read_checkpoint,
@@ -51,10 +52,12 @@ def _assert_same_weights(a: dict, b: dict, atol: float = 1e-6) -> None:
 
 
 def test_tiny_model_overfits_eight_crops_symmetry_aware(tmp_path):
-    cfg = tiny_config(150, batch_size=8, log_every=50, ckpt_every=10_000)
+    # 250 steps: at 150 one crop of eight was still at 11 degrees on an AMD EPYC (the float order,
+    # hence the trajectory, differs between CPUs); 250 bring all eight under 0.1 degrees there
+    cfg = tiny_config(250, batch_size=8, log_every=50, ckpt_every=10_000)
     cfg = replace(cfg, optim={"lr": 2e-3, "warmup_steps": 10})
     data = tiny_data(8)
-    res = fit(data, cfg, tmp_path / "run")  # about 20 s on one core (150 steps)
+    res = fit(data, cfg, tmp_path / "run")  # about 30 s on one core (250 steps)
     model = res.model.eval()
     b = torch.utils.data.default_collate([data.dataset.samples[i] for i in range(8)])
     with torch.no_grad():
@@ -66,7 +69,7 @@ def test_tiny_model_overfits_eight_crops_symmetry_aware(tmp_path):
     run = tmp_path / "run"
     assert (run / "config.yaml").read_text().startswith("model:")
     rows = (run / "metrics.csv").read_text().splitlines()
-    assert rows[0].startswith("step,epoch,loss") and len(rows) == 1 + 150 // 50
+    assert rows[0].startswith("step,epoch,loss") and len(rows) == 1 + 250 // 50
     assert float(rows[-1].split(",")[2]) < float(rows[1].split(",")[2])
 
 
@@ -274,6 +277,23 @@ def test_cpr_teacher_draw_is_a_function_of_seed_step_and_rank():
     assert torch.equal(use, cpr_teacher_maps(batch, 0.3, seed=0, step=5, rank=0)[1])
     for other in ({"seed": 1, "step": 5, "rank": 0}, {"seed": 0, "step": 6, "rank": 0}, {"seed": 0, "step": 5, "rank": 1}):
         assert not torch.equal(use, cpr_teacher_maps(batch, 0.3, **other)[1]), other
+
+
+def test_cpr_teacher_probability_is_linear_from_start_to_end():
+    assert cpr_teacher_probability(0.8, None, step=500, total=1000) == 0.8
+    ps = [cpr_teacher_probability(1.0, 0.5, s, 101) for s in range(101)]
+    assert ps[0] == 1.0 and ps[-1] == pytest.approx(0.5) and ps[50] == pytest.approx(0.75)
+    assert all(b < a for a, b in zip(ps, ps[1:]))  # strictly down, evenly
+    assert max(abs((a - b) - 0.005) for a, b in zip(ps, ps[1:])) < 1e-12
+    assert cpr_teacher_probability(0.2, 0.6, 5000, 101) == pytest.approx(0.6)  # held past the horizon
+    with pytest.raises(ValueError, match="loss.cpr_gt_maps_end must be a probability in \\[0, 1\\], got 1.5"):
+        cpr_teacher_probability(1.0, 1.5, 0, 10)
+    from symnet.config import load_config, validate_config
+
+    cfg = load_config("cpu_small", ["loss.cpr_gt_maps_end=0.5"])
+    assert cfg.loss.cpr_gt_maps_end == 0.5 and load_config("cpu_small").loss.cpr_gt_maps_end is None
+    with pytest.raises(ValueError, match="loss.cpr_gt_maps_end must be a probability"):
+        validate_config(load_config("cpu_small", ["loss.cpr_gt_maps_end=2"]))
 
 
 def test_bit_errors_and_iou_are_exact_on_constructed_maps():

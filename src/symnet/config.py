@@ -113,6 +113,10 @@ class LossConfig(_Section):
     # (visible mask, amodal mask, code bits) instead of the predicted ones with this probability,
     # so the pose head learns the geometry before the dense heads give it informative maps; 0 = off
     cpr_gt_maps: float = 0.0
+    # the teacher-forcing probability at the schedule's last step, reached linearly from cpr_gt_maps
+    # at step 0 (e.g. 1.0 -> 0.5: CPR learns on GT maps first, then more on the predicted ones);
+    # None = cpr_gt_maps throughout
+    cpr_gt_maps_end: float | None = None
     sym_disc_step: float = 0.05  # discretisation of continuous symmetries for the losses (rad)
 
 
@@ -283,6 +287,10 @@ def validate_config(cfg: Config, source: str = "config") -> None:
     if not 0.0 <= cfg.data.plain_background_p <= 1.0:
         raise ValueError(f"{source}: data.plain_background_p must be a probability in [0, 1], "
                          f"got {cfg.data.plain_background_p}")
+    for key in ("cpr_gt_maps", "cpr_gt_maps_end"):
+        p = getattr(cfg.loss, key)
+        if p is not None and not 0.0 <= p <= 1.0:
+            raise ValueError(f"{source}: loss.{key} must be a probability in [0, 1], got {p}")
     if cfg.loss.xyz_weight > 0 and not m.xyz_head:
         raise ValueError(f"{source}: loss.xyz_weight = {cfg.loss.xyz_weight} needs model.xyz_head=true "
                          f"(the maps it supervises)")

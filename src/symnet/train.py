@@ -489,6 +489,20 @@ class ScheduleToBudgetHook(Hook):
         self.next_refit = min(later) if later else 0
 
 
+def cpr_teacher_probability(p_start: float, p_end: float | None, step: int, total: int) -> float:
+    """The teacher-forcing probability at ``step`` of a ``total``-step schedule: ``p_start``
+    (``loss.cpr_gt_maps``) at step 0, moving linearly to ``p_end`` (``loss.cpr_gt_maps_end``) at the
+    last step, ``p_start`` throughout when ``p_end`` is None; held at ``p_end`` past the horizon.
+
+    p(step) = p_start + (p_end - p_start) * min(step / max(total - 1, 1), 1)"""
+    for key, p in (("loss.cpr_gt_maps", p_start), ("loss.cpr_gt_maps_end", p_end)):
+        if p is not None and not 0.0 <= p <= 1.0:
+            raise ValueError(f"{key} must be a probability in [0, 1], got {p}")
+    if p_end is None:
+        return p_start
+    return p_start + (p_end - p_start) * min(step / max(total - 1, 1), 1.0)
+
+
 def cpr_teacher_maps(batch: dict, p: float, seed: int, step: int, rank: int
                      ) -> tuple[torch.Tensor, torch.Tensor] | None:
     """``loss.cpr_gt_maps`` = ``p``: SymNet's ``teacher_maps`` for a training batch (the GT maps,
@@ -810,8 +824,10 @@ def fit(data, cfg: Config, out_dir: str | os.PathLike, resume: bool = False, *,
     while state.step < state.total and state.stop is None:
         state.batch = b = _to_device(next(it), device)
         with torch.autocast(device_type=device.type, dtype=amp_dtype, enabled=amp_dtype is not None):
+            # the schedule's horizon is state.total (the demo refits it to its time budget)
+            p_teacher = cpr_teacher_probability(cfg.loss.cpr_gt_maps, cfg.loss.cpr_gt_maps_end, state.step, state.total)
             state.out = net(b["image"], b["obj_index"], b["box_center"], b["box_size"], b["K"],
-                            teacher_maps=cpr_teacher_maps(b, cfg.loss.cpr_gt_maps, cfg.train.seed, state.step, dinfo.rank))
+                            teacher_maps=cpr_teacher_maps(b, p_teacher, cfg.train.seed, state.step, dinfo.rank))
         state.losses = loss_fn(state.out, b)
         for h in all_hooks:
             h.after_loss(state)
