@@ -77,6 +77,8 @@ loss:
   # 0.5: rotation median -17 / +1 / -17 deg, ADD(-S) +0.061 / +0.030 / +0.038 (three seeds, three fresh
   # sets); 0.8: rotation -30 / -8 deg, ADD(-S) +0.066 / +0.020 (two seeds); 1.0 (never the predicted
   # maps) collapses: ADD(-S) 0.000 / 0.010, CPR then misreads the soft predicted maps of a test crop.
+  # A schedule 1.0 -> 0.5 instead (loss.cpr_gt_maps_end, runs TFS, two seeds): rotation +4.7 / +5.1 deg,
+  # ADD(-S) -0.005 / -0.010, so constant it stays.
   cpr_gt_maps: 0.8
 optim:
   optimizer: adam
