@@ -53,7 +53,12 @@ data:
   # looser boxes set 0.25 back.
   dzi_scale: 0.1
   dzi_shift: 0.1
-  dzi_pad: 1.5
+  # crops 1.2x the visible box instead of GDR-Net's 1.5: the object covers ~1.6x the output pixels.
+  # Issue-9 runs DP12 (500 images, 3,600 steps, two seeds, two fresh sets, against TF8): bits 1-3
+  # -0.033 / -0.013 / -0.024 and -0.041 / -0.058 / -0.021, rotation median -6.9 / -20.7 deg, ADD(-S)
+  # -0.010 / +0.073 at GT boxes; with boxes jittered 10%: rotation -10.4 / -21.7 deg, ADD(-S)
+  # +0.080 / +0.044. tless_pbr keeps 1.5 (not measured at GPU budgets or with a detector's boxes).
+  dzi_pad: 1.2
   color_aug: true
   occlusion_aug: 0.0
   num_workers: 0
