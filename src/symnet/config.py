@@ -256,6 +256,14 @@ CHOICES: dict[str, tuple[str, ...]] = {
 FREE_FORM_FIELDS = ("model.pretrained_path", "data.code_dir", "data.split", "train.val_split")
 
 
+def check_probability(key: str, value: float | None, source: str | None = None) -> None:
+    """Raise ValueError naming ``key`` (``section.field``; prefixed by ``source`` when given) and
+    the value unless it is None or in [0, 1]."""
+    if value is not None and not 0.0 <= value <= 1.0:
+        where = f"{source}: " if source else ""
+        raise ValueError(f"{where}{key} must be a probability in [0, 1], got {value}")
+
+
 def check_choice(key: str, value: Any, source: str = "config") -> None:
     """Raise ValueError naming ``source``, ``key`` (``section.field`` of :data:`CHOICES`), the
     value and the allowed values unless ``value`` is one of them ("cuda:N": any cuda:<digits>)."""
@@ -284,13 +292,9 @@ def validate_config(cfg: Config, source: str = "config") -> None:
     if m.input_size % 32 or m.output_size <= 0 or m.input_size % m.output_size:
         raise ValueError(f"{source}: model.input_size must be a multiple of 32 and of model.output_size "
                          f"(got {m.input_size}, {m.output_size})")
-    if not 0.0 <= cfg.data.plain_background_p <= 1.0:
-        raise ValueError(f"{source}: data.plain_background_p must be a probability in [0, 1], "
-                         f"got {cfg.data.plain_background_p}")
-    for key in ("cpr_gt_maps", "cpr_gt_maps_end"):
-        p = getattr(cfg.loss, key)
-        if p is not None and not 0.0 <= p <= 1.0:
-            raise ValueError(f"{source}: loss.{key} must be a probability in [0, 1], got {p}")
+    check_probability("data.plain_background_p", cfg.data.plain_background_p, source)
+    check_probability("loss.cpr_gt_maps", cfg.loss.cpr_gt_maps, source)
+    check_probability("loss.cpr_gt_maps_end", cfg.loss.cpr_gt_maps_end, source)
     if cfg.loss.xyz_weight > 0 and not m.xyz_head:
         raise ValueError(f"{source}: loss.xyz_weight = {cfg.loss.xyz_weight} needs model.xyz_head=true "
                          f"(the maps it supervises)")
@@ -367,5 +371,5 @@ def replace(cfg: Config, **sections: dict) -> Config:
 
 
 __all__ = ["Config", "ModelConfig", "DataConfig", "LossConfig", "OptimConfig", "TrainRunConfig",
-           "load_config", "apply_overrides", "config_from_dict", "replace", "validate_config", "check_choice",
+           "load_config", "apply_overrides", "config_from_dict", "replace", "validate_config", "check_choice", "check_probability",
            "check_section", "CHOICES", "FREE_FORM_FIELDS", "dataclasses"]

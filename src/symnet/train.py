@@ -45,7 +45,7 @@ import torch
 import torch.distributed as dist
 
 from symnet.bop import atomic_write, atomic_write_bytes
-from symnet.config import Config, check_choice, config_from_dict, load_config
+from symnet.config import Config, check_choice, check_probability, config_from_dict, load_config
 from symnet.model import SymNet, build_model
 from symnet.model.losses import build_loss
 from symnet.model.net import gt_cpr_maps
@@ -495,9 +495,8 @@ def cpr_teacher_probability(p_start: float, p_end: float | None, step: int, tota
     last step, ``p_start`` throughout when ``p_end`` is None; held at ``p_end`` past the horizon.
 
     p(step) = p_start + (p_end - p_start) * min(step / max(total - 1, 1), 1)"""
-    for key, p in (("loss.cpr_gt_maps", p_start), ("loss.cpr_gt_maps_end", p_end)):
-        if p is not None and not 0.0 <= p <= 1.0:
-            raise ValueError(f"{key} must be a probability in [0, 1], got {p}")
+    check_probability("loss.cpr_gt_maps", p_start)
+    check_probability("loss.cpr_gt_maps_end", p_end)
     if p_end is None:
         return p_start
     return p_start + (p_end - p_start) * min(step / max(total - 1, 1), 1.0)
@@ -508,8 +507,7 @@ def cpr_teacher_maps(batch: dict, p: float, seed: int, step: int, rank: int
     """``loss.cpr_gt_maps`` = ``p``: SymNet's ``teacher_maps`` for a training batch (the GT maps,
     and which samples' CPR reads them, each with probability p), or None when p is 0. The draw
     depends only on (seed, step, rank), so a resumed run draws the same."""
-    if not 0.0 <= p <= 1.0:
-        raise ValueError(f"loss.cpr_gt_maps must be a probability in [0, 1], got {p}")
+    check_probability("loss.cpr_gt_maps", p)
     if p == 0:
         return None
     g = torch.Generator().manual_seed(int(np.random.SeedSequence([seed, step, rank, 4099]).generate_state(1)[0]))
