@@ -7,12 +7,16 @@ Trains ``cpu_small`` (plus the overrides) on ``--dataset`` with validation (per-
 GT amodal mask, amodal IoU, median symmetric rotation error, ADD(-S) recall) on crops of
 ``--val-dataset``'s test split (GT boxes, no augmentation: crops the training never saw), and
 prints one row per validation step; ``--val-jitter S`` then also validates with the GT boxes
-jittered by S (a detector's boxes). The figures of BENCHMARKS.md "Learning" come from it.
+jittered by S (a detector's boxes). ``--ema-decays 0.99,0.998`` keeps exponential moving averages
+of the weights beside the run (``train.ema_decay``'s update, which the run itself does not read,
+so its trajectory is unchanged) and validates each at the end: one run compares several decays
+with the plain weights. The figures of BENCHMARKS.md "Learning" come from it.
 """
 
 from __future__ import annotations
 
 import argparse
+import copy
 import csv
 import sys
 import time
@@ -50,6 +54,25 @@ def stop_at_step(step: int):
                 state.stop = f"--stop-at {step}"
 
     return StopAtStep()
+
+
+def shadow_averages(decays: list[float]) -> list:
+    """``symnet.train.Hook`` objects, one per decay, each keeping its own moving average of the
+    weights (``.model``; :func:`symnet.train.ema_update` at :func:`symnet.train.ema_decay_at`, as
+    ``train.ema_decay`` does) without touching the run; a resumed run restarts them."""
+    from symnet.train import Hook, ema_decay_at, ema_update
+
+    class ShadowAverage(Hook):
+        def __init__(self, decay: float):
+            self.decay, self.model = float(decay), None
+
+        def before_train(self, state) -> None:
+            self.model = copy.deepcopy(state.model).requires_grad_(False)
+
+        def after_step(self, state) -> None:
+            ema_update(self.model, state.model, ema_decay_at(self.decay, state.step))
+
+    return [ShadowAverage(d) for d in decays]
 
 
 def add_common_args(ap: argparse.ArgumentParser, steps: int, val_every: int) -> None:
@@ -92,7 +115,13 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--stop-at", type=int, default=None,
                     help="stop after this many steps while the LR schedule spans --steps (what the demo's "
                          "time budget does when it stops before train.max_steps)")
+    ap.add_argument("--ema-decays", default=None, metavar="D1,D2",
+                    help="also keep moving averages of the weights with these decays and validate each at "
+                         "the end (the run itself is unchanged)")
     a = ap.parse_args(argv)
+    decays = [float(d) for d in a.ema_decays.split(",")] if a.ema_decays else []
+    if any(not 0.0 <= d < 1.0 for d in decays):
+        ap.error(f"--ema-decays: every decay must be in [0, 1), got {a.ema_decays}")
     torch.set_num_threads(a.threads)
     from symnet.config import load_config
     from symnet.data import build_train_data, build_val_crops
@@ -105,17 +134,24 @@ def main(argv: list[str] | None = None) -> int:
     data = build_train_data(a.dataset, cfg, progress=False)
     val = build_val_crops(a.val_dataset or a.dataset, cfg, progress=False, code_dir=data.code_dir)
     t1 = time.perf_counter()
-    res = fit(data, cfg, a.out, val_crops=val, hooks=[stop_at_step(a.stop_at)] if a.stop_at else None)
+    averages = shadow_averages(decays)
+    res = fit(data, cfg, a.out, val_crops=val, hooks=([stop_at_step(a.stop_at)] if a.stop_at else []) + averages)
     t2 = time.perf_counter()
     print(f"# {' '.join(a.overrides) or 'baseline'} seed {a.seed}: data {t1 - t0:.0f} s, train {t2 - t1:.0f} s, "
           f"{res.step} steps")
     print_curves(a.out / "metrics.csv", cfg.model.bits)
     print_per_object(res.model, val, data.objects, data.obj_ids)
+    for h in averages:
+        print(f"# moving average of the weights, decay {h.decay}:")
+        print_per_object(h.model, val, data.objects, data.obj_ids)
     if a.val_jitter is not None:
         jittered = build_val_crops(a.val_dataset or a.dataset, cfg, progress=False, code_dir=data.code_dir,
                                    box_jitter=(a.val_jitter, a.val_jitter))
         print(f"# boxes jittered by scale and shift {a.val_jitter}:")
         print_per_object(res.model, jittered, data.objects, data.obj_ids)
+        for h in averages:
+            print(f"# boxes jittered by {a.val_jitter}, moving average of the weights, decay {h.decay}:")
+            print_per_object(h.model, jittered, data.objects, data.obj_ids)
     return 0
 
 

@@ -147,3 +147,25 @@ def test_learning_on_a_time_budget_stops_on_time_and_validates(tiny_ds, tmp_path
     curves = out.split("per object (val crops)")[0].splitlines()
     rows = [ln.split() for ln in curves if re.match(r"\s*\d+ ", ln)]
     assert rows and int(rows[-1][0]) == steps  # the last row is the end-of-run validation
+
+
+def test_learning_ema_decays_leave_the_run_unchanged_and_decay_zero_is_the_weights(tiny_ds, tmp_path):
+    args = ["benchmarks/learning.py", "--dataset", str(tiny_ds), "--steps", "4", "--val-every", "2",
+            "--val-crops", "6", "--threads", "1", "data.pre_render=8", "train.batch_size=4"]
+    plain = _run([*args, "--out", str(tmp_path / "a")], timeout=600)
+    both = _run([*args, "--out", str(tmp_path / "b"), "--ema-decays", "0,0.9"], timeout=600)
+
+    def section(out: str, title: str) -> list[str]:
+        return out.split(title)[1].split("#")[0].strip().splitlines()
+
+    curves = [ln for ln in plain.split("per object")[0].splitlines() if re.match(r"\s*\d+ ", ln)]
+    assert len(curves) == 2 and curves == [ln for ln in both.split("per object")[0].splitlines()
+                                           if re.match(r"\s*\d+ ", ln)]
+    weights = section(both, "per object (val crops)")
+    assert weights == section(plain, "per object (val crops)")
+    zero = section(both, "# moving average of the weights, decay 0.0:")
+    assert zero[1:] == weights[1:] and zero[-1].split()[0] == "all"  # decay 0 copies the weights
+    assert section(both, "# moving average of the weights, decay 0.9:")[-1].split()[0] == "all"
+    bad = subprocess.run([sys.executable, *args, "--out", str(tmp_path / "c"), "--ema-decays", "1.0"], cwd=ROOT,
+                         capture_output=True, text=True, timeout=600)
+    assert bad.returncode == 2 and "--ema-decays: every decay must be in [0, 1), got 1.0" in bad.stderr

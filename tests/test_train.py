@@ -296,6 +296,54 @@ def test_cpr_teacher_probability_is_linear_from_start_to_end():
         validate_config(load_config("cpu_small", ["loss.cpr_gt_maps_end=2"]))
 
 
+def test_ema_update_is_the_convex_combination_and_copies_counts():
+    from symnet.train import ema_decay_at, ema_update
+
+    torch.manual_seed(0)
+    model = torch.nn.Sequential(torch.nn.Linear(3, 4), torch.nn.BatchNorm1d(4))
+    average = torch.nn.Sequential(torch.nn.Linear(3, 4), torch.nn.BatchNorm1d(4))
+    model.train()(torch.randn(8, 3))  # moves the running statistics and counts the batch
+    before = {k: v.clone() for k, v in average.state_dict().items()}
+    ema_update(average, model, 0.75)
+    for k, v in average.state_dict().items():
+        m = model.state_dict()[k]
+        want = 0.75 * before[k] + 0.25 * m if v.is_floating_point() else m
+        assert torch.allclose(v, want, atol=1e-7) and v.dtype == before[k].dtype, k
+    assert int(average[1].num_batches_tracked) == 1
+    # the warm-up of the decay: (1 + n) / (10 + n) until it reaches the asked decay
+    assert ema_decay_at(0.998, 1) == pytest.approx(2 / 11)
+    assert ema_decay_at(0.998, 10**6) == 0.998 and ema_decay_at(0.0, 5) == 0.0
+
+
+def test_ema_run_keeps_the_average_resumes_exactly_and_predicts_with_it(tmp_path):
+    """With train.ema_decay the checkpoints hold the average beside the weights; a run stopped
+    at step 4 and resumed reaches the average of an uninterrupted run; load_checkpoint (predict)
+    and FitResult.model give the average."""
+    from symnet.train import Hook
+
+    class StopAt4(Hook):
+        def after_step(self, state) -> None:
+            if state.step == 4:
+                state.stop = "test stop at 4"
+
+    cfg = tiny_config(8, ema_decay=0.9)
+    ref = fit(tiny_data(8), cfg, tmp_path / "ref")
+    fit(tiny_data(8), cfg, tmp_path / "cut", hooks=[StopAt4()])
+    assert read_checkpoint(tmp_path / "cut" / "checkpoints" / "last.pt")["step"] == 4
+    fit(tiny_data(8), cfg, tmp_path / "cut", resume=True)
+    a = read_checkpoint(tmp_path / "ref" / "checkpoints" / "last.pt")
+    b = read_checkpoint(tmp_path / "cut" / "checkpoints" / "last.pt")
+    _assert_same_weights(a["ema"], b["ema"])
+    _assert_same_weights(a["model"], b["model"])
+    assert any(not torch.allclose(a["ema"][k].float(), a["model"][k].float()) for k in a["model"])
+    model, _ = load_checkpoint(tmp_path / "ref" / "checkpoints" / "last.pt")
+    _assert_same_weights(model.state_dict(), a["ema"], atol=0.0)
+    _assert_same_weights(ref.model.state_dict(), a["ema"], atol=0.0)
+    with pytest.raises(ValueError, match=r"train.ema_decay must be in \[0, 1\) or null \(off\), got 1.0"):
+        replace(cfg, train={"ema_decay": 1.0})
+    assert replace(cfg, train={"ema_decay": None}).train.ema_decay is None
+
+
 def test_bit_errors_and_iou_are_exact_on_constructed_maps():
     from symnet.train import batch_bit_errors, mask_iou
 

@@ -150,6 +150,10 @@ class TrainRunConfig(_Section):
     val_every: int = 0  # >0: validate on fixed crops of val_split every this many steps (and at the end)
     val_split: str = "test"  # split of the dataset whose GT boxes give the validation crops
     val_crops: int = 256  # number of validation crops (a seeded draw of the split's instances)
+    # exponential moving average of the weights (not in the paper): after step n the average moves
+    # towards the weights by 1 - min(ema_decay, (1 + n) / (10 + n)); validation, the checkpoints'
+    # 'ema' entry and predict use the average. None = off
+    ema_decay: float | None = None
 
 
 @dataclass
@@ -295,6 +299,9 @@ def validate_config(cfg: Config, source: str = "config") -> None:
     check_probability("data.plain_background_p", cfg.data.plain_background_p, source)
     check_probability("loss.cpr_gt_maps", cfg.loss.cpr_gt_maps, source)
     check_probability("loss.cpr_gt_maps_end", cfg.loss.cpr_gt_maps_end, source)
+    d = cfg.train.ema_decay
+    if d is not None and not 0.0 <= d < 1.0:
+        raise ValueError(f"{source}: train.ema_decay must be in [0, 1) or null (off), got {d}")
     if cfg.loss.xyz_weight > 0 and not m.xyz_head:
         raise ValueError(f"{source}: loss.xyz_weight = {cfg.loss.xyz_weight} needs model.xyz_head=true "
                          f"(the maps it supervises)")

@@ -9,7 +9,8 @@
 - ``checkpoints/step_XXXXXXX.pt`` every ``train.ckpt_every`` steps and at the end, and
   ``last.pt``, written atomically (temp file + rename), loadable with
   ``torch.load(weights_only=True)``: ``{'model', 'optimizer', 'scheduler', 'scaler', 'step',
-  'rng', 'config', 'obj_ids', 'scheme', 'bits', 'code_dir'}``.
+  'rng', 'config', 'obj_ids', 'scheme', 'bits', 'code_dir'}``, and ``'ema'`` (the averaged
+  weights, which :func:`load_checkpoint` returns) with ``train.ema_decay`` (:class:`EMAHook`).
 
 Exact resume (``--resume``): model, optimiser, scheduler, grad scaler, step and the python /
 numpy / torch RNG states come back from ``last.pt``, and the data order is a pure function of
@@ -29,6 +30,7 @@ time (checked by all ranks together); the LR schedule spans ``train.max_steps``,
 
 from __future__ import annotations
 
+import copy
 import csv
 import io
 import math
@@ -113,7 +115,8 @@ def read_checkpoint(path: str | os.PathLike, device: str | torch.device = "cpu")
 
 
 def load_checkpoint(path: str | os.PathLike, device: str | torch.device = "cpu") -> tuple[SymNet, dict[str, Any]]:
-    """A trained :class:`SymNet` (eval mode, on ``device``) and its metadata.
+    """A trained :class:`SymNet` (eval mode, on ``device``) and its metadata: the averaged
+    weights (``'ema'``) when the run kept them (``train.ema_decay``), else the trained ones.
 
     meta: ``config`` (dict), ``cfg`` (:class:`symnet.config.Config`), ``obj_ids``, ``scheme``,
     ``bits``, ``code_dir``, ``step``.
@@ -125,7 +128,7 @@ def load_checkpoint(path: str | os.PathLike, device: str | torch.device = "cpu")
         raise ValueError(f"{path}: the stored config is not valid ({e})") from None
     model = SymNet(cfg.model, list(ckpt["obj_ids"]))
     try:
-        model.load_state_dict(ckpt["model"])
+        model.load_state_dict(ckpt["ema"] if ckpt.get("ema") is not None else ckpt["model"])
     except RuntimeError as e:
         raise ValueError(f"{path}: weights do not match the stored config ({str(e).splitlines()[0]})") from None
     if cfg.model.channels_last:
@@ -321,7 +324,7 @@ class _Metrics:
 class FitResult:
     run_dir: Path
     step: int
-    model: torch.nn.Module  # the bare SymNet (not the DDP / compiled wrapper)
+    model: torch.nn.Module  # the bare SymNet (not the DDP / compiled wrapper); the average with train.ema_decay
     stopped_on_time: bool = False
 
 
@@ -331,7 +334,8 @@ class LoopState:
 
     ``losses``: detached loss terms of the last step (scalars); ``out`` / ``batch``: that step's
     model output and batch; ``extra``: values hooks add to the next metrics row (validation);
-    ``stop``: set by a hook to end the run after this step (its reason)."""
+    ``stop``: set by a hook to end the run after this step (its reason); ``ema_model``: the
+    averaged weights (``train.ema_decay``, :class:`EMAHook`), None when off."""
 
     cfg: Config
     model: SymNet
@@ -351,13 +355,20 @@ class LoopState:
     batch: dict | None = None
     extra: dict = field(default_factory=dict)
     stop: str | None = None
+    ema_model: SymNet | None = None
+
+    @property
+    def eval_model(self) -> SymNet:
+        """The weights that validation and predict use: the average when kept, else the model."""
+        return self.ema_model if self.ema_model is not None else self.model
 
     def payload(self) -> dict[str, Any]:
         """The checkpoint dict (module docstring) at the current step."""
+        ema = {"ema": self.ema_model.state_dict()} if self.ema_model is not None else {}
         return {"model": self.model.state_dict(), "optimizer": self.optimizer.state_dict(),
                 "scheduler": self.scheduler.state_dict(), "scaler": self.scaler.state_dict(),
                 "step": self.step, "rng": _rng_state(), "config": self.cfg.to_dict(), "site_depth": SITE_DEPTH,
-                **self.payload_extra}
+                **ema, **self.payload_extra}
 
 
 class Hook:
@@ -381,6 +392,37 @@ class NonFiniteGuard(Hook):
             bad = [f"{k}={v:g}" for k, v in zip(METRIC_KEYS, vals.tolist()) if not math.isfinite(v)]
             raise FloatingPointError(f"step {state.step + 1}: non-finite loss ({', '.join(bad)}); the weights of "
                                      f"step {state.step} are kept in the checkpoints (lower optim.lr or check the data)")
+
+
+def ema_decay_at(decay: float, step: int) -> float:
+    """The averaging decay after optimiser step ``step`` (1-based): ``min(decay, (1 + step) /
+    (10 + step))``, so the first steps' weights, far from any later ones, weigh little for long."""
+    return min(float(decay), (1.0 + step) / (10.0 + step))
+
+
+def ema_update(average: torch.nn.Module, model: torch.nn.Module, decay: float) -> None:
+    """``average <- decay * average + (1 - decay) * model`` for every floating-point parameter
+    and buffer (BN running statistics included); integer buffers (BN's batch counts) are copied."""
+    with torch.no_grad():
+        pairs = list(zip(average.state_dict().values(), model.state_dict().values()))
+        floats = [(a, m) for a, m in pairs if a.is_floating_point()]
+        if floats:
+            torch._foreach_lerp_([a for a, _ in floats], [m for _, m in floats], 1.0 - float(decay))
+        for a, m in pairs:
+            if not a.is_floating_point():
+                a.copy_(m)
+
+
+class EMAHook(Hook):
+    """``train.ema_decay``: after every optimiser step, moves ``state.ema_model`` towards the
+    weights (:func:`ema_update` at :func:`ema_decay_at`). It runs before validation, which reads
+    the average, and the checkpoints hold it (exact resume)."""
+
+    def __init__(self, decay: float):
+        self.decay = float(decay)
+
+    def after_step(self, state: LoopState) -> None:
+        ema_update(state.ema_model, state.model, ema_decay_at(self.decay, state.step))
 
 
 class CheckpointHook(Hook):
@@ -618,7 +660,7 @@ class ValidationHook(Hook):
 
     def run(self, state: LoopState) -> None:
         if state.dinfo.main and self.done_at != state.step:
-            res = validate(state.model, self.crops, self.objects, self.obj_ids, self.batch_size, state.device)
+            res = validate(state.eval_model, self.crops, self.objects, self.obj_ids, self.batch_size, state.device)
             state.extra.update({f"val_{k}": v for k, v in res.items()})
             self.done_at = state.step
 
@@ -766,20 +808,30 @@ def _build_state(data, cfg: Config, run_dir: Path, dinfo: DistInfo, device: torc
             scaler.load_state_dict(ckpt["scaler"])
         start = int(ckpt["step"])
         _set_rng_state(ckpt["rng"])
+    ema_model = None
+    if cfg.train.ema_decay is not None:
+        ema_model = copy.deepcopy(model).requires_grad_(False)
+        if ckpt is not None:
+            if ckpt.get("ema") is None:  # resume_config refuses a changed ema_decay: a foreign file
+                raise ValueError(f"{run_dir}: the checkpoint has no 'ema' weights but train.ema_decay is set")
+            ema_model.load_state_dict(ckpt["ema"])
     extra = {"obj_ids": obj_ids, "scheme": str(getattr(data, "scheme", cfg.data.scheme)),
              "bits": int(getattr(data, "bits", cfg.model.bits)),
              "code_dir": str(data.code_dir) if data.code_dir is not None else None}
     state = LoopState(cfg=cfg, model=model, optimizer=optimizer, scheduler=scheduler, scaler=scaler, dinfo=dinfo,
                       device=device, run_dir=run_dir, payload_extra=extra, total=total, start=start,
-                      steps_per_epoch=steps_per_epoch, step=start)
+                      steps_per_epoch=steps_per_epoch, step=start, ema_model=ema_model)
     return state, loss_fn
 
 
 def default_hooks(cfg: Config, run_dir: Path, val_crops: list | None = None, data=None) -> list[Hook]:
-    """The hooks of a run from its config: non-finite guard, validation (when ``val_crops``),
-    metrics, time budget, checkpoints -- in that order (validation feeds the metrics row; the
-    checkpoint comes last so that it holds the step every other hook has seen)."""
+    """The hooks of a run from its config: non-finite guard, weight average (``train.ema_decay``),
+    validation (when ``val_crops``), metrics, time budget, checkpoints -- in that order (the
+    average is what validation reads, validation feeds the metrics row; the checkpoint comes last
+    so that it holds the step every other hook has seen)."""
     hooks: list[Hook] = [NonFiniteGuard()]
+    if cfg.train.ema_decay is not None:
+        hooks.append(EMAHook(cfg.train.ema_decay))
     if val_crops:
         hooks.append(ValidationHook(val_crops, data.objects, [int(i) for i in data.obj_ids],
                                     cfg.train.val_every, max(int(cfg.train.batch_size), 32)))
@@ -848,10 +900,10 @@ def fit(data, cfg: Config, out_dir: str | os.PathLike, resume: bool = False, *,
     if dinfo.world > 1:
         # parameters are identical by construction (DDP averages gradients); BN running stats
         # are per rank between DDP's start-of-forward broadcasts: hand back rank 0's everywhere
-        for buf in state.model.buffers():
+        for buf in [*state.model.buffers(), *(state.ema_model.buffers() if state.ema_model is not None else [])]:
             dist.broadcast(buf, 0)
         dist.barrier()
-    return FitResult(run_dir=run_dir, step=state.step, model=state.model, stopped_on_time=state.stop is not None)
+    return FitResult(run_dir=run_dir, step=state.step, model=state.eval_model, stopped_on_time=state.stop is not None)
 
 
 def _start_run(data, cfg: Config, run_dir: Path, dinfo: DistInfo, device: torch.device,
@@ -989,5 +1041,5 @@ def train(dataset_dir: str | os.PathLike, config: str | os.PathLike | Config | N
 
 __all__ = ["train", "fit", "load_checkpoint", "read_checkpoint", "save_checkpoint", "FitResult",
            "ResumableBatchSampler", "SeededSamples", "lr_lambda_factory", "Hook", "LoopState", "CheckpointHook",
-           "MetricsHook", "ValidationHook", "TimeBudgetHook", "ScheduleToBudgetHook", "NonFiniteGuard", "validate", "pose_errors", "default_hooks",
+           "MetricsHook", "ValidationHook", "EMAHook", "ema_update", "ema_decay_at", "TimeBudgetHook", "ScheduleToBudgetHook", "NonFiniteGuard", "validate", "pose_errors", "default_hooks",
            "find_resume_checkpoint", "resume_config", "resume_request", "RESUME_SAFE_KEYS", "metric_fields"]
