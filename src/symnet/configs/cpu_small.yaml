@@ -106,3 +106,4 @@ train:
   val_every: 500         # ~2 s per validation on 2 cores: the demo report's bit-error curves
   val_split: test
   val_crops: 256
+  ema_decay: null        # issue-9 runs EMA (decays 0.99-0.999, two seeds): no gain, the cosine already anneals
