@@ -27,16 +27,16 @@ import torch
 
 def _figures(v: dict) -> str:
     """A validation result (``symnet.train.validate``) as one row: IoU, bits 1-3, bit 1 in the
-    visible mask, rotation median, ADD(-S) recall."""
+    visible mask, rotation median, depth error median (diameters), ADD(-S) recall."""
     return (f"{v['amodal_iou']:.3f} {v['bit_err_1']:.3f} {v['bit_err_2']:.3f} {v['bit_err_3']:.3f} "
-            f"{v['bit_err_1_visib']:.3f} {v['rot_err_med_deg']:.1f} {v['adds_recall']:.3f}")
+            f"{v['bit_err_1_visib']:.3f} {v['rot_err_med_deg']:.1f} {v['t_z_err_med_diam']:.3f} {v['adds_recall']:.3f}")
 
 
 def print_per_object(model, val: list[dict], objects: dict, obj_ids: list[int]) -> None:
     """Validation figures of ``model`` per object on the crops ``val``, then over all of them."""
     from symnet.train import validate
 
-    print("per object (val crops): obj type n amodal_iou b1 b2 b3 b1v rot_med_deg adds")
+    print("per object (val crops): obj type n amodal_iou b1 b2 b3 b1v rot_med_deg tz_med_diam adds")
     for k, oid in enumerate(obj_ids):
         sub = [c for c in val if int(c["obj_index"]) == k]
         if sub:
@@ -89,10 +89,10 @@ def add_common_args(ap: argparse.ArgumentParser, steps: int, val_every: int) -> 
 
 def print_curves(metrics_csv: Path, bits: int) -> None:
     """One row per validation step of a run's metrics.csv: IoU, every bit (amodal mask), bits
-    1-3 in the visible mask, rotation error median, ADD(-S) recall."""
+    1-3 in the visible mask, rotation error median, depth error median (diameters), ADD(-S) recall."""
     cols = ["val_amodal_iou", *(f"val_bit_err_{i + 1}" for i in range(bits)),
             *(f"val_bit_err_{i + 1}_visib" for i in range(min(3, bits))), "val_rot_err_med_deg",
-            "val_adds_recall"]
+            "val_t_z_err_med_diam", "val_adds_recall"]
     print("step  " + " ".join(c.replace("val_", "").replace("bit_err_", "b").replace("_visib", "v") for c in cols))
     with open(metrics_csv, newline="") as f:
         for r in csv.DictReader(f):

@@ -387,6 +387,31 @@ def test_validation_rows_land_in_metrics_csv(tmp_path):
     a = validate(res.model, val, data.objects, data.obj_ids)
     assert a == validate(res.model, val, data.objects, data.obj_ids)
     assert abs(a["bit_err_1"] - float(val_rows[-1]["val_bit_err_1"])) < 1e-6
+    assert float(val_rows[-1]["val_t_z_err_med_diam"]) == pytest.approx(a["t_z_err_med_diam"], abs=1e-6)
+
+
+def test_validation_translation_errors_are_medians_in_diameters():
+    """A model whose translation is one fixed point: validate's depth and lateral errors are the
+    medians over the crops of |t_z - t_z_gt| and |t_xy - t_xy_gt|, in object diameters."""
+    from symnet.model import build_model
+    from symnet.train import validate
+
+    class FixedTranslation(torch.nn.Module):
+        def __init__(self, net, t_mm):
+            super().__init__()
+            self.net, self.t_mm = net, t_mm
+
+        def forward(self, image, *args):
+            return {**self.net(image, *args), "t_mm": self.t_mm.expand(image.shape[0], 3)}
+
+    data = tiny_data(8)
+    val = [data.dataset.samples[i] for i in range(7)]
+    t_mm = torch.tensor([10.0, -20.0, 700.0])
+    model = FixedTranslation(build_model(tiny_config(1).model, [1]), t_mm)
+    res = validate(model, val, data.objects, data.obj_ids, batch_size=3)
+    dt = (t_mm - torch.stack([c["t_mm"] for c in val]).float()) / data.objects[1].diameter
+    assert res["t_z_err_med_diam"] == pytest.approx(float(dt[:, 2].abs().median()), rel=1e-6)
+    assert res["t_xy_err_med_diam"] == pytest.approx(float(dt[:, :2].norm(dim=-1).median()), rel=1e-6)
 
 
 @pytest.fixture

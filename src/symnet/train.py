@@ -269,7 +269,7 @@ def metric_fields(bits: int) -> tuple[str, ...]:
     without validation)."""
     bit_cols = [f"bit_err_{i + 1}" for i in range(int(bits))]
     val = ["amodal_iou", "visib_iou", *bit_cols, *(f"{c}_visib" for c in bit_cols), "rot_err_med_deg",
-           "adds_recall", "adds_recall_none",
+           "t_xy_err_med_diam", "t_z_err_med_diam", "adds_recall", "adds_recall_none",
            "adds_recall_discrete", "adds_recall_continuous"]
     return ("step", "epoch", *METRIC_KEYS, "train_amodal_iou", *(f"train_{c}" for c in bit_cols), "lr",
             "samples_per_s", "elapsed_s", *(f"val_{c}" for c in val))
@@ -700,13 +700,16 @@ def validate(model: SymNet, crops: list[dict], objects: dict, obj_ids: list[int]
     Returns ``amodal_iou``, ``visib_iou`` (mean per crop), ``bit_err_i`` (i = 1..d: fraction of
     wrong bits inside the GT amodal mask, pooled; the training target), ``bit_err_i_visib`` (the
     same inside the GT visible mask: what the image shows), ``rot_err_med_deg`` (median over crops of the
-    angle to the closest symmetric GT rotation; continuous symmetries at 1 degree) and
-    ``adds_recall`` (ADD(-S) < 0.1 d: ADD-S for symmetric objects, ADD otherwise, the functions of
-    :mod:`symnet.eval`), plus ``adds_recall_<type>`` per symmetry type present.
+    angle to the closest symmetric GT rotation; continuous symmetries at 1 degree),
+    ``t_xy_err_med_diam`` / ``t_z_err_med_diam`` (medians of |t_xy - t_xy_gt| and |t_z - t_z_gt|
+    in object diameters, camera frame: the depth alone keeps ADD < 0.1 d out of reach once it is
+    off by 0.1 d) and ``adds_recall`` (ADD(-S) < 0.1 d: ADD-S for symmetric objects, ADD otherwise,
+    the functions of :mod:`symnet.eval`), plus ``adds_recall_<type>`` per symmetry type present.
     """
     was_training = model.training
     model.eval()
-    ious_a, ious_v, rot_err, ok, types = [], [], [], [], []
+    ious_a, ious_v, rot_err, ok, types, t_err = [], [], [], [], [], []
+    diameter = torch.tensor([float(objects[o].diameter) for o in obj_ids], dtype=torch.float64)
     counts = {"amodal": [0.0, 0.0], "visib": [0.0, 0.0]}  # mask -> [wrong bits (d,), mask pixels]
     sym_R = {o: objects[o].sym_transforms(math.radians(1.0))[0] for o in obj_ids}
     with torch.no_grad():
@@ -721,12 +724,16 @@ def validate(model: SymNet, crops: list[dict], objects: dict, obj_ids: list[int]
             rot, e_rel, typ = pose_errors(out["R"], out["t_mm"], b, objects, obj_ids, sym_R)
             rot_err += rot
             ok += [e < 0.1 for e in e_rel]
+            dt = (out["t_mm"].double() - b["t_mm"].double()).cpu() / diameter[b["obj_index"].cpu()].unsqueeze(-1)
+            t_err.append(torch.stack([dt[:, :2].norm(dim=-1), dt[:, 2].abs()], dim=-1))
             types += typ
     model.train(was_training)
     res = {"amodal_iou": float(torch.cat(ious_a).mean()), "visib_iou": float(torch.cat(ious_v).mean()),
            **{f"bit_err_{k + 1}{sfx}": float(v) / max(counts[name][1], 1.0)
               for name, sfx in (("amodal", ""), ("visib", "_visib")) for k, v in enumerate(counts[name][0].tolist())},
-           "rot_err_med_deg": float(np.median(rot_err)), "adds_recall": float(np.mean(ok))}
+           "rot_err_med_deg": float(np.median(rot_err)),
+           **dict(zip(("t_xy_err_med_diam", "t_z_err_med_diam"), np.median(torch.cat(t_err).numpy(), axis=0).tolist())),
+           "adds_recall": float(np.mean(ok))}
     ok_a, types_a = np.asarray(ok), np.asarray(types)
     for t in ("none", "discrete", "continuous"):
         if (types_a == t).any():
