@@ -140,18 +140,18 @@ def main(argv: list[str] | None = None) -> int:
     print(f"# {' '.join(a.overrides) or 'baseline'} seed {a.seed}: data {t1 - t0:.0f} s, train {t2 - t1:.0f} s, "
           f"{res.step} steps")
     print_curves(a.out / "metrics.csv", cfg.model.bits)
-    print_per_object(res.model, val, data.objects, data.obj_ids)
-    for h in averages:
-        print(f"# moving average of the weights, decay {h.decay}:")
-        print_per_object(h.model, val, data.objects, data.obj_ids)
+    crop_sets = [("", val)]
     if a.val_jitter is not None:
-        jittered = build_val_crops(a.val_dataset or a.dataset, cfg, progress=False, code_dir=data.code_dir,
-                                   box_jitter=(a.val_jitter, a.val_jitter))
-        print(f"# boxes jittered by scale and shift {a.val_jitter}:")
-        print_per_object(res.model, jittered, data.objects, data.obj_ids)
+        crop_sets.append((f"boxes jittered by scale and shift {a.val_jitter}", build_val_crops(
+            a.val_dataset or a.dataset, cfg, progress=False, code_dir=data.code_dir,
+            box_jitter=(a.val_jitter, a.val_jitter))))
+    for label, crops in crop_sets:
+        if label:
+            print(f"# {label}:")
+        print_per_object(res.model, crops, data.objects, data.obj_ids)
         for h in averages:
-            print(f"# boxes jittered by {a.val_jitter}, moving average of the weights, decay {h.decay}:")
-            print_per_object(h.model, jittered, data.objects, data.obj_ids)
+            print(f"# {label + ', ' if label else ''}moving average of the weights, decay {h.decay}:")
+            print_per_object(h.model, crops, data.objects, data.obj_ids)
     return 0
 
 
