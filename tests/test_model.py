@@ -341,3 +341,25 @@ def test_decoder_coords_are_pixel_centres_and_reach_every_fuse():
     with torch.no_grad():
         y = coords.dense(torch.full((1, 3, 64, 64), 0.5), torch.zeros(1, dtype=torch.long))
     assert y.shape == (1, 2 + 4, 32, 32) and (y[0, :, 16, 2] - y[0, :, 16, 29]).abs().max() > 1e-4
+
+
+def test_blur_maps_matches_opencv_and_keeps_mass_and_constants():
+    import cv2
+
+    from symnet.model.net import blur_maps
+
+    g = torch.Generator().manual_seed(3)
+    maps = (torch.rand(2, 3, 20, 17, generator=g) > 0.6).float()
+    assert blur_maps(maps, 0.0) is maps
+    for sigma in (0.4, 0.8, 1.7):
+        out = blur_maps(maps, sigma)
+        r = max(1, int(np.ceil(3 * sigma)))
+        ref = np.stack([[cv2.GaussianBlur(m.numpy(), (2 * r + 1, 2 * r + 1), sigma, borderType=cv2.BORDER_REPLICATE)
+                         for m in sample] for sample in maps])
+        assert out.shape == maps.shape and np.abs(out.numpy() - ref).max() < 1e-5
+    blob = torch.zeros(1, 1, 24, 24)
+    blob[..., 9:14, 8:12] = 1.0  # away from the border: the blur only moves mass
+    assert float(blur_maps(blob, 1.0).sum()) == pytest.approx(20.0, abs=1e-4)
+    assert torch.allclose(blur_maps(torch.full((1, 2, 6, 6), 0.7), 1.2), torch.full((1, 2, 6, 6), 0.7))
+    with pytest.raises(ValueError, match="sigma must be >= 0"):
+        blur_maps(maps, -0.5)

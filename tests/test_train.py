@@ -279,6 +279,26 @@ def test_cpr_teacher_draw_is_a_function_of_seed_step_and_rank():
         assert not torch.equal(use, cpr_teacher_maps(batch, 0.3, **other)[1]), other
 
 
+def test_cpr_teacher_maps_blur_the_gt_maps_and_check_the_sigma():
+    from symnet.config import load_config, validate_config
+    from symnet.model.net import blur_maps, gt_cpr_maps
+
+    g = torch.Generator().manual_seed(0)
+    so = 12
+    batch = {"obj_index": torch.zeros(5, dtype=torch.int64), "mask_visib": (torch.rand(5, so, so, generator=g) > 0.5).float(),
+             "mask_amodal": torch.ones(5, so, so), "code_bits": (torch.rand(5, 2, so, so, generator=g) > 0.5).float()}
+    sharp, use = cpr_teacher_maps(batch, 0.5, seed=0, step=3, rank=0)
+    assert torch.equal(sharp, gt_cpr_maps(batch))
+    soft, use_soft = cpr_teacher_maps(batch, 0.5, seed=0, step=3, rank=0, blur_sigma_px=0.8)
+    assert torch.equal(use, use_soft) and torch.equal(soft, blur_maps(gt_cpr_maps(batch), 0.8))
+    assert 0 < soft[:, 0].min() < soft[:, 0].max() < 1  # soft edges, not 0/1
+    with pytest.raises(ValueError, match="loss.cpr_gt_maps_blur must be a finite number >= 0, got -1"):
+        cpr_teacher_maps(batch, 0.5, seed=0, step=3, rank=0, blur_sigma_px=-1.0)
+    assert load_config("cpu_small", ["loss.cpr_gt_maps_blur=0.7"]).loss.cpr_gt_maps_blur == 0.7
+    with pytest.raises(ValueError, match="loss.cpr_gt_maps_blur must be a finite number >= 0"):
+        validate_config(load_config("cpu_small", ["loss.cpr_gt_maps_blur=-0.2"]))
+
+
 def test_cpr_teacher_probability_is_linear_from_start_to_end():
     assert cpr_teacher_probability(0.8, None, step=500, total=1000) == 0.8
     ps = [cpr_teacher_probability(1.0, 0.5, s, 101) for s in range(101)]

@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import dataclasses
 import functools
+import math
 import types
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
@@ -117,6 +118,9 @@ class LossConfig(_Section):
     # at step 0 (e.g. 1.0 -> 0.5: CPR learns on GT maps first, then more on the predicted ones);
     # None = cpr_gt_maps throughout
     cpr_gt_maps_end: float | None = None
+    # sigma (output pixels) of a Gaussian blur of the teacher maps, so that their edges are soft like
+    # the predicted maps' instead of binary; 0 = the GT maps as they are
+    cpr_gt_maps_blur: float = 0.0
     sym_disc_step: float = 0.05  # discretisation of continuous symmetries for the losses (rad)
 
 
@@ -268,6 +272,14 @@ def check_probability(key: str, value: float | None, source: str | None = None) 
         raise ValueError(f"{where}{key} must be a probability in [0, 1], got {value}")
 
 
+def check_non_negative(key: str, value: float, source: str | None = None) -> None:
+    """Raise ValueError naming ``key`` (prefixed by ``source`` when given) and the value unless it
+    is a finite number >= 0."""
+    if not (isinstance(value, (int, float)) and math.isfinite(value) and value >= 0):
+        where = f"{source}: " if source else ""
+        raise ValueError(f"{where}{key} must be a finite number >= 0, got {value}")
+
+
 def check_choice(key: str, value: Any, source: str = "config") -> None:
     """Raise ValueError naming ``source``, ``key`` (``section.field`` of :data:`CHOICES`), the
     value and the allowed values unless ``value`` is one of them ("cuda:N": any cuda:<digits>)."""
@@ -299,6 +311,7 @@ def validate_config(cfg: Config, source: str = "config") -> None:
     check_probability("data.plain_background_p", cfg.data.plain_background_p, source)
     check_probability("loss.cpr_gt_maps", cfg.loss.cpr_gt_maps, source)
     check_probability("loss.cpr_gt_maps_end", cfg.loss.cpr_gt_maps_end, source)
+    check_non_negative("loss.cpr_gt_maps_blur", cfg.loss.cpr_gt_maps_blur, source)
     d = cfg.train.ema_decay
     if d is not None and not 0.0 <= d < 1.0:
         raise ValueError(f"{source}: train.ema_decay must be in [0, 1) or null (off), got {d}")

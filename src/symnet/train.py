@@ -47,10 +47,17 @@ import torch
 import torch.distributed as dist
 
 from symnet.bop import atomic_write, atomic_write_bytes
-from symnet.config import Config, check_choice, check_probability, config_from_dict, load_config
+from symnet.config import (
+    Config,
+    check_choice,
+    check_non_negative,
+    check_probability,
+    config_from_dict,
+    load_config,
+)
 from symnet.model import SymNet, build_model
 from symnet.model.losses import build_loss
-from symnet.model.net import gt_cpr_maps
+from symnet.model.net import blur_maps, gt_cpr_maps
 
 CKPT_KEYS = ("model", "step", "config", "obj_ids")
 # the pose head's depth target (geometry.site_encode): "focal" = t_z * box / f. Checkpoints without
@@ -544,17 +551,19 @@ def cpr_teacher_probability(p_start: float, p_end: float | None, step: int, tota
     return p_start + (p_end - p_start) * min(step / max(total - 1, 1), 1.0)
 
 
-def cpr_teacher_maps(batch: dict, p: float, seed: int, step: int, rank: int
+def cpr_teacher_maps(batch: dict, p: float, seed: int, step: int, rank: int, blur_sigma_px: float = 0.0
                      ) -> tuple[torch.Tensor, torch.Tensor] | None:
     """``loss.cpr_gt_maps`` = ``p``: SymNet's ``teacher_maps`` for a training batch (the GT maps,
-    and which samples' CPR reads them, each with probability p), or None when p is 0. The draw
+    blurred by ``blur_sigma_px`` output pixels (``loss.cpr_gt_maps_blur``, :func:`blur_maps`), and
+    which samples' CPR reads them, each with probability p), or None when p is 0. The draw
     depends only on (seed, step, rank), so a resumed run draws the same."""
     check_probability("loss.cpr_gt_maps", p)
+    check_non_negative("loss.cpr_gt_maps_blur", blur_sigma_px)
     if p == 0:
         return None
     g = torch.Generator().manual_seed(int(np.random.SeedSequence([seed, step, rank, 4099]).generate_state(1)[0]))
     use = torch.rand(batch["obj_index"].shape[0], generator=g) < p
-    return gt_cpr_maps(batch), use.to(batch["obj_index"].device)
+    return blur_maps(gt_cpr_maps(batch), blur_sigma_px), use.to(batch["obj_index"].device)
 
 
 def bit_error_counts(code_logits: torch.Tensor, code_bits: torch.Tensor, mask: torch.Tensor
@@ -884,7 +893,8 @@ def fit(data, cfg: Config, out_dir: str | os.PathLike, resume: bool = False, *,
             # the schedule's horizon is state.total (the demo refits it to its time budget)
             p_teacher = cpr_teacher_probability(cfg.loss.cpr_gt_maps, cfg.loss.cpr_gt_maps_end, state.step, state.total)
             state.out = net(b["image"], b["obj_index"], b["box_center"], b["box_size"], b["K"],
-                            teacher_maps=cpr_teacher_maps(b, p_teacher, cfg.train.seed, state.step, dinfo.rank))
+                            teacher_maps=cpr_teacher_maps(b, p_teacher, cfg.train.seed, state.step, dinfo.rank,
+                                                         cfg.loss.cpr_gt_maps_blur))
         state.losses = loss_fn(state.out, b)
         for h in all_hooks:
             h.after_loss(state)

@@ -29,6 +29,7 @@ Images are normalised with the ImageNet mean/std inside the model: callers pass 
 
 from __future__ import annotations
 
+import math
 from pathlib import Path
 
 import torch
@@ -458,6 +459,27 @@ def gt_cpr_maps(batch: dict) -> torch.Tensor:
     (visible mask, amodal mask, code bits 0/1; bits are 0 where there is no code)."""
     return torch.cat([batch["mask_visib"][:, None].float(), batch["mask_amodal"][:, None].float(),
                       batch["code_bits"].float()], dim=1)
+
+
+def blur_maps(maps: torch.Tensor, sigma_px: float) -> torch.Tensor:
+    """(B, C, H, W) float maps blurred channel by channel with a Gaussian of ``sigma_px`` pixels
+    (separable, radius ceil(3 sigma), edges replicated so that a mask touching the border keeps
+    its value there); ``maps`` itself when sigma is 0. ``loss.cpr_gt_maps_blur``: teacher maps
+    with soft edges like the predicted probabilities' rather than binary ones.
+
+    out[y, x] = sum_{i,j} g(i) g(j) maps[y + i, x + j],  g(i) = exp(-i^2 / (2 sigma^2)) / Z"""
+    if sigma_px < 0:
+        raise ValueError(f"blur sigma must be >= 0, got {sigma_px}")
+    if sigma_px == 0:
+        return maps
+    r = max(1, math.ceil(3.0 * sigma_px))
+    x = torch.arange(-r, r + 1, dtype=torch.float32, device=maps.device)
+    g = torch.exp(-0.5 * (x / sigma_px) ** 2)
+    g = (g / g.sum()).to(maps.dtype)
+    c = maps.shape[1]
+    out = F.pad(maps, (r, r, r, r), mode="replicate")
+    out = F.conv2d(out, g.view(1, 1, 1, -1).expand(c, 1, 1, -1), groups=c)
+    return F.conv2d(out, g.view(1, 1, -1, 1).expand(c, 1, -1, 1), groups=c)
 
 
 def build_model(cfg: ModelConfig, obj_ids: list[int]) -> SymNet:
