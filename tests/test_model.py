@@ -363,3 +363,25 @@ def test_blur_maps_matches_opencv_and_keeps_mass_and_constants():
     assert torch.allclose(blur_maps(torch.full((1, 2, 6, 6), 0.7), 1.2), torch.full((1, 2, 6, 6), 0.7))
     with pytest.raises(ValueError, match="sigma must be >= 0"):
         blur_maps(maps, -0.5)
+
+
+def test_cpr_gate_codes_is_cpr_on_the_codes_times_the_amodal_mask():
+    torch.manual_seed(0)
+    gated = SymNet(ModelConfig(**{**TINY, "cpr_gate_codes": True}), [3, 5]).eval()
+    plain = SymNet(ModelConfig(**TINY), [3, 5]).eval()
+    plain.load_state_dict(gated.state_dict())  # the gate has no weights
+    img, obj, c, s, K = _inputs(4, 64, seed=4)
+    obj = obj % 2
+    g = torch.Generator().manual_seed(1)
+    maps = torch.rand(4, 2 + TINY["bits"], TINY["output_size"], TINY["output_size"], generator=g)
+    masked = torch.cat([maps[:, :2], maps[:, 2:] * maps[:, 1:2]], dim=1)
+    with torch.no_grad():
+        a = gated.pose_from_maps(maps, obj, c, s, K)
+        b = plain.pose_from_maps(masked, obj, c, s, K)
+        assert all(torch.allclose(a[k], b[k], atol=1e-6) for k in a)
+        assert not torch.allclose(plain.pose_from_maps(maps, obj, c, s, K)["r6d"], a["r6d"])
+        # GT maps have no code outside the amodal mask: the gate leaves them as they are
+        amodal = (maps[:, 1:2] > 0.5).float()
+        gt = torch.cat([maps[:, :1], amodal, (maps[:, 2:] > 0.5).float() * amodal], dim=1)
+        a, b = gated.pose_from_maps(gt, obj, c, s, K), plain.pose_from_maps(gt, obj, c, s, K)
+        assert all(torch.allclose(a[k], b[k], atol=1e-6) for k in a)

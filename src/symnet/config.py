@@ -47,6 +47,10 @@ class ModelConfig(_Section):
     cpr_channels: int = 128
     cpr_fc: int = 256
     cpr_coords: bool = True  # add 2D pixel coordinates to the CPR input
+    # CPR reads the code bits times the amodal mask (both probabilities), so that outside the object
+    # they are 0 as in the GT maps, not the untrained ~0.5 of the code head (which is supervised
+    # inside the GT amodal mask only); not in the paper
+    cpr_gate_codes: bool = False
     decoder_coords: bool = False  # CoordConv: crop pixel coordinates appended to every decoder fuse input
     channels_last: bool = True
     norm: Literal["batch", "group"] = "batch"  # encoder/decoder normalisation; group: GroupNorm (small per-GPU batches)

@@ -396,7 +396,10 @@ class SymNet(nn.Module):
         return conv(y)
 
     def _cpr_maps(self, maps: torch.Tensor) -> torch.Tensor:
-        """CPR input: the maps (+ crop pixel coordinates in [-1, 1] with ``model.cpr_coords``)."""
+        """CPR input: the maps (B, 2 + d, So, So), their code bits times the amodal mask with
+        ``model.cpr_gate_codes`` (+ crop pixel coordinates in [-1, 1] with ``model.cpr_coords``)."""
+        if self.cfg.cpr_gate_codes:
+            maps = torch.cat([maps[:, :2], maps[:, 2:] * maps[:, 1:2]], dim=1)
         return torch.cat([maps, pixel_coords(maps)], dim=1) if self.cfg.cpr_coords else maps
 
     def pose_from_maps(self, maps: torch.Tensor, obj_index: torch.Tensor, box_center: torch.Tensor,
