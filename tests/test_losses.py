@@ -117,6 +117,33 @@ def test_code_loss_counts_only_pixels_in_the_chosen_mask():
     assert bce == pytest.approx(math.log(2), abs=1e-5)
 
 
+def test_mask_loss_l1_and_bce_values_and_the_bce_optimum_is_calibrated():
+    R = torch.eye(3)[None].repeat(2, 1, 1)
+    out, batch = _batch_out(R, R)
+    zero = {k: torch.zeros_like(out[k]) for k in ("mask_visib_logits", "mask_amodal_logits")}
+    l1 = _loss()({**out, **zero}, batch)["mask"]
+    assert l1 == pytest.approx(1.0, abs=1e-6)  # |0.5 - m| = 0.5 per pixel, two masks
+    bce_loss = _loss(LossConfig(pm_points=256, mask_loss="bce"))
+    assert bce_loss({**out, **zero}, batch)["mask"] == pytest.approx(2 * math.log(2), abs=1e-5)
+    assert bce_loss(out, batch)["mask"] < 1e-6  # confident and right
+    # a pixel that is on 30% of the time: BCE's best probability is 0.3, L1's is 0 (the median)
+    target = torch.tensor([1.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0, 1.0, 0.0, 0.0]).view(10, 1, 1)
+    for kind, best in (("bce", 0.3), ("l1", 0.0)):
+        logit = torch.zeros(1, 1, 1, 1, requires_grad=True)
+        opt = torch.optim.SGD([logit], lr=0.5)
+        for _ in range(400):
+            o = {**out, "mask_visib_logits": logit.expand(10, 1, 1, 1), "mask_amodal_logits": logit.expand(10, 1, 1, 1)}
+            b = {**batch, "mask_visib": target, "mask_amodal": target, "obj_index": torch.zeros(10, dtype=torch.long),
+                 "code_bits": torch.zeros(10, 4, 1, 1), "R_allo": torch.eye(3)[None].repeat(10, 1, 1),
+                 "site": batch["site"][:1].expand(10, 3)}
+            o = {**o, "code_logits": torch.zeros(10, 4, 1, 1), "r6d": out["r6d"][:1].expand(10, 6),
+                 "R_allo": b["R_allo"], "site": b["site"]}
+            opt.zero_grad()
+            _loss(LossConfig(pm_points=256, mask_loss=kind))(o, b)["loss"].backward()  # only the mask term depends on it
+            opt.step()
+        assert float(torch.sigmoid(logit)) == pytest.approx(best, abs=0.03), kind
+
+
 def test_hierarchical_bit_weights():
     bits = torch.zeros(1, 3, 4, 4)
     prob = torch.zeros(1, 3, 4, 4)

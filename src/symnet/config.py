@@ -99,6 +99,9 @@ class DataConfig(_Section):
 class LossConfig(_Section):
     # Defaults: the paper's Loss = L_masks + L_code + L_params + L_ADD-S, all weights 1
     mask_weight: float = 1.0
+    # l1: the paper (the optimum is the median: edge pixels that are on less than half the time go
+    # to 0, so the masks' total probability falls short of the area); bce: calibrated probabilities
+    mask_loss: Literal["l1", "bce"] = "l1"
     code_weight: float = 1.0
     code_loss: Literal["l1", "bce"] = "l1"  # l1: the paper
     code_mask: Literal["amodal", "visible", "predicted"] = "amodal"

@@ -5,7 +5,9 @@ the four terms without weights):
 
 - ``L_masks``: L1 between the sigmoid probabilities and the GT visible and amodal masks (paper:
   "L1 loss for both the visible mask, amodal mask and SymCode maps"), mean over pixels, the two
-  masks summed. Weight ``mask_weight``.
+  masks summed; or BCE on the logits (``mask_loss='bce'``, not in the paper: L1's optimum is the
+  median, so edge pixels that are on less than half the time go to 0 and the masks' total
+  probability falls short of the object's area, which CPR reads as depth). Weight ``mask_weight``.
 - ``L_code``: L1 (paper) or BCE (``code_loss='bce'``, ZebraPose) between the d code bit
   probabilities and the GT bits, averaged over the pixels of the GT amodal mask (default, as
   GDR-Net / ZebraPose supervise the full silhouette), the GT visible mask, or the predicted
@@ -165,7 +167,11 @@ class SymNetLoss(nn.Module):
         amo = batch["mask_amodal"].unsqueeze(1).float()
         p_vis = torch.sigmoid(out["mask_visib_logits"].float())
         p_amo = torch.sigmoid(out["mask_amodal_logits"].float())
-        l_mask = (p_vis - vis).abs().mean() + (p_amo - amo).abs().mean()
+        if c.mask_loss == "l1":
+            l_mask = (p_vis - vis).abs().mean() + (p_amo - amo).abs().mean()
+        else:
+            bce = nn.functional.binary_cross_entropy_with_logits
+            l_mask = bce(out["mask_visib_logits"].float(), vis) + bce(out["mask_amodal_logits"].float(), amo)
 
         logits = out["code_logits"].float()
         bits = batch["code_bits"].float()
