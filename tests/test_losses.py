@@ -141,7 +141,7 @@ def test_mask_loss_l1_and_bce_values_and_the_bce_optimum_is_calibrated():
             opt.zero_grad()
             _loss(LossConfig(pm_points=256, mask_loss=kind))(o, b)["loss"].backward()  # only the mask term depends on it
             opt.step()
-        assert float(torch.sigmoid(logit)) == pytest.approx(best, abs=0.03), kind
+        assert float(torch.sigmoid(logit.detach())) == pytest.approx(best, abs=0.03), kind
 
 
 def test_hierarchical_bit_weights():
