@@ -49,7 +49,8 @@ class ModelConfig(_Section):
     cpr_coords: bool = True  # add 2D pixel coordinates to the CPR input
     # CPR reads the code bits times the amodal mask (both probabilities), so that outside the object
     # they are 0 as in the GT maps, not the untrained ~0.5 of the code head (which is supervised
-    # inside the GT amodal mask only); not in the paper
+    # inside the GT amodal mask only); not in the paper. Issue-9 run GATE (cpu_small, 3,600 steps, two
+    # seeds): the median depth error +0.05 / +0.09 diameters, ADD(-S) -0.02 / -0.06 (BENCHMARKS.md)
     cpr_gate_codes: bool = False
     decoder_coords: bool = False  # CoordConv: crop pixel coordinates appended to every decoder fuse input
     channels_last: bool = True
@@ -100,7 +101,9 @@ class LossConfig(_Section):
     # Defaults: the paper's Loss = L_masks + L_code + L_params + L_ADD-S, all weights 1
     mask_weight: float = 1.0
     # l1: the paper (the optimum is the median: edge pixels that are on less than half the time go
-    # to 0, so the masks' total probability falls short of the area); bce: calibrated probabilities
+    # to 0, so the masks' total probability falls short of the area); bce: calibrated probabilities.
+    # Issue-9 run MBCE (cpu_small, two seeds): bce takes the decoder from the codes, bits 1-3 +0.03 to
+    # +0.07, ADD(-S) -0.05 / -0.08 (BENCHMARKS.md)
     mask_loss: Literal["l1", "bce"] = "l1"
     code_weight: float = 1.0
     code_loss: Literal["l1", "bce"] = "l1"  # l1: the paper
@@ -126,7 +129,8 @@ class LossConfig(_Section):
     # None = cpr_gt_maps throughout
     cpr_gt_maps_end: float | None = None
     # sigma (output pixels) of a Gaussian blur of the teacher maps, so that their edges are soft like
-    # the predicted maps' instead of binary; 0 = the GT maps as they are
+    # the predicted maps' instead of binary; 0 = the GT maps as they are. Issue-9 run BL07 (cpu_small,
+    # sigma 0.7, two seeds): the median depth error +0.05 / +0.07 diameters, ADD(-S) -0.015 / -0.044
     cpr_gt_maps_blur: float = 0.0
     sym_disc_step: float = 0.05  # discretisation of continuous symmetries for the losses (rad)
 
