@@ -53,15 +53,13 @@ def pose_figures(model, val_batches: list[tuple[dict, torch.Tensor]], objects: d
     with torch.no_grad():
         for b, maps in val_batches:
             p = model.pose_from_maps(maps, b["obj_index"], b["box_center"], b["box_size"], b["K"])
-            r, e, ty = pose_errors(p["R"], p["t_mm"], b, objects, obj_ids, sym_R)
-            rot += r
-            e_rel += e
-            types += ty
-            diam = torch.tensor([objects[obj_ids[int(i)]].diameter for i in b["obj_index"]])
-            err = p["t_mm"].double() - b["t_mm"].double()
-            dz += (err[:, 2].abs() / b["t_mm"][:, 2].double()).tolist()
-            dxy += (err[:, :2].norm(dim=1) / diam).tolist()
-            t_ok += (err.norm(dim=1) / diam < 0.1).tolist()
+            e = pose_errors(p["R"], p["t_mm"], b, objects, obj_ids, sym_R)
+            rot += e.rot_deg.tolist()
+            e_rel += e.add_rel.tolist()
+            types += e.sym_type.tolist()
+            dz += ((p["t_mm"][:, 2].double() - b["t_mm"][:, 2].double()).abs() / b["t_mm"][:, 2].double()).tolist()
+            dxy += e.t_xy_rel.tolist()
+            t_ok += (np.hypot(e.t_xy_rel, e.t_z_rel) < 0.1).tolist()
     model.train()
     ok, types = np.asarray(e_rel) < 0.1, np.asarray(types)
     res = {"rot_med_deg": float(np.median(rot)), "adds": float(ok.mean()), "dz_rel_med": float(np.median(dz)),

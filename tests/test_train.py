@@ -434,6 +434,29 @@ def test_validation_translation_errors_are_medians_in_diameters():
     assert res["t_xy_err_med_diam"] == pytest.approx(float(dt[:, :2].norm(dim=-1).median()), rel=1e-6)
 
 
+def test_pose_errors_of_a_shifted_gt_pose():
+    """The GT rotation with t shifted by (0.3, 0.4, 0.2) object diameters: rotation error 0, lateral
+    error 0.5 d, depth error 0.2 d, and ADD = |shift| (ADD-S at most that) for every crop."""
+    import math
+
+    import numpy as np
+
+    from symnet.train import pose_errors
+
+    data = tiny_data(8)
+    b = torch.utils.data.default_collate([data.dataset.samples[i] for i in range(5)])
+    diam = torch.tensor([data.objects[data.obj_ids[int(i)]].diameter for i in b["obj_index"]], dtype=torch.float64)
+    shift = torch.tensor([0.3, 0.4, 0.2], dtype=torch.float64)
+    sym_R = {o: data.objects[o].sym_transforms(math.radians(1.0))[0] for o in data.obj_ids}
+    e = pose_errors(b["R"], b["t_mm"].double() + diam[:, None] * shift, b, data.objects, data.obj_ids, sym_R)
+    assert e.rot_deg == pytest.approx(np.zeros(5), abs=0.05)  # arccos near 1 of float32 rotations
+    assert e.t_xy_rel == pytest.approx(np.full(5, 0.5), rel=1e-5)
+    assert e.t_z_rel == pytest.approx(np.full(5, 0.2), rel=1e-5)
+    norm = float(shift.norm())
+    for a, kind in zip(e.add_rel, e.sym_type):
+        assert a == pytest.approx(norm, rel=1e-5) if kind == "none" else a <= norm * (1 + 1e-6)
+
+
 @pytest.fixture
 def one_second_per_step(monkeypatch):
     """A hook that advances symnet.train's clock (time.monotonic, patched) by 1 s after every step."""

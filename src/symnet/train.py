@@ -38,7 +38,7 @@ import os
 import random
 import sys
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, fields
 from pathlib import Path
 from typing import Any
 
@@ -681,25 +681,39 @@ class ValidationHook(Hook):
         self.run(state)
 
 
+@dataclass
+class PoseErrors:
+    """Per-crop pose errors (:func:`pose_errors`), arrays of length B: ``rot_deg`` float64 (angle to
+    the closest symmetric GT rotation), ``add_rel`` float64 (ADD(-S) in object diameters),
+    ``sym_type`` str (``none`` / ``discrete`` / ``continuous``), ``t_xy_rel`` and ``t_z_rel`` float64
+    (|t_xy - t_xy_gt| and |t_z - t_z_gt| in object diameters, camera frame)."""
+
+    rot_deg: np.ndarray
+    add_rel: np.ndarray
+    sym_type: np.ndarray
+    t_xy_rel: np.ndarray
+    t_z_rel: np.ndarray
+
+
 def pose_errors(R_pred: torch.Tensor, t_pred_mm: torch.Tensor, batch: dict, objects: dict, obj_ids: list[int],
-                sym_R: dict[int, np.ndarray]) -> tuple[list[float], list[float], list[str]]:
-    """Per crop of a collated ``batch``: the angle (deg) from R_pred (B,3,3) to the closest GT
-    ``R @ S`` over ``sym_R[obj_id]`` (K,3,3), ADD(-S) (ADD-S for symmetric objects, ADD otherwise,
-    :mod:`symnet.eval`) of (R_pred, t_pred_mm (B,3)) in object diameters, and the symmetry type."""
+                sym_R: dict[int, np.ndarray]) -> PoseErrors:
+    """The pose errors of each crop of a collated ``batch`` (:class:`PoseErrors`): R_pred (B,3,3)
+    and t_pred_mm (B,3) against the batch's ``R`` / ``t_mm``; rotations compared over ``sym_R[obj_id]``
+    (K,3,3); ADD-S (:func:`symnet.eval.adi`) for symmetric objects, ADD (:func:`symnet.eval.add`) otherwise."""
     from symnet.eval import add, adi
     from symnet.geometry import rotation_angle_deg
 
     R_p, t_p = R_pred.double().cpu().numpy(), t_pred_mm.double().cpu().numpy()
-    rot, e_rel, types = [], [], []
-    for j in range(len(R_p)):
-        oid = obj_ids[int(batch["obj_index"][j])]
-        obj = objects[oid]
-        R_g, t_g = batch["R"][j].double().cpu().numpy(), batch["t_mm"][j].double().cpu().numpy()
-        rot.append(float(np.min(rotation_angle_deg(R_p[j][None], R_g @ sym_R[oid]))))
-        e = (adi if obj.symmetry_type != "none" else add)(R_p[j], t_p[j], R_g, t_g, obj.vertices)
-        e_rel.append(float(e) / obj.diameter)
-        types.append(obj.symmetry_type)
-    return rot, e_rel, types
+    R_g, t_g = batch["R"].double().cpu().numpy(), batch["t_mm"].double().cpu().numpy()
+    objs = [objects[obj_ids[int(i)]] for i in batch["obj_index"]]
+    rot = [float(np.min(rotation_angle_deg(R_p[j][None], R_g[j] @ sym_R[obj_ids[int(i)]])))
+           for j, i in enumerate(batch["obj_index"])]
+    add_mm = [(adi if o.symmetry_type != "none" else add)(R_p[j], t_p[j], R_g[j], t_g[j], o.vertices)
+              for j, o in enumerate(objs)]
+    diam = np.array([o.diameter for o in objs], dtype=np.float64)
+    dt = (t_p - t_g) / diam[:, None]
+    return PoseErrors(np.array(rot, dtype=np.float64), np.array(add_mm, dtype=np.float64) / diam,
+                      np.array([o.symmetry_type for o in objs]), np.linalg.norm(dt[:, :2], axis=1), np.abs(dt[:, 2]))
 
 
 def validate(model: SymNet, crops: list[dict], objects: dict, obj_ids: list[int], batch_size: int = 64,
@@ -717,8 +731,7 @@ def validate(model: SymNet, crops: list[dict], objects: dict, obj_ids: list[int]
     """
     was_training = model.training
     model.eval()
-    ious_a, ious_v, rot_err, ok, types, t_err = [], [], [], [], [], []
-    diameter = torch.tensor([float(objects[o].diameter) for o in obj_ids], dtype=torch.float64)
+    ious_a, ious_v, errs = [], [], []
     counts = {"amodal": [0.0, 0.0], "visib": [0.0, 0.0]}  # mask -> [wrong bits (d,), mask pixels]
     sym_R = {o: objects[o].sym_transforms(math.radians(1.0))[0] for o in obj_ids}
     with torch.no_grad():
@@ -730,20 +743,16 @@ def validate(model: SymNet, crops: list[dict], objects: dict, obj_ids: list[int]
             for name in counts:
                 w, n = bit_error_counts(out["code_logits"], b["code_bits"], b[f"mask_{name}"])
                 counts[name] = [counts[name][0] + w.cpu(), counts[name][1] + float(n)]
-            rot, e_rel, typ = pose_errors(out["R"], out["t_mm"], b, objects, obj_ids, sym_R)
-            rot_err += rot
-            ok += [e < 0.1 for e in e_rel]
-            dt = (out["t_mm"].double() - b["t_mm"].double()).cpu() / diameter[b["obj_index"].cpu()].unsqueeze(-1)
-            t_err.append(torch.stack([dt[:, :2].norm(dim=-1), dt[:, 2].abs()], dim=-1))
-            types += typ
+            errs.append(pose_errors(out["R"], out["t_mm"], b, objects, obj_ids, sym_R))
     model.train(was_training)
+    err = {k: np.concatenate([getattr(e, k) for e in errs]) for k in (f.name for f in fields(PoseErrors))}
+    ok_a, types_a = err["add_rel"] < 0.1, err["sym_type"]
     res = {"amodal_iou": float(torch.cat(ious_a).mean()), "visib_iou": float(torch.cat(ious_v).mean()),
            **{f"bit_err_{k + 1}{sfx}": float(v) / max(counts[name][1], 1.0)
               for name, sfx in (("amodal", ""), ("visib", "_visib")) for k, v in enumerate(counts[name][0].tolist())},
-           "rot_err_med_deg": float(np.median(rot_err)),
-           **dict(zip(("t_xy_err_med_diam", "t_z_err_med_diam"), np.median(torch.cat(t_err).numpy(), axis=0).tolist())),
-           "adds_recall": float(np.mean(ok))}
-    ok_a, types_a = np.asarray(ok), np.asarray(types)
+           "rot_err_med_deg": float(np.median(err["rot_deg"])),
+           "t_xy_err_med_diam": float(np.median(err["t_xy_rel"])), "t_z_err_med_diam": float(np.median(err["t_z_rel"])),
+           "adds_recall": float(np.mean(ok_a))}
     for t in ("none", "discrete", "continuous"):
         if (types_a == t).any():
             res[f"adds_recall_{t}"] = float(ok_a[types_a == t].mean())
@@ -1058,5 +1067,5 @@ def train(dataset_dir: str | os.PathLike, config: str | os.PathLike | Config | N
 
 __all__ = ["train", "fit", "load_checkpoint", "read_checkpoint", "save_checkpoint", "FitResult",
            "ResumableBatchSampler", "SeededSamples", "lr_lambda_factory", "Hook", "LoopState", "CheckpointHook",
-           "MetricsHook", "ValidationHook", "EMAHook", "ema_update", "ema_decay_at", "TimeBudgetHook", "ScheduleToBudgetHook", "NonFiniteGuard", "validate", "pose_errors", "default_hooks",
+           "MetricsHook", "ValidationHook", "EMAHook", "ema_update", "ema_decay_at", "TimeBudgetHook", "ScheduleToBudgetHook", "NonFiniteGuard", "validate", "pose_errors", "PoseErrors", "default_hooks",
            "find_resume_checkpoint", "resume_config", "resume_request", "RESUME_SAFE_KEYS", "metric_fields"]
