@@ -436,12 +436,17 @@ def test_validation_translation_errors_are_medians_in_diameters():
 
 def test_pose_errors_of_a_shifted_gt_pose():
     """The GT rotation with t shifted by (0.3, 0.4, 0.2) object diameters: rotation error 0, lateral
-    error 0.5 d, depth error 0.2 d, and ADD = |shift| (ADD-S at most that) for every crop."""
+    error 0.5 d, depth error 0.2 d, and ADD-S at most |shift| for every crop; the same object
+    declared asymmetric gets ADD = |shift| exactly."""
     import math
 
     import numpy as np
+    from _synth_crops import BoxObject
 
     from symnet.train import pose_errors
+
+    class AsymmetricBox(BoxObject):
+        symmetry_type = "none"
 
     data = tiny_data(8)
     b = torch.utils.data.default_collate([data.dataset.samples[i] for i in range(5)])
@@ -453,8 +458,11 @@ def test_pose_errors_of_a_shifted_gt_pose():
     assert e.t_xy_rel == pytest.approx(np.full(5, 0.5), rel=1e-5)
     assert e.t_z_rel == pytest.approx(np.full(5, 0.2), rel=1e-5)
     norm = float(shift.norm())
-    for a, kind in zip(e.add_rel, e.sym_type):
-        assert a == pytest.approx(norm, rel=1e-5) if kind == "none" else a <= norm * (1 + 1e-6)
+    assert list(e.sym_type) == ["discrete"] * 5
+    assert np.all(e.add_rel <= norm * (1 + 1e-6))
+    e_asym = pose_errors(b["R"], b["t_mm"].double() + diam[:, None] * shift, b, {1: AsymmetricBox()}, [1], sym_R)
+    assert list(e_asym.sym_type) == ["none"] * 5
+    assert e_asym.add_rel == pytest.approx(np.full(5, norm), rel=1e-5)
 
 
 @pytest.fixture

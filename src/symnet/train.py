@@ -705,9 +705,9 @@ def pose_errors(R_pred: torch.Tensor, t_pred_mm: torch.Tensor, batch: dict, obje
 
     R_p, t_p = R_pred.double().cpu().numpy(), t_pred_mm.double().cpu().numpy()
     R_g, t_g = batch["R"].double().cpu().numpy(), batch["t_mm"].double().cpu().numpy()
-    objs = [objects[obj_ids[int(i)]] for i in batch["obj_index"]]
-    rot = [float(np.min(rotation_angle_deg(R_p[j][None], R_g[j] @ sym_R[obj_ids[int(i)]])))
-           for j, i in enumerate(batch["obj_index"])]
+    oids = [obj_ids[int(i)] for i in batch["obj_index"]]
+    objs = [objects[o] for o in oids]
+    rot = [float(np.min(rotation_angle_deg(R_p[j][None], R_g[j] @ sym_R[o]))) for j, o in enumerate(oids)]
     add_mm = [(adi if o.symmetry_type != "none" else add)(R_p[j], t_p[j], R_g[j], t_g[j], o.vertices)
               for j, o in enumerate(objs)]
     diam = np.array([o.diameter for o in objs], dtype=np.float64)
