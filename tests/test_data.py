@@ -366,6 +366,32 @@ def test_code_xyz_target_is_the_code_cell_centre():
                                          np.array([0, 0, 500.0]), np.eye(3), np.array([2.0, 2.0]), 4.0, 0, 1, 4, 4)
 
 
+def test_code_prefix_centres_are_the_mean_main_vertex_of_each_prefix():
+    from types import SimpleNamespace
+
+    from symnet.data import code_centre_lut, code_prefix_centres
+
+    rng = np.random.default_rng(4)
+    verts = rng.uniform(-30, 50, (200, 3)).astype(np.float32)
+    main = (verts * [1.0, 0.0, 1.0]).astype(np.float32)  # a folded surface: main vertices on a half-plane
+    codes = rng.integers(0, 2 ** 5, 200).astype(np.uint32)
+    codes[codes >> 3 == 2] = 0  # one 2-bit prefix that no vertex has
+    values = np.unique(codes)
+    code_main = np.stack([main[codes == v].mean(0) for v in values])
+    table = SimpleNamespace(vertices=verts, codes=codes, bits=5, main_vertices=main, code_values=values,
+                            code_main_points=code_main, obj_id=9)
+    full = code_prefix_centres(table, 5)
+    assert np.allclose(full[values], code_centre_lut(table)[1], atol=1e-6)
+    two = code_prefix_centres(table, 2)
+    assert two.shape == (4, 3) and two.dtype == np.float32 and np.array_equal(two[2], np.zeros(3))
+    lo, hi = verts.min(0), verts.max(0)
+    for p in (0, 1, 3):
+        want = (main[codes >> 3 == p].mean(0) - (lo + hi) / 2) / (hi - lo).max()
+        assert np.allclose(two[p], want, atol=1e-6)
+    with pytest.raises(ValueError, match="obj 9: 6 code bits asked of a table with 5"):
+        code_prefix_centres(table, 6)
+
+
 def test_color_augment_takes_its_probabilities_and_ranges_from_the_config():
     from symnet.config import DataConfig
 

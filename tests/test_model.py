@@ -385,3 +385,59 @@ def test_cpr_gate_codes_is_cpr_on_the_codes_times_the_amodal_mask():
         gt = torch.cat([maps[:, :1], amodal, (maps[:, 2:] > 0.5).float() * amodal], dim=1)
         a, b = gated.pose_from_maps(gt, obj, c, s, K), plain.pose_from_maps(gt, obj, c, s, K)
         assert all(torch.allclose(a[k], b[k], atol=1e-6) for k in a)
+
+
+def test_expected_code_centres_agree_with_the_sum_over_every_code():
+    import itertools
+
+    from symnet.model.net import expected_code_centres
+
+    g = torch.Generator().manual_seed(3)
+    d = 3
+    prob = torch.rand(2, d, 5, 4, generator=g, dtype=torch.float64)
+    centres = torch.rand(2, 2 ** d, 3, generator=g, dtype=torch.float64) - 0.5
+    ref = torch.zeros(2, 3, 5, 4, dtype=torch.float64)
+    for bits in itertools.product((0, 1), repeat=d):  # bit 0 the most significant
+        c = sum(b << (d - 1 - k) for k, b in enumerate(bits))
+        p = torch.ones(2, 5, 4, dtype=torch.float64)
+        for k, b in enumerate(bits):
+            p = p * (prob[:, k] if b else 1 - prob[:, k])
+        ref += p[:, None] * centres[:, c, :, None, None]
+    assert torch.allclose(expected_code_centres(prob, centres), ref, atol=1e-12)
+    # hard bits: exactly the centre of each pixel's code
+    hard = (prob > 0.5).double()
+    code = sum(hard[:, k].long() << (d - 1 - k) for k in range(d))  # (2, 5, 4)
+    want = torch.stack([centres[i][code[i]] for i in range(2)]).permute(0, 3, 1, 2)
+    assert torch.equal(expected_code_centres(hard, centres), want)
+    with pytest.raises(ValueError, match="8 code centres for 2 bits"):
+        expected_code_centres(prob[:, :2], centres)
+
+
+def test_cpr_xyz_reads_the_code_centres_of_each_sample_object():
+    from symnet.model.net import expected_code_centres
+
+    torch.manual_seed(0)
+    cfg = ModelConfig(**{**TINY, "cpr_xyz": True})
+    model = SymNet(cfg, [3, 5]).eval()
+    assert model.cpr.convs[0].in_channels == 2 + TINY["bits"] + 2 + 3
+    g = torch.Generator().manual_seed(2)
+    centres = torch.rand(2, 2 ** TINY["bits"], 3, generator=g) - 0.5
+    model.set_code_centres(centres)
+    with pytest.raises(ValueError, match=re.escape(f"expected (2, {2 ** TINY['bits']}, 3)")):
+        model.set_code_centres(centres[:1])
+    with pytest.raises(ValueError, match="needs model.cpr_xyz=true"):
+        SymNet(ModelConfig(**TINY), [3]).set_code_centres(centres[:1])
+    img, obj, c, s, K = _inputs(4, 64, seed=5)
+    obj = obj % 2
+    maps = torch.rand(4, 2 + TINY["bits"], TINY["output_size"], TINY["output_size"], generator=g)
+    cpr_in = model._cpr_maps(maps, obj)
+    xyz = expected_code_centres(maps[:, 2:], centres[obj]) * maps[:, 1:2]
+    assert torch.allclose(cpr_in[:, 2 + TINY["bits"]:-2], xyz, atol=1e-6)
+    # the centres are part of the checkpoint, and the pose depends on them
+    twin = SymNet(cfg, [3, 5]).eval()
+    twin.load_state_dict(model.state_dict())
+    with torch.no_grad():
+        a, b = model.pose_from_maps(maps, obj, c, s, K), twin.pose_from_maps(maps, obj, c, s, K)
+        assert all(torch.equal(a[k], b[k]) for k in a)
+        twin.set_code_centres(centres.flip(1))
+        assert not torch.allclose(twin.pose_from_maps(maps, obj, c, s, K)["r6d"], a["r6d"])

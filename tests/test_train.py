@@ -8,6 +8,7 @@ import subprocess
 import sys
 from pathlib import Path
 
+import numpy as np
 import pytest
 import torch
 from _synth_crops import sym_rotation_error_deg
@@ -440,7 +441,6 @@ def test_pose_errors_of_a_shifted_gt_pose():
     declared asymmetric gets ADD = |shift| exactly."""
     import math
 
-    import numpy as np
     from _synth_crops import BoxObject
 
     from symnet.train import pose_errors
@@ -575,3 +575,24 @@ def test_resume_keeps_a_fitted_horizon_unless_max_steps_is_asked():
     assert resume_request(stored, asked_file, ["train.max_steps=90"], None, None, "run").train.max_steps == 90
     steps_run = tiny_config(59)  # schedule_span=steps: the asked max_steps extends the run as before
     assert resume_request(steps_run, tiny_config(1000), None, None, None, "run").train.max_steps == 1000
+
+
+def test_cpr_xyz_run_holds_the_code_centres_of_its_tables(tmp_path):
+    from types import SimpleNamespace
+
+    from symnet.data import code_prefix_centres
+
+    rng = np.random.default_rng(2)
+    verts = rng.uniform(-40, 40, (300, 3)).astype(np.float32)
+    table = SimpleNamespace(vertices=verts, main_vertices=verts, bits=8, obj_id=1,
+                            codes=rng.integers(0, 256, 300).astype(np.uint32))
+    data = tiny_data(8)
+    cfg = replace(tiny_config(4), model={"cpr_xyz": True})
+    with pytest.raises(ValueError, match=r"model.cpr_xyz needs the code tables of the training data"):
+        fit(data, cfg, tmp_path / "no_tables")
+    data.dataset.tables = {1: table}
+    fit(data, cfg, tmp_path / "run")
+    want = torch.from_numpy(code_prefix_centres(table, 8))[None]
+    assert torch.equal(read_checkpoint(tmp_path / "run" / "checkpoints" / "last.pt")["model"]["code_centres"], want)
+    model, _ = load_checkpoint(tmp_path / "run" / "checkpoints" / "last.pt")
+    assert torch.equal(model.code_centres, want)

@@ -52,6 +52,13 @@ class ModelConfig(_Section):
     # inside the GT amodal mask only); not in the paper. Issue-9 run GATE (cpu_small, 3,600 steps, two
     # seeds): the median depth error +0.05 / +0.09 diameters, ADD(-S) -0.02 / -0.06 (BENCHMARKS.md)
     cpr_gate_codes: bool = False
+    # CPR also reads each pixel's expected code-cell centre (3 channels, model frame in units of the
+    # largest side; :func:`symnet.model.net.expected_code_centres`), which means the same for every
+    # object, as GDR-Net's surface coordinates do; the bits alone mean nothing to CPR's convolutions
+    # until its FC layers have resolved the object. Not in the paper. Issue-9 runs XYZ (cpu_small,
+    # 3,600 steps, two seeds, GT and jittered boxes): rotation median -14.6 / -4.3 / -1.7 / -3.1 deg,
+    # ADD(-S) +0.041 / -0.045 / -0.039 / -0.019 (the depth decides it; BENCHMARKS.md)
+    cpr_xyz: bool = False
     decoder_coords: bool = False  # CoordConv: crop pixel coordinates appended to every decoder fuse input
     channels_last: bool = True
     norm: Literal["batch", "group"] = "batch"  # encoder/decoder normalisation; group: GroupNorm (small per-GPU batches)

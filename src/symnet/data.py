@@ -232,14 +232,33 @@ def make_sample(img: np.ndarray, code: np.ndarray, amodal: np.ndarray, visib: np
     return sample
 
 
-def code_centre_lut(table) -> tuple[np.ndarray, np.ndarray]:
-    """(code values (C,) int64 sorted, centres (C, 3) float32): the mean main vertex of each code
-    of a ``CodeTable``, centred on the model's bounding box and divided by its largest side
-    (so within [-0.5, 0.5]); the target of ``model.xyz_head``."""
+def _box_units(table, points_mm: np.ndarray) -> np.ndarray:
+    """points (N, 3) mm of a ``CodeTable``'s model, centred on its bounding box and divided by its
+    largest side (so within [-0.5, 0.5]): the unit of the code-cell centres."""
     v = np.asarray(table.vertices, np.float64)
     lo, hi = v.min(0), v.max(0)
-    centres = (np.asarray(table.code_main_points, np.float64) - (lo + hi) / 2) / max(float((hi - lo).max()), 1e-9)
+    return (np.asarray(points_mm, np.float64) - (lo + hi) / 2) / max(float((hi - lo).max()), 1e-9)
+
+
+def code_centre_lut(table) -> tuple[np.ndarray, np.ndarray]:
+    """(code values (C,) int64 sorted, centres (C, 3) float32): the mean main vertex of each code
+    of a ``CodeTable``, in :func:`_box_units`; the target of ``model.xyz_head``."""
+    centres = _box_units(table, table.code_main_points)
     return np.asarray(table.code_values, np.int64), centres.astype(np.float32)
+
+
+def code_prefix_centres(table, bits: int) -> np.ndarray:
+    """(2^bits, 3) float32: the mean main vertex of the vertices whose code starts with each
+    ``bits``-bit prefix (index = the prefix's value), in :func:`_box_units`; 0 for a prefix no
+    vertex has. With ``bits`` = the table's bits these are :func:`code_centre_lut`'s centres;
+    ``model.cpr_xyz`` reads them (:meth:`symnet.model.SymNet.set_code_centres`)."""
+    if not 1 <= bits <= int(table.bits):
+        raise ValueError(f"obj {table.obj_id}: {bits} code bits asked of a table with {table.bits}")
+    prefix = np.asarray(table.codes, np.int64) >> (int(table.bits) - bits)
+    main = _box_units(table, table.main_vertices)
+    count = np.bincount(prefix, minlength=2 ** bits)
+    total = np.stack([np.bincount(prefix, weights=main[:, j], minlength=2 ** bits) for j in range(3)], axis=1)
+    return (total / np.maximum(count, 1)[:, None]).astype(np.float32)
 
 
 # --------------------------------------------------------------------------------------
@@ -938,7 +957,7 @@ def build_val_crops(dataset_dir: str | os.PathLike, cfg: Config, *, progress: bo
 
 
 __all__ = ["TrainData", "TrainDataset", "build_train_data", "build_val_crops", "make_sample",
-           "code_centre_lut", "build_index", "nearest_crop", "Labels", "LabelSource", "RenderSource",
+           "code_centre_lut", "code_prefix_centres", "build_index", "nearest_crop", "Labels", "LabelSource", "RenderSource",
            "CacheSource", "PreRenderedSource", "BaseCrop", "disk_label_source", "Crop", "Augmentation",
            "ReplaceBackground", "PlainBackground", "Occlude", "ColorJitter", "RandomApply", "build_augmentations",
            "color_augment", "procedural_background"]

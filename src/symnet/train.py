@@ -808,6 +808,22 @@ def _resolve_config(config: str | os.PathLike | Config | None, overrides: list[s
     return load_config(config, overrides)
 
 
+def build_training_model(cfg: Config, data) -> SymNet:
+    """A new SymNet for ``data`` (``symnet.data.TrainData``-like: ``.obj_ids``, and with
+    ``model.cpr_xyz`` ``.dataset.tables``, whose code-cell centres it then holds)."""
+    obj_ids = [int(i) for i in data.obj_ids]
+    model = build_model(cfg.model, obj_ids)
+    if cfg.model.cpr_xyz:
+        from symnet.data import code_prefix_centres
+
+        tables = getattr(data.dataset, "tables", None)
+        if tables is None:
+            raise ValueError("model.cpr_xyz needs the code tables of the training data (data.dataset.tables)")
+        bits = int(cfg.model.bits)
+        model.set_code_centres(torch.from_numpy(np.stack([code_prefix_centres(tables[i], bits) for i in obj_ids])))
+    return model
+
+
 def _build_state(data, cfg: Config, run_dir: Path, dinfo: DistInfo, device: torch.device,
                  ckpt: dict | None, steps_per_epoch: int) -> tuple[LoopState, Any]:
     """Model, loss, optimiser, schedule and scaler, restored from ``ckpt`` when given."""
@@ -816,7 +832,7 @@ def _build_state(data, cfg: Config, run_dir: Path, dinfo: DistInfo, device: torc
     torch.manual_seed(seed)
     np.random.seed(seed % 2**32)
     random.seed(seed)
-    model = build_model(cfg.model, obj_ids).to(device)
+    model = build_training_model(cfg, data).to(device)
     loss_fn = build_loss(cfg.loss, [data.objects[i] for i in obj_ids], model.z_scale).to(device)
     optimizer = _optimizer(cfg, model.parameters())
     total = int(cfg.train.max_steps)

@@ -42,6 +42,14 @@ model:
   # and -0.057 / -0.084, IoU +0.018 / +0.020, rotation +0.2 / -12.6 deg, ADD(-S) +0.005 / +0.029 against
   # the 200-image baseline. tless_pbr keeps the paper's end-to-end gradient (not measured at GPU budgets).
   cpr_detach_maps: true
+  # CPR also reads each pixel's expected code-cell centre (model frame), which means the same for every
+  # object, where the bits mean nothing to CPR's convolutions (the object enters only at its FC layers).
+  # Not in the paper. Issue-9 runs XYZ: at 3,600 steps (two seeds, GT and jittered boxes) rotation median
+  # -14.6 / -4.3 / -1.7 / -3.1 deg, ADD(-S) +0.041 / -0.045 / -0.039 / -0.019; in the demo (two seeds,
+  # demo split and fresh sets 4242 / 777) CPR AR +0.023 / +0.026 and +0.011 / +0.016 / -0.004, rotation
+  # -6.2 / +0.4 and -7.5 / -12.4 / -2.6 deg, ADD(-S) -0.052 / -0.005 and +0.013 / +0.025 / +0.029.
+  # tless_pbr keeps the paper's input (not measured at GPU budgets).
+  cpr_xyz: true
 data:
   scheme: symcode
   split: train_pbr

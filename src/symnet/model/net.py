@@ -255,6 +255,23 @@ class Decoder(nn.Module):
         return [pixel_coords(like)] if self.coords else []
 
 
+def expected_code_centres(code_prob: torch.Tensor, centres: torch.Tensor) -> torch.Tensor:
+    """Each pixel's expected code-cell centre: sum_c P(c) centre_c over the 2^d codes of d bits, with
+    P(c) = prod_k p_k^b_k (1 - p_k)^(1 - b_k) (the bits independent; b_k bit k of c, bit 0 the
+    most significant, as in :mod:`symnet.encoding`).
+
+    code_prob (B, d, H, W) bit probabilities in [0, 1] (0/1 for GT bits: then exactly the centre of
+    the pixel's code); centres (B, 2^d, 3) of each sample's object. Returns (B, 3, H, W)."""
+    b, d, h, w = code_prob.shape
+    if centres.shape[-2] != 2 ** d:
+        raise ValueError(f"{centres.shape[-2]} code centres for {d} bits (expected {2 ** d})")
+    prob = code_prob.new_ones(b, 1, h, w)
+    for k in range(d):  # code index c -> 2c + b_k: the next bit is the least significant so far
+        p = code_prob[:, k:k + 1]
+        prob = torch.stack([prob * (1 - p), prob * p], dim=2).flatten(1, 2)
+    return torch.einsum("bchw,bcx->bxhw", prob, centres)
+
+
 def pixel_coords(like: torch.Tensor) -> torch.Tensor:
     """(B, 2, H, W) crop pixel coordinates (u, v) in [-1, 1] (pixel centres at the ends) for a
     map ``like`` (B, C, H, W); same dtype and device."""
@@ -355,7 +372,10 @@ class SymNet(nn.Module):
                 raise ValueError(f"model.deep_heads: the decoder has no level of stride >= {DEEP_MIN_STRIDE}")
             self.deep_heads = nn.ModuleList([nn.Conv2d(self.decoder.level_channels[j], cfg.bits * self.n_objects, 1)
                                              for j in self.deep_levels])
-        cpr_in = 2 + cfg.bits + (2 if cfg.cpr_coords else 0)
+        cpr_in = 2 + cfg.bits + (2 if cfg.cpr_coords else 0) + (3 if cfg.cpr_xyz else 0)
+        if cfg.cpr_xyz:
+            # each object's 2^d code-cell centres (:meth:`set_code_centres`); saved in checkpoints
+            self.register_buffer("code_centres", torch.zeros(self.n_objects, 2 ** cfg.bits, 3))
         self.cpr = CPR(cpr_in, cfg.output_size, self.n_objects, cfg.cpr_channels, cfg.cpr_fc)
         self.z_scale = SITE_Z_UNIT_MM
 
@@ -395,11 +415,27 @@ class SymNet(nn.Module):
             return torch.einsum("bchw,boc->bohw", y, w.to(y.dtype)) + bias[:, :, None, None].to(y.dtype)
         return conv(y)
 
-    def _cpr_maps(self, maps: torch.Tensor) -> torch.Tensor:
+    def set_code_centres(self, centres: torch.Tensor) -> None:
+        """``model.cpr_xyz``: centres (n_objects, 2^d, 3) of each object's codes of the first d bits,
+        in ``obj_ids`` order (:func:`symnet.data.code_prefix_centres`)."""
+        if not self.cfg.cpr_xyz:
+            raise ValueError("set_code_centres needs model.cpr_xyz=true")
+        if tuple(centres.shape) != tuple(self.code_centres.shape):
+            raise ValueError(f"code centres of shape {tuple(centres.shape)}, expected {tuple(self.code_centres.shape)}")
+        with torch.no_grad():
+            self.code_centres.copy_(centres)
+
+    def _cpr_maps(self, maps: torch.Tensor, obj_index: torch.Tensor) -> torch.Tensor:
         """CPR input: the maps (B, 2 + d, So, So), their code bits times the amodal mask with
-        ``model.cpr_gate_codes`` (+ crop pixel coordinates in [-1, 1] with ``model.cpr_coords``)."""
+        ``model.cpr_gate_codes``, the expected code-cell centres times the amodal mask with
+        ``model.cpr_xyz`` (+ crop pixel coordinates in [-1, 1] with ``model.cpr_coords``)."""
+        if self.cfg.cpr_xyz:
+            xyz = expected_code_centres(maps[:, 2:], self.code_centres[obj_index].to(maps.dtype))
+            xyz = xyz * maps[:, 1:2]  # 0 outside the object, as the GT maps' bits are
         if self.cfg.cpr_gate_codes:
             maps = torch.cat([maps[:, :2], maps[:, 2:] * maps[:, 1:2]], dim=1)
+        if self.cfg.cpr_xyz:
+            maps = torch.cat([maps, xyz], dim=1)
         return torch.cat([maps, pixel_coords(maps)], dim=1) if self.cfg.cpr_coords else maps
 
     def pose_from_maps(self, maps: torch.Tensor, obj_index: torch.Tensor, box_center: torch.Tensor,
@@ -410,7 +446,7 @@ class SymNet(nn.Module):
         obj_index, box_center, box_size, K as in :meth:`forward`. Returns float32 ``r6d`` (B,6)
         allocentric, ``site`` (B,3), ``R_allo`` and ``R`` (B,3,3) (egocentric), ``t_mm`` (B,3).
         """
-        r6d, site_raw = self.cpr(self._cpr_maps(maps), obj_index)
+        r6d, site_raw = self.cpr(self._cpr_maps(maps, obj_index), obj_index)
         r6d = r6d.float()
         site_raw = site_raw.float()
         site = torch.cat([site_raw[:, :2], site_raw[:, 2:] * self.z_scale], dim=1)
