@@ -429,14 +429,13 @@ class SymNet(nn.Module):
         """CPR input: the maps (B, 2 + d, So, So), their code bits times the amodal mask with
         ``model.cpr_gate_codes``, the expected code-cell centres times the amodal mask with
         ``model.cpr_xyz`` (+ crop pixel coordinates in [-1, 1] with ``model.cpr_coords``)."""
-        if self.cfg.cpr_xyz:
-            xyz = expected_code_centres(maps[:, 2:], self.code_centres[obj_index].to(maps.dtype))
-            xyz = xyz * maps[:, 1:2]  # 0 outside the object, as the GT maps' bits are
-        if self.cfg.cpr_gate_codes:
-            maps = torch.cat([maps[:, :2], maps[:, 2:] * maps[:, 1:2]], dim=1)
-        if self.cfg.cpr_xyz:
-            maps = torch.cat([maps, xyz], dim=1)
-        return torch.cat([maps, pixel_coords(maps)], dim=1) if self.cfg.cpr_coords else maps
+        masks, codes, amodal = maps[:, :2], maps[:, 2:], maps[:, 1:2]
+        parts = [masks, codes * amodal if self.cfg.cpr_gate_codes else codes]
+        if self.cfg.cpr_xyz:  # times the amodal mask: 0 outside the object, as the GT maps' bits are
+            parts.append(expected_code_centres(codes, self.code_centres[obj_index].to(maps.dtype)) * amodal)
+        if self.cfg.cpr_coords:
+            parts.append(pixel_coords(maps))
+        return torch.cat(parts, dim=1)
 
     def pose_from_maps(self, maps: torch.Tensor, obj_index: torch.Tensor, box_center: torch.Tensor,
                        box_size: torch.Tensor, K: torch.Tensor) -> dict[str, torch.Tensor]:
