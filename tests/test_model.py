@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import math
 import re
 
 import numpy as np
@@ -46,6 +47,7 @@ def _inputs(b: int, s: int, seed: int = 0):
     {}, {"obj_conditioning": "embedding"}, {"output_size": 64}, {"output_size": 16, "cpr_coords": False},
     {"dilated": True, "backbone_layers": 4}, {"backbone": "resnet50", "backbone_layers": 2}, {"norm": "group"},
     {"backbone_width": 16}, {"backbone": "resnet50", "backbone_layers": 3, "backbone_width": 8},
+    {"cpr_amodal_depth": True, "cpr_mask_moments": True},
 ])
 def test_shapes_and_gradients_of_every_output(kw):
     torch.manual_seed(0)
@@ -441,3 +443,102 @@ def test_cpr_xyz_reads_the_code_centres_of_each_sample_object():
         assert all(torch.equal(a[k], b[k]) for k in a)
         twin.set_code_centres(centres.flip(1))
         assert not torch.allclose(twin.pose_from_maps(maps, obj, c, s, K)["r6d"], a["r6d"])
+
+
+def _soft_disc(size: int, radius_px: float, centre_px: tuple[float, float], supersample: int = 8) -> torch.Tensor:
+    """(1, 1, size, size) coverage of a disc by each pixel (supersampled)."""
+    n = size * supersample
+    xy = (torch.arange(n, dtype=torch.float64) + 0.5) / supersample
+    yy, xx = torch.meshgrid(xy, xy, indexing="ij")
+    inside = ((xx - centre_px[0]) ** 2 + (yy - centre_px[1]) ** 2 <= radius_px ** 2).double()
+    return inside.view(size, supersample, size, supersample).mean(dim=(1, 3))[None, None].float()
+
+
+@pytest.mark.parametrize("radius_px,side_mm", [(20.0, 150.0), (11.5, 260.0), (27.0, 111.0)])
+def test_amodal_depth_factor_gives_the_box_side_from_the_silhouette_area(radius_px, side_mm):
+    # a disc of metric radius r_mm seen in a crop box of metric side Z covers r_px = r_mm / Z * So
+    # pixels: Z = sqrt(A / a) with A = pi r_mm^2, whatever the size, to the soft mask's sub-pixel area
+    from symnet.model.net import AMODAL_AREA_REF, amodal_depth_factor
+
+    size = 64
+    r_mm = radius_px / size * side_mm
+    disc = _soft_disc(size, radius_px, (31.3, 33.8))
+    area_mm2 = math.pi * r_mm ** 2
+    side = amodal_depth_factor(disc) * math.sqrt(area_mm2 / AMODAL_AREA_REF)
+    assert side.shape == (1, 1)
+    assert abs(float(side) / side_mm - 1) < 2e-3
+    assert torch.isfinite(amodal_depth_factor(torch.zeros(2, 1, 8, 8))).all()  # an empty mask: clamped
+
+
+def test_cpr_amodal_depth_scales_the_raw_depth_by_the_amodal_area():
+    from symnet.model.net import amodal_depth_factor
+
+    torch.manual_seed(0)
+    scaled = SymNet(ModelConfig(**{**TINY, "cpr_amodal_depth": True}), [3, 5]).eval()
+    plain = SymNet(ModelConfig(**TINY), [3, 5]).eval()
+    plain.load_state_dict(scaled.state_dict())  # the option has no weights
+    img, obj, c, s, K = _inputs(4, 64, seed=2)
+    obj = obj % 2
+    g = torch.Generator().manual_seed(3)
+    maps = torch.rand(4, 2 + TINY["bits"], TINY["output_size"], TINY["output_size"], generator=g)
+    maps[:, 1] *= torch.tensor([0.2, 0.5, 0.8, 1.0])[:, None, None]  # amodal masks of other areas
+    with torch.no_grad():
+        a, b = scaled.pose_from_maps(maps, obj, c, s, K), plain.pose_from_maps(maps, obj, c, s, K)
+    raw = b["site"][:, 2] / plain.z_scale
+    z = plain.z_scale * torch.exp(raw - 1) * amodal_depth_factor(maps[:, 1:2])[:, 0]
+    assert torch.allclose(a["site"][:, 2], z, rtol=1e-5)
+    assert torch.allclose(a["site"][:, :2], b["site"][:, :2]) and torch.allclose(a["R"], b["R"])
+    assert torch.allclose(a["t_mm"], site_decode(a["site"], K, c, s))
+    # a mask covering 4x the crop at the same raw output: half the depth
+    quad = maps.clone()
+    quad[:, 1] = 0.1
+    quad2 = maps.clone()
+    quad2[:, 1] = 0.4
+    with torch.no_grad():
+        scaled.cpr.head_site.weight.zero_()  # the raw depth then no longer depends on the maps
+        z1 = scaled.pose_from_maps(quad, obj, c, s, K)["site"][:, 2]
+        z4 = scaled.pose_from_maps(quad2, obj, c, s, K)["site"][:, 2]
+    assert torch.allclose(z1 / z4, torch.full_like(z1, 2.0), rtol=1e-5)
+
+
+@pytest.mark.parametrize("radius_px,centre_px", [(9.0, (20.3, 35.1)), (14.5, (32.0, 30.5))])
+def test_mask_moments_of_a_disc_are_its_area_centre_and_inertia(radius_px, centre_px):
+    from symnet.model.net import MASK_MOMENTS, mask_moments
+
+    size = 64
+    disc = _soft_disc(size, radius_px, centre_px)
+    empty = torch.zeros_like(disc)
+    m = mask_moments(torch.cat([disc, empty], dim=1))
+    assert m.shape == (1, 2 * MASK_MOMENTS)
+    px = 2.0 / (size - 1)  # pixel_coords: pixel centres x + 0.5 at -1 ... 1
+    log_a, mu_u, mu_v, m_uu, m_vv, m_uv = m[0, :MASK_MOMENTS].tolist()
+    assert log_a == pytest.approx(math.log(math.pi * radius_px ** 2 / size ** 2), abs=2e-3)
+    assert mu_u == pytest.approx(-1 + (centre_px[0] - 0.5) * px, abs=1e-3)
+    assert mu_v == pytest.approx(-1 + (centre_px[1] - 0.5) * px, abs=1e-3)
+    assert m_uu == pytest.approx(radius_px ** 2 / 4 * px ** 2, rel=5e-3)
+    assert m_vv == pytest.approx(radius_px ** 2 / 4 * px ** 2, rel=5e-3)
+    assert abs(m_uv) < 1e-4
+    assert m[0, MASK_MOMENTS:].tolist() == pytest.approx([math.log(1e-3), 0, 0, 0, 0, 0])
+
+
+def test_cpr_mask_moments_reach_the_pose_and_nothing_else_changes():
+    torch.manual_seed(0)
+    cfg = ModelConfig(**{**TINY, "cpr_mask_moments": True})
+    model = SymNet(cfg, [3, 5]).eval()
+    img, obj, c, s, K = _inputs(3, 64, seed=5)
+    obj = obj % 2
+    g = torch.Generator().manual_seed(6)
+    maps = torch.rand(3, 2 + TINY["bits"], TINY["output_size"], TINY["output_size"], generator=g)
+    with torch.no_grad():
+        base = model.pose_from_maps(maps, obj, c, s, K)
+        # the FC weights that read the moments are the last columns of its first layer
+        model.cpr.fc[0].weight[:, -model.cpr.n_global:] = 0
+        cut = model.pose_from_maps(maps, obj, c, s, K)
+    assert not torch.allclose(base["r6d"], cut["r6d"])
+    plain = SymNet(ModelConfig(**TINY), [3, 5]).eval()
+    state = model.state_dict()
+    state["cpr.fc.0.weight"] = state["cpr.fc.0.weight"][:, :-model.cpr.n_global]
+    plain.load_state_dict(state)
+    with torch.no_grad():
+        ref = plain.pose_from_maps(maps, obj, c, s, K)
+    assert all(torch.allclose(cut[k], ref[k], atol=1e-6) for k in ref)

@@ -59,6 +59,15 @@ class ModelConfig(_Section):
     # 3,600 steps, two seeds, GT and jittered boxes): rotation median -14.6 / -4.3 / -1.7 / -3.1 deg,
     # ADD(-S) +0.041 / -0.045 / -0.039 / -0.019 (the depth decides it; BENCHMARKS.md)
     cpr_xyz: bool = False
+    # SITE's depth (the metric side of the crop box) from the share a of the crop the amodal mask covers:
+    # depth = z_scale * exp(raw - 1) * sqrt(0.45 / a) (:func:`symnet.model.net.amodal_depth_factor`), so CPR
+    # learns the view's metric silhouette area (a log) instead of measuring the mask's size to a pixel
+    # through its convolutions. Not in the paper.
+    cpr_amodal_depth: bool = False
+    # CPR's FC layers also read the visible and amodal masks' log area, centroid and second moments
+    # (:func:`symnet.model.net.mask_moments`: 12 sub-pixel numbers the strided convolutions only
+    # approximate). Not in the paper.
+    cpr_mask_moments: bool = False
     decoder_coords: bool = False  # CoordConv: crop pixel coordinates appended to every decoder fuse input
     channels_last: bool = True
     norm: Literal["batch", "group"] = "batch"  # encoder/decoder normalisation; group: GroupNorm (small per-GPU batches)

@@ -272,6 +272,42 @@ def expected_code_centres(code_prob: torch.Tensor, centres: torch.Tensor) -> tor
     return torch.einsum("bchw,bcx->bxhw", prob, centres)
 
 
+AMODAL_AREA_REF = 0.45
+"""``model.cpr_amodal_depth``: the share of the crop an unoccluded object's amodal mask typically covers
+(a box ``dzi_pad`` = 1.2 times its side, filled ~65%); the raw depth 1 then means this share."""
+
+
+def amodal_depth_factor(amodal: torch.Tensor, area_ref: float = AMODAL_AREA_REF) -> torch.Tensor:
+    """sqrt(area_ref / a) (B, 1), a = mean over the crop of the amodal mask probabilities (B, 1, H, W).
+
+    SITE's depth is the metric side Z of the crop box, and an object whose silhouette covers A mm^2
+    at its depth fills a = A / Z^2 of the crop (weak perspective), so Z = sqrt(A / a). The soft sum is
+    a sub-pixel measurement of a; A, the view's metric silhouette area, is what CPR then learns.
+    a is clamped at 1e-3 (an empty mask would give an infinite depth)."""
+    a = amodal.float().mean(dim=(1, 2, 3)).clamp_min(1e-3)
+    return torch.sqrt(area_ref / a).unsqueeze(1)
+
+
+MASK_MOMENTS = 6
+"""``model.cpr_mask_moments``: numbers per mask from :func:`mask_moments`."""
+
+
+def mask_moments(masks: torch.Tensor) -> torch.Tensor:
+    """Sub-pixel shape measurements of soft masks (B, M, H, W) in [0, 1]: (B, 6 M) float32, per mask
+    log a (a = the mean probability, clamped at 1e-3), the centroid (u, v) and the central second
+    moments (uu, vv, uv) of the probability mass, in the crop coordinates of :func:`pixel_coords`
+    ([-1, 1] at the pixel centres). An empty mask has centroid 0 and moments 0."""
+    p = masks.float()
+    uv = pixel_coords(p[:, :1]).float()  # (B, 2, H, W)
+    u, v = uv[:, :1], uv[:, 1:]
+    mass = p.sum(dim=(2, 3)).clamp_min(1e-6)  # (B, M)
+    mu_u, mu_v = (p * u).sum(dim=(2, 3)) / mass, (p * v).sum(dim=(2, 3)) / mass
+    du, dv = u - mu_u[..., None, None], v - mu_v[..., None, None]
+    m_uu, m_vv, m_uv = ((p * d).sum(dim=(2, 3)) / mass for d in (du * du, dv * dv, du * dv))
+    log_a = torch.log(p.mean(dim=(2, 3)).clamp_min(1e-3))
+    return torch.stack([log_a, mu_u, mu_v, m_uu, m_vv, m_uv], dim=2).flatten(1)
+
+
 def pixel_coords(like: torch.Tensor) -> torch.Tensor:
     """(B, 2, H, W) crop pixel coordinates (u, v) in [-1, 1] (pixel centres at the ends) for a
     map ``like`` (B, C, H, W); same dtype and device."""
@@ -292,12 +328,14 @@ class CPR(nn.Module):
     Three 3x3 stride-2 convolutions (``channels``), each followed by GroupNorm and ReLU; the
     flattened features (plus an object embedding) go through two fully connected layers, then
     two parallel FC heads: ``r6d`` (6, allocentric) and ``site_raw`` (3: dx, dy, z / z_scale).
+    ``n_global`` > 0: a vector of that many per-sample numbers joins the FC input too.
 
-    forward(maps (B, C_in, So, So), obj_index (B,)) -> (r6d (B,6), site_raw (B,3)).
+    forward(maps (B, C_in, So, So), obj_index (B,), global_features (B, n_global) or None)
+    -> (r6d (B,6), site_raw (B,3)).
     """
 
     def __init__(self, in_channels: int, map_size: int, n_objects: int, channels: int = 128,
-                 fc: int = 256):
+                 fc: int = 256, n_global: int = 0):
         super().__init__()
         groups = 32 if channels % 32 == 0 else 1
         convs = []
@@ -311,7 +349,8 @@ class CPR(nn.Module):
         for _ in range(3):
             side = (side + 1) // 2
         self.obj_embed = nn.Embedding(n_objects, OBJ_EMBED_DIM)
-        self.fc = nn.Sequential(nn.Linear(channels * side * side + OBJ_EMBED_DIM, fc), nn.ReLU(inplace=True),
+        self.n_global = n_global
+        self.fc = nn.Sequential(nn.Linear(channels * side * side + OBJ_EMBED_DIM + n_global, fc), nn.ReLU(inplace=True),
                                 nn.Linear(fc, fc), nn.ReLU(inplace=True))
         self.head_r6d = nn.Linear(fc, 6)
         self.head_site = nn.Linear(fc, 3)
@@ -322,9 +361,13 @@ class CPR(nn.Module):
             self.head_site.weight.mul_(0.1)
             self.head_site.bias.copy_(torch.tensor([0.0, 0.0, 1.0]))
 
-    def forward(self, maps: torch.Tensor, obj_index: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    def forward(self, maps: torch.Tensor, obj_index: torch.Tensor,
+                global_features: torch.Tensor | None = None) -> tuple[torch.Tensor, torch.Tensor]:
         x = self.convs(maps).flatten(1)
-        x = torch.cat([x, self.obj_embed(obj_index)], dim=1)
+        parts = [x, self.obj_embed(obj_index)]
+        if self.n_global:
+            parts.append(global_features.to(x.dtype))
+        x = torch.cat(parts, dim=1)
         x = self.fc(x)
         return self.head_r6d(x), self.head_site(x)
 
@@ -376,7 +419,8 @@ class SymNet(nn.Module):
         if cfg.cpr_xyz:
             # each object's 2^d code-cell centres (:meth:`set_code_centres`); saved in checkpoints
             self.register_buffer("code_centres", torch.zeros(self.n_objects, 2 ** cfg.bits, 3))
-        self.cpr = CPR(cpr_in, cfg.output_size, self.n_objects, cfg.cpr_channels, cfg.cpr_fc)
+        self.cpr = CPR(cpr_in, cfg.output_size, self.n_objects, cfg.cpr_channels, cfg.cpr_fc,
+                       n_global=2 * MASK_MOMENTS if cfg.cpr_mask_moments else 0)
         self.z_scale = SITE_Z_UNIT_MM
 
     # -- pieces, usable alone (the benchmarks time them) --------------------------------
@@ -440,15 +484,21 @@ class SymNet(nn.Module):
     def pose_from_maps(self, maps: torch.Tensor, obj_index: torch.Tensor, box_center: torch.Tensor,
                        box_size: torch.Tensor, K: torch.Tensor) -> dict[str, torch.Tensor]:
         """CPR and the pose decoding on maps (B, 2 + d, So, So) in [0, 1]: visible mask, amodal
-        mask, code bits (probabilities, or a GT's 0/1: ``benchmarks/cpr_oracle.py``).
+        mask, code bits (probabilities, or a GT's 0/1: ``benchmarks/cpr_oracle.py``). SITE's depth is
+        ``raw * z_scale``, or with ``model.cpr_amodal_depth`` ``z_scale * exp(raw - 1) *``
+        :func:`amodal_depth_factor` of the amodal mask.
 
         obj_index, box_center, box_size, K as in :meth:`forward`. Returns float32 ``r6d`` (B,6)
         allocentric, ``site`` (B,3), ``R_allo`` and ``R`` (B,3,3) (egocentric), ``t_mm`` (B,3).
         """
-        r6d, site_raw = self.cpr(self._cpr_maps(maps, obj_index), obj_index)
+        moments = mask_moments(maps[:, :2]) if self.cfg.cpr_mask_moments else None
+        r6d, site_raw = self.cpr(self._cpr_maps(maps, obj_index), obj_index, moments)
         r6d = r6d.float()
         site_raw = site_raw.float()
-        site = torch.cat([site_raw[:, :2], site_raw[:, 2:] * self.z_scale], dim=1)
+        z = site_raw[:, 2:] * self.z_scale
+        if self.cfg.cpr_amodal_depth:  # raw 1 at init, as the linear form's bias
+            z = self.z_scale * amodal_depth_factor(maps[:, 1:2]) * torch.exp(site_raw[:, 2:] - 1.0)
+        site = torch.cat([site_raw[:, :2], z], dim=1)
         with torch.autocast(device_type=maps.device.type, enabled=False):
             K32, c32, s32 = K.float(), box_center.float(), box_size.float()
             t_mm = site_decode(site, K32, c32, s32)
