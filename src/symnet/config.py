@@ -62,11 +62,13 @@ class ModelConfig(_Section):
     # SITE's depth (the metric side of the crop box) from the share a of the crop the amodal mask covers:
     # depth = z_scale * exp(raw - 1) * sqrt(0.45 / a) (:func:`symnet.model.net.amodal_depth_factor`), so CPR
     # learns the view's metric silhouette area (a log) instead of measuring the mask's size to a pixel
-    # through its convolutions. Not in the paper.
+    # through its convolutions. Not in the paper. Issue-9 runs AMD (cpu_small, 3,600 steps, three seeds, GT and
+    # jittered boxes): depth -0.023 d on average (4 of 6 columns), ADD(-S) +0.004: not a winner, off
     cpr_amodal_depth: bool = False
     # CPR's FC layers also read the visible and amodal masks' log area, centroid and second moments
     # (:func:`symnet.model.net.mask_moments`: 12 sub-pixel numbers the strided convolutions only
-    # approximate). Not in the paper.
+    # approximate). Not in the paper. Issue-9 runs MOM (cpu_small, 3,600 steps, two seeds): depth
+    # -0.003 / -0.027 / +0.052 / +0.037 d, ADD(-S) +0.010 / +0.010 / -0.020 / +0.004: not a winner, off
     cpr_mask_moments: bool = False
     decoder_coords: bool = False  # CoordConv: crop pixel coordinates appended to every decoder fuse input
     channels_last: bool = True
