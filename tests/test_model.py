@@ -542,3 +542,5 @@ def test_cpr_mask_moments_reach_the_pose_and_nothing_else_changes():
     with torch.no_grad():
         ref = plain.pose_from_maps(maps, obj, c, s, K)
     assert all(torch.allclose(cut[k], ref[k], atol=1e-6) for k in ref)
+    with pytest.raises(ValueError, match="global_features of shape"):
+        model.cpr(model._cpr_maps(maps, obj), obj)

@@ -366,6 +366,10 @@ class CPR(nn.Module):
         x = self.convs(maps).flatten(1)
         parts = [x, self.obj_embed(obj_index)]
         if self.n_global:
+            if global_features is None or tuple(global_features.shape) != (x.shape[0], self.n_global):
+                got = None if global_features is None else tuple(global_features.shape)
+                raise ValueError(f"CPR(n_global={self.n_global}) needs global_features of shape "
+                                 f"({x.shape[0]}, {self.n_global}), got {got}")
             parts.append(global_features.to(x.dtype))
         x = torch.cat(parts, dim=1)
         x = self.fc(x)
