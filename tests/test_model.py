@@ -367,15 +367,21 @@ def test_blur_maps_matches_opencv_and_keeps_mass_and_constants():
         blur_maps(maps, -0.5)
 
 
-def test_cpr_gate_codes_is_cpr_on_the_codes_times_the_amodal_mask():
+def _option_and_plain(option: str, inputs_seed: int, maps_seed: int):
+    """A model with the weightless CPR ``option`` on, its plain twin with the same weights, four
+    samples' inputs (objects 0/1) and random CPR input maps (B, 2 + d, So, So)."""
     torch.manual_seed(0)
-    gated = SymNet(ModelConfig(**{**TINY, "cpr_gate_codes": True}), [3, 5]).eval()
+    with_option = SymNet(ModelConfig(**{**TINY, option: True}), [3, 5]).eval()
     plain = SymNet(ModelConfig(**TINY), [3, 5]).eval()
-    plain.load_state_dict(gated.state_dict())  # the gate has no weights
-    img, obj, c, s, K = _inputs(4, 64, seed=4)
-    obj = obj % 2
-    g = torch.Generator().manual_seed(1)
+    plain.load_state_dict(with_option.state_dict())  # the option has no weights
+    img, obj, c, s, K = _inputs(4, 64, seed=inputs_seed)
+    g = torch.Generator().manual_seed(maps_seed)
     maps = torch.rand(4, 2 + TINY["bits"], TINY["output_size"], TINY["output_size"], generator=g)
+    return with_option, plain, (obj % 2, c, s, K), maps
+
+
+def test_cpr_gate_codes_is_cpr_on_the_codes_times_the_amodal_mask():
+    gated, plain, (obj, c, s, K), maps = _option_and_plain("cpr_gate_codes", inputs_seed=4, maps_seed=1)
     masked = torch.cat([maps[:, :2], maps[:, 2:] * maps[:, 1:2]], dim=1)
     with torch.no_grad():
         a = gated.pose_from_maps(maps, obj, c, s, K)
@@ -473,14 +479,7 @@ def test_amodal_depth_factor_gives_the_box_side_from_the_silhouette_area(radius_
 def test_cpr_amodal_depth_scales_the_raw_depth_by_the_amodal_area():
     from symnet.model.net import amodal_depth_factor
 
-    torch.manual_seed(0)
-    scaled = SymNet(ModelConfig(**{**TINY, "cpr_amodal_depth": True}), [3, 5]).eval()
-    plain = SymNet(ModelConfig(**TINY), [3, 5]).eval()
-    plain.load_state_dict(scaled.state_dict())  # the option has no weights
-    img, obj, c, s, K = _inputs(4, 64, seed=2)
-    obj = obj % 2
-    g = torch.Generator().manual_seed(3)
-    maps = torch.rand(4, 2 + TINY["bits"], TINY["output_size"], TINY["output_size"], generator=g)
+    scaled, plain, (obj, c, s, K), maps = _option_and_plain("cpr_amodal_depth", inputs_seed=2, maps_seed=3)
     maps[:, 1] *= torch.tensor([0.2, 0.5, 0.8, 1.0])[:, None, None]  # amodal masks of other areas
     with torch.no_grad():
         a, b = scaled.pose_from_maps(maps, obj, c, s, K), plain.pose_from_maps(maps, obj, c, s, K)
