@@ -12,7 +12,7 @@ from _synth_crops import SYM_R, BoxObject
 from symnet.bop import symmetry_transformations
 from symnet.config import LossConfig
 from symnet.geometry import matrix_to_rot6d, random_rotation
-from symnet.model.losses import SymNetLoss, bit_weights, build_loss, deep_code_loss
+from symnet.model.losses import SymNetLoss, bit_weights, build_loss, code_cell_index, deep_code_loss
 
 
 class _Cylinder:
@@ -115,6 +115,45 @@ def test_code_loss_counts_only_pixels_in_the_chosen_mask():
     assert loss(out, batch)["code"] == pytest.approx(0.5, abs=1e-6)
     bce = _loss(LossConfig(pm_points=256, code_loss="bce"))(out, batch)["code"]
     assert bce == pytest.approx(math.log(2), abs=1e-5)
+
+
+def test_code_cell_index_is_the_code_the_inference_decodes():
+    from symnet.infer import decode_code_bits
+
+    g = torch.Generator().manual_seed(5)
+    bits = (torch.rand(3, 6, 4, 5, generator=g) > 0.5).float()
+    assert torch.equal(code_cell_index(bits), torch.as_tensor(decode_code_bits(bits)))
+
+
+def test_cell_cross_entropy_is_the_masked_mean_of_minus_log_p_of_the_gt_cell_over_d():
+    R = torch.eye(3)[None].repeat(2, 1, 1)
+    out, batch = _batch_out(R, R)
+    d = batch["code_bits"].shape[1]
+    loss = _loss(LossConfig(pm_points=256, code_loss="ce"))
+    g = torch.Generator().manual_seed(2)
+    cells = torch.randn(2, 2 ** d, 8, 8, generator=g)
+    out["code_cell_logits"] = cells
+    logp = cells.log_softmax(dim=1)
+    idx = code_cell_index(batch["code_bits"])
+    m = batch["mask_amodal"]
+    want = -(logp.gather(1, idx[:, None])[:, 0] * m).sum() / (m.sum() * d)
+    assert loss(out, batch)["code"] == pytest.approx(want.item(), rel=1e-5)
+    # uniform cells: log(2^d) / d = log 2, BCE's value at chance
+    out["code_cell_logits"] = torch.zeros_like(cells)
+    assert loss(out, batch)["code"] == pytest.approx(math.log(2), abs=1e-6)
+    # the GT cell far ahead: ~0
+    out["code_cell_logits"] = _one_hot(idx, 2 ** d) * 40.0
+    assert loss(out, batch)["code"] < 1e-6
+    del out["code_cell_logits"]
+    with pytest.raises(ValueError, match="set model.code_cells=true"):
+        loss(out, batch)
+    with pytest.raises(ValueError, match="bit_weighting"):
+        _loss(LossConfig(pm_points=256, code_loss="ce", bit_weighting=True))
+
+
+def _one_hot(idx: torch.Tensor, n: int) -> torch.Tensor:
+    """(B, H, W) int64 -> (B, n, H, W) float one-hot."""
+    return torch.nn.functional.one_hot(idx, n).permute(0, 3, 1, 2).float()
 
 
 def test_mask_loss_l1_and_bce_values_and_the_bce_optimum_is_calibrated():

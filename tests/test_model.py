@@ -48,6 +48,7 @@ def _inputs(b: int, s: int, seed: int = 0):
     {"dilated": True, "backbone_layers": 4}, {"backbone": "resnet50", "backbone_layers": 2}, {"norm": "group"},
     {"backbone_width": 16}, {"backbone": "resnet50", "backbone_layers": 3, "backbone_width": 8},
     {"cpr_amodal_depth": True, "cpr_mask_moments": True},
+    {"code_cells": True}, {"code_cells": True, "obj_conditioning": "embedding", "deep_heads": True},
 ])
 def test_shapes_and_gradients_of_every_output(kw):
     torch.manual_seed(0)
@@ -543,3 +544,48 @@ def test_cpr_mask_moments_reach_the_pose_and_nothing_else_changes():
     assert all(torch.allclose(cut[k], ref[k], atol=1e-6) for k in ref)
     with pytest.raises(ValueError, match="global_features of shape"):
         model.cpr(model._cpr_maps(maps, obj), obj)
+
+
+@pytest.mark.parametrize("d", [1, 3, 5])
+def test_cell_bit_logits_are_the_marginals_of_the_cell_softmax(d):
+    import itertools
+
+    from symnet.model.net import cell_bit_logits
+
+    g = torch.Generator().manual_seed(d)
+    cells = torch.randn(2, 2 ** d, 3, 4, generator=g, dtype=torch.float64) * 3
+    p = cells.softmax(dim=1)
+    got = torch.sigmoid(cell_bit_logits(cells).double())
+    for k in range(d):
+        ones = [sum(b << (d - 1 - j) for j, b in enumerate(bits))
+                for bits in itertools.product((0, 1), repeat=d) if bits[k]]  # bit 0 the most significant
+        assert torch.allclose(got[:, k], p[:, ones].sum(dim=1), atol=1e-6)
+    # a softmax that factorises over the bits (l_c = sum_k b_k(c) a_k) has the a_k as its marginal logits
+    a = torch.randn(2, d, 3, 4, generator=g, dtype=torch.float64)
+    c = torch.arange(2 ** d)
+    bit_of_cell = ((c[None, :] >> torch.arange(d - 1, -1, -1)[:, None]) & 1).double()  # (d, 2^d)
+    factorised = torch.einsum("bkhw,kc->bchw", a, bit_of_cell)
+    assert torch.allclose(cell_bit_logits(factorised).double(), a, atol=1e-5)
+    with pytest.raises(ValueError, match="2\\^d >= 2 channels, got 12"):
+        cell_bit_logits(torch.zeros(1, 12, 2, 2))
+
+
+def test_code_cells_head_gives_cell_logits_and_their_marginals_as_code_logits():
+    from symnet.model.net import cell_bit_logits
+
+    torch.manual_seed(0)
+    cfg = ModelConfig(**{**TINY, "code_cells": True})
+    model = SymNet(cfg, [1, 5, 7]).eval()
+    img, obj, c, s, K = _inputs(3, cfg.input_size)
+    with torch.no_grad():
+        out = model(img, obj, c, s, K)
+        dense = model.dense(img, obj)
+    cells = out["code_cell_logits"]
+    assert tuple(cells.shape) == (3, 2 ** BITS, cfg.output_size, cfg.output_size)
+    assert torch.allclose(out["code_logits"], cell_bit_logits(cells), atol=1e-6)
+    assert torch.allclose(dense[:, 2:], out["code_logits"], atol=1e-6)
+    assert torch.allclose(dense[:, :1], out["mask_visib_logits"], atol=1e-6)
+    # the plain head has no cell logits
+    assert "code_cell_logits" not in SymNet(ModelConfig(**TINY), [1, 5, 7])(img, obj, c, s, K)
+    with pytest.raises(ValueError, match="model.code_cells needs 1 <= model.bits <= 8"):
+        SymNet(ModelConfig(**{**TINY, "code_cells": True, "bits": 9}), [1])

@@ -76,6 +76,11 @@ class ModelConfig(_Section):
     xyz_head: bool = False  # 3 more output channels per object: the code-cell centre of each pixel (loss.xyz_weight)
     deep_heads: bool = False  # code-bit heads on the decoder's stride >= 8 maps: deep supervision (loss.deep_weight)
     cpr_detach_maps: bool = False  # CPR reads the maps without passing its gradient back into the dense heads
+    # the code head predicts each pixel's code cell (2^d logits, a softmax over the cells of the first d bits)
+    # instead of d independent bits; the bit logits the rest of the pipeline reads are the softmax's marginals
+    # (:func:`symnet.model.net.cell_bit_logits`). EPOS / SurfEmb classify surface fragments this way: a cell is
+    # one compact patch, where bit k alone is a union of 2^(k-1) patches. Train with loss.code_loss='ce'. d <= 8
+    code_cells: bool = False
 
 
 @dataclass
@@ -124,7 +129,7 @@ class LossConfig(_Section):
     # +0.07, ADD(-S) -0.05 / -0.08 (BENCHMARKS.md)
     mask_loss: Literal["l1", "bce"] = "l1"
     code_weight: float = 1.0
-    code_loss: Literal["l1", "bce"] = "l1"  # l1: the paper
+    code_loss: Literal["l1", "bce", "ce"] = "l1"  # l1: the paper; ce: cross-entropy over the cells (model.code_cells)
     code_mask: Literal["amodal", "visible", "predicted"] = "amodal"
     bit_weighting: bool = False  # ZebraPose hierarchical per-bit weighting
     bit_weight_sigma: float = 3.0  # sigma of the weights exp(sigma * min(H, 0.5 - H)); ZebraPose's code uses 3

@@ -15,6 +15,9 @@ the four terms without weights):
   (``bit_weighting``): ``lambda_i = exp(sigma * min(H_i, 0.5 - H_i))`` with ``H_i`` the batch
   error rate of bit i, normalised to mean 1 (no gradient; ZebraPose's code uses sigma 3 and smooths
   ``H_i`` over batches with an EMA of 0.95, here each batch's own ``H_i``). Weight ``code_weight``.
+  Or, with ``model.code_cells``, the cross-entropy of the softmax over the 2^d code cells against the
+  GT cell (``code_loss='ce'``, not in the paper), divided by d: by the chain rule
+  ``-log P(b_1..b_d) = sum_k -log P(b_k | b_<k)``, so it is a mean over the bits as BCE's is.
 - ``L_params``: L1 on R6d (allocentric) and on t_SITE (GDR-Net / CDPN). The rotation target is
   the symmetric equivalent of the GT closest to the prediction (GDR-Net): ``R_allo_gt @ S_k``
   over the object's discrete symmetries and its continuous ones discretised at
@@ -76,6 +79,14 @@ def _pad_stack(tensors: list[torch.Tensor]) -> torch.Tensor:
     return torch.stack(out)
 
 
+def code_cell_index(code_bits: torch.Tensor) -> torch.Tensor:
+    """(B, H, W) int64 cell index ``sum_k b_k 2^(d-1-k)`` of code bits (B, d, H, W) in {0, 1} (bit 0
+    the most significant, as in :mod:`symnet.encoding`)."""
+    d = code_bits.shape[1]
+    weights = 2 ** torch.arange(d - 1, -1, -1, device=code_bits.device)
+    return (code_bits.round().long() * weights.view(1, d, 1, 1)).sum(dim=1)
+
+
 def bit_weights(code_prob: torch.Tensor, code_bits: torch.Tensor, mask: torch.Tensor,
                 sigma: float = 3.0) -> torch.Tensor:
     """ZebraPose hierarchical weights (d,): ``exp(sigma * min(H_i, 0.5 - H_i))`` normalised to mean 1.
@@ -126,6 +137,9 @@ class SymNetLoss(nn.Module):
             raise ValueError("SymNetLoss: sym_R, points and extents need one entry per object")
         if sym_t is None:
             sym_t = [torch.zeros(r.shape[0], 3) for r in sym_R]
+        if cfg.code_loss == "ce" and cfg.bit_weighting:
+            raise ValueError("loss.bit_weighting weighs bits, and loss.code_loss='ce' has one term over the "
+                             "cells: use code_loss 'bce' or 'l1' with bit_weighting, or bit_weighting false")
         self.cfg = cfg
         self.z_scale = float(z_scale)
         ext = torch.as_tensor(extents, dtype=torch.float32).clamp_min(1e-6)
@@ -177,14 +191,20 @@ class SymNetLoss(nn.Module):
         bits = batch["code_bits"].float()
         p_code = torch.sigmoid(logits)
         m = {"amodal": amo, "visible": vis, "predicted": (p_vis.detach() > 0.5).float()}[c.code_mask]
-        if c.code_loss == "l1":
-            per_px = (p_code - bits).abs()
+        if c.code_loss == "ce":
+            if "code_cell_logits" not in out:
+                raise ValueError("loss.code_loss='ce' needs the code head's cell logits: set model.code_cells=true")
+            ce = nn.functional.cross_entropy(out["code_cell_logits"].float(), code_cell_index(bits), reduction="none")
+            l_code = (ce[:, None] * m).sum() / (m.sum().clamp_min(1.0) * bits.shape[1])
         else:
-            per_px = nn.functional.binary_cross_entropy_with_logits(logits, bits, reduction="none")
-        per_bit = (per_px * m).sum(dim=(0, 2, 3)) / m.sum().clamp_min(1.0)  # (d,)
-        if c.bit_weighting:
-            per_bit = per_bit * bit_weights(p_code, bits, m, c.bit_weight_sigma)
-        l_code = per_bit.mean()
+            if c.code_loss == "l1":
+                per_px = (p_code - bits).abs()
+            else:
+                per_px = nn.functional.binary_cross_entropy_with_logits(logits, bits, reduction="none")
+            per_bit = (per_px * m).sum(dim=(0, 2, 3)) / m.sum().clamp_min(1.0)  # (d,)
+            if c.bit_weighting:
+                per_bit = per_bit * bit_weights(p_code, bits, m, c.bit_weight_sigma)
+            l_code = per_bit.mean()
 
         R_allo_gt = batch["R_allo"].float()
         R_allo_pred = out["R_allo"] if "R_allo" in out else rot6d_to_matrix(out["r6d"])

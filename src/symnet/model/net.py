@@ -4,7 +4,9 @@ Given a zoomed-in RoI (a square DZI crop of side ``box_size`` px centred at ``bo
 the full image, resampled to ``input_size`` px), the network predicts at ``output_size`` px
 
 - the visible and the amodal mask (1 logit channel each),
-- ``d = cfg.bits`` SymCode bit maps (logits; bit order of ``docs/interfaces.md``),
+- ``d = cfg.bits`` SymCode bit maps (logits; bit order of ``docs/interfaces.md``); with
+  ``model.code_cells`` the head predicts a softmax over the 2^d code cells instead and the bit maps
+  are its marginals (:func:`cell_bit_logits`),
 
 and the Correspondence-based Pose Regression module (CPR) regresses the pose directly from
 those maps: R as the 6D representation of the allocentric rotation (Zhou et al.) and t as
@@ -272,6 +274,27 @@ def expected_code_centres(code_prob: torch.Tensor, centres: torch.Tensor) -> tor
     return torch.einsum("bchw,bcx->bxhw", prob, centres)
 
 
+MAX_CODE_CELL_BITS = 8
+"""``model.code_cells``: at most 2^8 = 256 cell logits per pixel."""
+
+
+def cell_bit_logits(cell_logits: torch.Tensor) -> torch.Tensor:
+    """Bit logits (B, d, H, W) float32 of a softmax over the 2^d code cells (B, 2^d, H, W): bit k's
+    marginal log-odds ``logsumexp_{c: b_k(c) = 1} l_c - logsumexp_{c: b_k(c) = 0} l_c``, bit 0 the most
+    significant of the cell index c (the bit order of :mod:`symnet.encoding`), so that
+    ``sigmoid(out[:, k])`` is the probability mass of the cells whose bit k is 1."""
+    b, n, h, w = cell_logits.shape
+    d = n.bit_length() - 1
+    if n != 2 ** d or d == 0:
+        raise ValueError(f"cell logits need 2^d >= 2 channels, got {n}")
+    x = cell_logits.float()
+    out = []
+    for k in range(d):  # c = i * 2^(d-k) + b_k * 2^(d-1-k) + j
+        lse = x.reshape(b, 2 ** k, 2, 2 ** (d - 1 - k), h, w).logsumexp(dim=(1, 3))
+        out.append(lse[:, 1] - lse[:, 0])
+    return torch.stack(out, dim=1)
+
+
 AMODAL_AREA_REF = 0.45
 """``model.cpr_amodal_depth``: the share of the crop an unoccluded object's amodal mask typically covers
 (a box ``dzi_pad`` = 1.2 times its side, filled ~65%); the raw depth 1 then means this share."""
@@ -397,7 +420,11 @@ class SymNet(nn.Module):
         self.obj_ids = [int(i) for i in obj_ids]
         self.n_objects = len(self.obj_ids)
         self.bits = cfg.bits
-        self.out_per_obj = 2 + cfg.bits + (3 if cfg.xyz_head else 0)
+        if cfg.code_cells and not 1 <= cfg.bits <= MAX_CODE_CELL_BITS:
+            raise ValueError(f"model.code_cells needs 1 <= model.bits <= {MAX_CODE_CELL_BITS} "
+                             f"(2^bits cell logits per pixel), got bits={cfg.bits}")
+        self.n_code_out = 2 ** cfg.bits if cfg.code_cells else cfg.bits
+        self.out_per_obj = 2 + self.n_code_out + (3 if cfg.xyz_head else 0)
         self.register_buffer("mean", torch.tensor(IMAGENET_MEAN).view(1, 3, 1, 1), persistent=False)
         self.register_buffer("std", torch.tensor(IMAGENET_STD).view(1, 3, 1, 1), persistent=False)
         self.encoder = Encoder(cfg)
@@ -429,14 +456,23 @@ class SymNet(nn.Module):
 
     # -- pieces, usable alone (the benchmarks time them) --------------------------------
     def dense(self, image: torch.Tensor, obj_index: torch.Tensor) -> torch.Tensor:
-        """Encoder + decoder + head: (B, 2 + d, So, So) logits of each sample's object."""
+        """Encoder + decoder + head: (B, 2 + d, So, So) logits of each sample's object (with
+        ``model.code_cells`` the code bits' are the cell softmax's marginals)."""
         return self._dense_levels(image, obj_index)[0]
 
-    def _dense_levels(self, image: torch.Tensor, obj_index: torch.Tensor) -> tuple[torch.Tensor, list[torch.Tensor]]:
-        """:meth:`dense`'s logits and the decoder's levels (:meth:`Decoder.levels`)."""
+    def _dense_levels(self, image: torch.Tensor, obj_index: torch.Tensor
+                      ) -> tuple[torch.Tensor, list[torch.Tensor], torch.Tensor | None]:
+        """:meth:`dense`'s logits, the decoder's levels (:meth:`Decoder.levels`) and, with
+        ``model.code_cells``, the (B, 2^d, So, So) float32 cell logits (else None)."""
         x = (image - self.mean) / self.std
         levels = self.decoder.levels(self.encoder(x))
-        return self._head(levels[-1], obj_index), levels
+        raw = self._head(levels[-1], obj_index)
+        if not self.cfg.code_cells:
+            return raw, levels, None
+        n = self.n_code_out
+        cells = raw[:, 2:2 + n].float()
+        dense = torch.cat([raw[:, :2].float(), cell_bit_logits(cells), raw[:, 2 + n:].float()], dim=1)
+        return dense, levels, cells
 
     def deep_code_logits(self, levels: list[torch.Tensor], obj_index: torch.Tensor) -> list[torch.Tensor]:
         """``model.deep_heads``: [(B, d, S/s, S/s) float32 code-bit logits of each sample's object] at
@@ -518,7 +554,8 @@ class SymNet(nn.Module):
         image (B,3,S,S) float RGB in [0,1]; obj_index (B,) int64; box_center (B,2) px and
         box_size (B,) px: the square DZI box in the full image; K (B,3,3) full-image intrinsics.
         Returns ``mask_visib_logits``, ``mask_amodal_logits`` (B,1,So,So), ``code_logits``
-        (B,d,So,So), with ``model.xyz_head`` ``xyz`` (B,3,So,So) (code-cell centres in object
+        (B,d,So,So), with ``model.code_cells`` ``code_cell_logits`` (B,2^d,So,So) (``code_logits`` are
+        their marginals), with ``model.xyz_head`` ``xyz`` (B,3,So,So) (code-cell centres in object
         extents, an auxiliary output), ``r6d`` (B,6) allocentric, ``site`` (B,3) (dx, dy in box sides; z =
         t_z * box_size / f in mm, ``geometry.site_encode``), ``R`` (B,3,3) egocentric, ``t_mm`` (B,3), all float32.
 
@@ -527,7 +564,7 @@ class SymNet(nn.Module):
         """
         if self.cfg.channels_last and image.device.type in ("cpu", "cuda"):
             image = image.contiguous(memory_format=torch.channels_last)
-        dense, levels = self._dense_levels(image, obj_index)
+        dense, levels, cells = self._dense_levels(image, obj_index)
         n_maps = 2 + self.bits  # the xyz maps (model.xyz_head) are an auxiliary target, not CPR input
         maps = torch.sigmoid(dense[:, :n_maps])
         if self.cfg.cpr_detach_maps:  # the pose losses then train CPR only, not the maps it reads
@@ -541,6 +578,8 @@ class SymNet(nn.Module):
                "code_logits": dense[:, 2:n_maps], **pose}
         if self.cfg.xyz_head:
             out["xyz"] = dense[:, n_maps:]
+        if cells is not None:
+            out["code_cell_logits"] = cells
         if self.cfg.deep_heads:
             out["deep_code_logits"] = self.deep_code_logits(levels, obj_index)
         return out
