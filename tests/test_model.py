@@ -49,6 +49,7 @@ def _inputs(b: int, s: int, seed: int = 0):
     {"backbone_width": 16}, {"backbone": "resnet50", "backbone_layers": 3, "backbone_width": 8},
     {"cpr_amodal_depth": True, "cpr_mask_moments": True},
     {"code_cells": True}, {"code_cells": True, "obj_conditioning": "embedding", "deep_heads": True},
+    {"cpr_split_fc": True},
 ])
 def test_shapes_and_gradients_of_every_output(kw):
     torch.manual_seed(0)
@@ -589,3 +590,20 @@ def test_code_cells_head_gives_cell_logits_and_their_marginals_as_code_logits():
     assert "code_cell_logits" not in SymNet(ModelConfig(**TINY), [1, 5, 7])(img, obj, c, s, K)
     with pytest.raises(ValueError, match="model.code_cells needs 1 <= model.bits <= 8"):
         SymNet(ModelConfig(**{**TINY, "code_cells": True, "bits": 9}), [1])
+
+
+def test_cpr_split_fc_gives_the_site_head_its_own_trunk():
+    torch.manual_seed(0)
+    cpr = CPR(7, 32, 3, channels=32, fc=64, split_fc=True)
+    maps, obj = torch.rand(4, 7, 32, 32), torch.tensor([0, 1, 2, 1])
+    r6d, site = cpr(maps, obj)
+    with torch.no_grad():  # the SITE trunk's weights move the translation only ...
+        for p in cpr.fc_site.parameters():
+            p.add_(torch.randn_like(p) * 0.1)
+    r6d2, site2 = cpr(maps, obj)
+    assert torch.equal(r6d, r6d2) and not torch.allclose(site, site2)
+    r6d2.pow(2).sum().backward()  # ... and the rotation's gradient never reaches it
+    assert all(p.grad is None for p in cpr.fc_site.parameters())
+    assert cpr.fc[0].weight.grad.abs().sum() > 0
+    # off: one trunk serves both heads, as the paper's CPR
+    assert CPR(7, 32, 3, channels=32, fc=64).fc_site is None

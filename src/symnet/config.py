@@ -70,6 +70,9 @@ class ModelConfig(_Section):
     # approximate). Not in the paper. Issue-9 runs MOM (cpu_small, 3,600 steps, two seeds): depth
     # -0.003 / -0.027 / +0.052 / +0.037 d, ADD(-S) +0.010 / +0.010 / -0.020 / +0.004: not a winner, off
     cpr_mask_moments: bool = False
+    # CPR's SITE head gets its own two FC layers instead of sharing the rotation's (not in the paper): a
+    # heavier translation loss (issue-9 runs TW3) moved the depth but cost the rotation through the shared trunk
+    cpr_split_fc: bool = False
     decoder_coords: bool = False  # CoordConv: crop pixel coordinates appended to every decoder fuse input
     channels_last: bool = True
     norm: Literal["batch", "group"] = "batch"  # encoder/decoder normalisation; group: GroupNorm (small per-GPU batches)

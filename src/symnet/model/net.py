@@ -352,13 +352,15 @@ class CPR(nn.Module):
     flattened features (plus an object embedding) go through two fully connected layers, then
     two parallel FC heads: ``r6d`` (6, allocentric) and ``site_raw`` (3: dx, dy, z / z_scale).
     ``n_global`` > 0: a vector of that many per-sample numbers joins the FC input too.
+    ``split_fc``: the SITE head has its own two FC layers (not in the paper), so that the rotation
+    and the translation do not compete for one trunk's features.
 
     forward(maps (B, C_in, So, So), obj_index (B,), global_features (B, n_global) or None)
     -> (r6d (B,6), site_raw (B,3)).
     """
 
     def __init__(self, in_channels: int, map_size: int, n_objects: int, channels: int = 128,
-                 fc: int = 256, n_global: int = 0):
+                 fc: int = 256, n_global: int = 0, split_fc: bool = False):
         super().__init__()
         groups = 32 if channels % 32 == 0 else 1
         convs = []
@@ -373,8 +375,9 @@ class CPR(nn.Module):
             side = (side + 1) // 2
         self.obj_embed = nn.Embedding(n_objects, OBJ_EMBED_DIM)
         self.n_global = n_global
-        self.fc = nn.Sequential(nn.Linear(channels * side * side + OBJ_EMBED_DIM + n_global, fc), nn.ReLU(inplace=True),
-                                nn.Linear(fc, fc), nn.ReLU(inplace=True))
+        n_in = channels * side * side + OBJ_EMBED_DIM + n_global
+        self.fc = self._trunk(n_in, fc)
+        self.fc_site = self._trunk(n_in, fc) if split_fc else None
         self.head_r6d = nn.Linear(fc, 6)
         self.head_site = nn.Linear(fc, 3)
         # start at the identity rotation and a typical depth so early poses are sensible
@@ -395,8 +398,13 @@ class CPR(nn.Module):
                                  f"({x.shape[0]}, {self.n_global}), got {got}")
             parts.append(global_features.to(x.dtype))
         x = torch.cat(parts, dim=1)
-        x = self.fc(x)
-        return self.head_r6d(x), self.head_site(x)
+        x_rot = self.fc(x)
+        x_site = x_rot if self.fc_site is None else self.fc_site(x)
+        return self.head_r6d(x_rot), self.head_site(x_site)
+
+    @staticmethod
+    def _trunk(n_in: int, fc: int) -> nn.Sequential:
+        return nn.Sequential(nn.Linear(n_in, fc), nn.ReLU(inplace=True), nn.Linear(fc, fc), nn.ReLU(inplace=True))
 
 
 # --------------------------------------------------------------------------------------
@@ -451,7 +459,7 @@ class SymNet(nn.Module):
             # each object's 2^d code-cell centres (:meth:`set_code_centres`); saved in checkpoints
             self.register_buffer("code_centres", torch.zeros(self.n_objects, 2 ** cfg.bits, 3))
         self.cpr = CPR(cpr_in, cfg.output_size, self.n_objects, cfg.cpr_channels, cfg.cpr_fc,
-                       n_global=2 * MASK_MOMENTS if cfg.cpr_mask_moments else 0)
+                       n_global=2 * MASK_MOMENTS if cfg.cpr_mask_moments else 0, split_fc=cfg.cpr_split_fc)
         self.z_scale = SITE_Z_UNIT_MM
 
     # -- pieces, usable alone (the benchmarks time them) --------------------------------
