@@ -82,7 +82,9 @@ class ModelConfig(_Section):
     # the code head predicts each pixel's code cell (2^d logits, a softmax over the cells of the first d bits)
     # instead of d independent bits; the bit logits the rest of the pipeline reads are the softmax's marginals
     # (:func:`symnet.model.net.cell_bit_logits`). EPOS / SurfEmb classify surface fragments this way: a cell is
-    # one compact patch, where bit k alone is a union of 2^(k-1) patches. Train with loss.code_loss='ce'. d <= 8
+    # one compact patch, where bit k alone is a union of 2^(k-1) patches. Train with loss.code_loss='ce'. d <= 8.
+    # Issue-9 runs CC (cpu_small, 3,600 steps, two seeds): bits 1-2 +0.022 / +0.018 and -0.001 / +0.001, bit 3
+    # -0.009 / -0.017, ADD(-S) -0.031 / +0.015 / +0.005 / -0.030, ~25% slower a step: not a winner, off
     code_cells: bool = False
 
 
