@@ -72,6 +72,7 @@ class ModelConfig(_Section):
     cpr_mask_moments: bool = False
     # CPR's SITE head gets its own two FC layers instead of sharing the rotation's (not in the paper): a
     # heavier translation loss (issue-9 runs TW3) moved the depth but cost the rotation through the shared trunk
+    # (issue-9 runs SPL, SPLTW3: with loss.trans_weight 3 ADD(-S) +0.032 on all six columns; cpu_small's default)
     cpr_split_fc: bool = False
     decoder_coords: bool = False  # CoordConv: crop pixel coordinates appended to every decoder fuse input
     channels_last: bool = True

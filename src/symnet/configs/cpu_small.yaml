@@ -50,6 +50,13 @@ model:
   # -6.2 / +0.4 and -7.5 / -12.4 / -2.6 deg, ADD(-S) -0.052 / -0.005 and +0.013 / +0.025 / +0.029.
   # tless_pbr keeps the paper's input (not measured at GPU budgets).
   cpr_xyz: true
+  # CPR's SITE head on its own two FC layers, with loss.trans_weight 3 below (not in the paper): CPR underfits
+  # the depth at this budget, and a heavier SITE loss on the paper's shared trunk cost the rotation (TW3).
+  # Issue-9 runs SPLTW3 (3,600 steps, three seeds, fresh sets 4242 / 777, GT and jittered boxes): ADD(-S)
+  # +0.035 / +0.081 / +0.014 / +0.019 / +0.020 / +0.025, depth -0.037 to -0.075 d on all six, rotation
+  # +0.6 deg on average; at the seed-0 demo's 4,693 steps (equal steps): CPR AR +0.031 on fresh 4242, +0.011
+  # on the demo split. The split alone (SPL) is not a winner. tless_pbr keeps the paper's CPR.
+  cpr_split_fc: true
 data:
   scheme: symcode
   split: train_pbr
@@ -81,7 +88,7 @@ loss:
   code_mask: amodal
   deep_weight: 1.0        # DS3 (weight 3): bit 1 -0.031 on seed 0 but -0.003 on seed 1, the IoU -0.006 on both
   rot_weight: 1.0
-  trans_weight: 1.0
+  trans_weight: 3.0       # with model.cpr_split_fc (runs SPLTW3); alone (TW3) the rotation paid for the depth
   pm_weight: 1.0
   pm_points: 256
   sym_disc_step: 0.1
