@@ -16,6 +16,10 @@ def _allowed_examples(key: str) -> list[str]:
     return [("cuda:1" if v == "cuda:N" else v) for v in C.CHOICES[key]]
 
 
+# values valid only with other options (validate_config's cross-checks)
+_COMPANIONS = {("loss.code_loss", "ce"): ["model.code_cells=true", "model.bits=4"]}
+
+
 def _field_hints() -> dict[str, object]:
     return {f"{sec}.{name}": hint for sec, cls in typing.get_type_hints(C.Config).items()
             for name, hint in typing.get_type_hints(cls).items()}
@@ -86,7 +90,8 @@ def test_enumerated_option_accepts_its_values_and_rejects_others(key, tmp_path):
     default = getattr(getattr(C.Config(), sec), name)
     assert default in C.CHOICES[key]
     for v in _allowed_examples(key):
-        assert getattr(getattr(C.load_config(None, [f"{key}={v}"]), sec), name) == v
+        overrides = [f"{key}={v}", *_COMPANIONS.get((key, v), [])]
+        assert getattr(getattr(C.load_config(None, overrides), sec), name) == v
     allowed = re.escape(", ".join(C.CHOICES[key]))
     # from overrides
     with pytest.raises(ValueError, match=rf"overrides: {re.escape(key)}='bogus'.*allowed: {allowed}$"):
@@ -141,6 +146,17 @@ def test_deep_supervision_needs_both_its_heads_and_its_weight():
         C.load_config(None, ["loss.deep_weight=1"])
     with pytest.raises(ValueError, match=r"model.deep_heads=true needs loss.deep_weight > 0 \(got 0.0\)"):
         C.load_config(None, ["model.deep_heads=true"])
+
+
+def test_cell_cross_entropy_needs_the_cell_head_and_no_bit_weighting():
+    cfg = C.load_config(None, ["model.code_cells=true", "model.bits=4", "loss.code_loss=ce"])
+    assert cfg.model.code_cells and cfg.loss.code_loss == "ce"
+    with pytest.raises(ValueError, match=r"overrides: loss.code_loss = 'ce' needs model.code_cells=true"):
+        C.load_config(None, ["loss.code_loss=ce"])
+    with pytest.raises(ValueError, match=r"loss.bit_weighting weighs bits"):
+        C.load_config(None, ["model.code_cells=true", "model.bits=4", "loss.code_loss=ce", "loss.bit_weighting=true"])
+    with pytest.raises(ValueError, match=r"model.code_cells needs model.bits <= 8 .*got 16"):
+        C.load_config(None, ["model.code_cells=true"])
 
 
 def test_a_key_given_twice_in_a_config_file_is_an_error(tmp_path):

@@ -361,6 +361,13 @@ def validate_config(cfg: Config, source: str = "config") -> None:
     if cfg.loss.deep_weight > 0 and not m.deep_heads:
         raise ValueError(f"{source}: loss.deep_weight = {cfg.loss.deep_weight} needs model.deep_heads=true "
                          f"(the coarse code maps it supervises)")
+    if cfg.loss.code_loss == "ce" and not m.code_cells:
+        raise ValueError(f"{source}: loss.code_loss = 'ce' needs model.code_cells=true (the cell logits it supervises)")
+    if cfg.loss.code_loss == "ce" and cfg.loss.bit_weighting:
+        raise ValueError(f"{source}: loss.bit_weighting weighs bits, and loss.code_loss = 'ce' has one term over "
+                         f"the cells: use code_loss 'bce' or 'l1' with it, or bit_weighting false")
+    if m.code_cells and m.bits > 8:
+        raise ValueError(f"{source}: model.code_cells needs model.bits <= 8 (2^bits cell logits per pixel), got {m.bits}")
     if m.deep_heads and not cfg.loss.deep_weight > 0:
         raise ValueError(f"{source}: model.deep_heads=true needs loss.deep_weight > 0 (got "
                          f"{cfg.loss.deep_weight}); without it the heads are never trained")
