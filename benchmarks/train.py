@@ -34,6 +34,7 @@ from symnet.config import config_from_dict, load_config  # noqa: E402
 from symnet.geometry import site_encode  # noqa: E402
 from symnet.model import build_model  # noqa: E402
 from symnet.model.losses import SymNetLoss  # noqa: E402
+from symnet.train import _optimizer  # noqa: E402
 
 PAPER = {"model": {"backbone": "resnet34", "backbone_layers": 4, "input_size": 256, "output_size": 128,
                    "bits": 16, "decoder_channels": 128}}
@@ -99,7 +100,7 @@ def bench_steps(name: str, b: int, steps: int, device: torch.device, precision: 
     model = build_model(cfg.model, list(range(1, n_obj + 1))).to(device).train()
     sym, pts, ext = _loss_tables(cfg, n_obj)
     loss_fn = SymNetLoss(cfg.loss, sym, pts, ext, model.z_scale).to(device)
-    opt = torch.optim.AdamW(model.parameters(), lr=1e-4)
+    opt = _optimizer(cfg, model.parameters())  # the training loop's optimiser (fused where torch has it)
     batch = _batch(cfg, b, n_obj, device)
     amp = {"bf16": torch.bfloat16, "fp16": torch.float16}.get(precision)
     targets = torch.cat([batch["mask_visib"][:, None], batch["mask_amodal"][:, None], batch["code_bits"]], 1)

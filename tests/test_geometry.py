@@ -41,6 +41,21 @@ def test_allo_ego_round_trip_and_centre_case(rng):
     assert torch.allclose(g.allo_to_ego(R[:1], t0), R[:1], atol=1e-9)
 
 
+def test_numpy_allo_ego_equal_torch_including_the_axis_cases(rng):
+    """The data path's numpy twins agree with the torch functions to float64 rounding: random
+    translations (batched and single), on and near the optical axis, behind the camera, and t_z = 0."""
+    n = 300
+    R = g.random_rotation(rng, n)
+    t = np.c_[rng.uniform(-400, 400, (n, 2)), rng.uniform(-1500, 1500, n)]
+    t[:5] = [[0, 0, 700], [1e-9, -1e-9, 700], [0, 0, -700], [3, 4, 0], [1e-7, 0, -5]]
+    Rt, tt = torch.as_tensor(R), torch.as_tensor(t)
+    assert np.allclose(g.ego_to_allo_np(R, t), g.ego_to_allo(Rt, tt).numpy(), rtol=0, atol=1e-12)
+    assert np.allclose(g.allo_to_ego_np(R, t), g.allo_to_ego(Rt, tt).numpy(), rtol=0, atol=1e-12)
+    one = g.ego_to_allo_np(R[7], t[7])
+    assert one.shape == (3, 3) and np.allclose(one, g.ego_to_allo(Rt[7], tt[7]).numpy(), rtol=0, atol=1e-12)
+    assert np.allclose(g.allo_to_ego_np(g.ego_to_allo_np(R, t), t), R, rtol=0, atol=1e-12)
+
+
 def test_allocentric_rotation_is_appearance_invariant(rng):
     """Two objects with the same allocentric rotation look the same from their rays: the
     ray rotation maps the camera z axis onto the object centre direction."""

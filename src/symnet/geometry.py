@@ -107,14 +107,30 @@ def ego_to_allo(R_ego: torch.Tensor, t: torch.Tensor) -> torch.Tensor:
     return _ray_rotation_torch(t).transpose(-1, -2) @ R_ego
 
 
+def _ray_rotation_np(t: np.ndarray, eps: float = 1e-8) -> np.ndarray:
+    """:func:`_ray_rotation_torch` in numpy, float64 (..., 3) -> (..., 3, 3): Rodrigues' formula
+    ``I + [a]x + (1 - cos) / |a|^2 [a]x^2`` with ``a = z x ray``, ``cos = z . ray``. The data path calls
+    it once per sample, where torch's per-op overhead on 3-vectors cost ~0.3 ms (a third of a sample)."""
+    t = np.asarray(t, np.float64)
+    ray = t / np.maximum(np.linalg.norm(t, axis=-1, keepdims=True), eps)
+    zero = np.zeros(ray.shape[:-1])
+    ax, ay = -ray[..., 1], ray[..., 0]  # z x ray = (-ray_y, ray_x, 0)
+    skew = np.stack([np.stack([zero, zero, ay], -1), np.stack([zero, zero, -ax], -1),
+                     np.stack([-ay, ax, zero], -1)], -2)
+    sin2 = ax * ax + ay * ay
+    k = np.where(sin2 > eps * eps, (1.0 - ray[..., 2]) / np.maximum(sin2, eps * eps), 0.0)
+    on = (sin2 > eps * eps)[..., None, None]
+    return np.eye(3) + np.where(on, skew + k[..., None, None] * (skew @ skew), 0.0)
+
+
 def allo_to_ego_np(R_allo: np.ndarray, t: np.ndarray) -> np.ndarray:
-    return allo_to_ego(torch.as_tensor(R_allo, dtype=torch.float64),
-                       torch.as_tensor(t, dtype=torch.float64)).numpy()
+    """:func:`allo_to_ego` in numpy, float64."""
+    return _ray_rotation_np(t) @ np.asarray(R_allo, np.float64)
 
 
 def ego_to_allo_np(R_ego: np.ndarray, t: np.ndarray) -> np.ndarray:
-    return ego_to_allo(torch.as_tensor(R_ego, dtype=torch.float64),
-                       torch.as_tensor(t, dtype=torch.float64)).numpy()
+    """:func:`ego_to_allo` in numpy, float64."""
+    return np.swapaxes(_ray_rotation_np(t), -1, -2) @ np.asarray(R_ego, np.float64)
 
 
 # --------------------------------------------------------------------------------------

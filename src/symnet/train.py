@@ -171,7 +171,8 @@ class SeededSamples(torch.utils.data.Dataset):
         s = int(np.random.SeedSequence([self.seed, k]).generate_state(1)[0])
         random.seed(s)
         np.random.seed(s)
-        torch.manual_seed(s)
+        # the CPU generator only: torch.manual_seed also queues the CUDA / MPS / XPU seeds, 75 us a sample here
+        torch.default_generator.manual_seed(s)
         return self.dataset[k if self.absolute else k % len(self.dataset)]
 
 
@@ -264,7 +265,14 @@ def _optimizer(cfg: Config, params) -> torch.optim.Optimizer:
     if o.optimizer == "sgd":
         return torch.optim.SGD(params, lr=o.lr, momentum=0.9, weight_decay=o.weight_decay)
     cls = {"adamw": torch.optim.AdamW, "adam": torch.optim.Adam}[o.optimizer]
-    return cls(params, lr=o.lr, weight_decay=o.weight_decay)
+    params = list(params)
+    try:
+        # the fused kernel: the same update in one pass, 2.4 ms against 8 ms a step for cpu_small on 2 cores
+        # (BENCHMARKS "Training"); a torch without it for the parameters' device (CPU before 2.4) raises
+        # RuntimeError and gets the default loop
+        return cls(params, lr=o.lr, weight_decay=o.weight_decay, fused=True)
+    except RuntimeError:
+        return cls(params, lr=o.lr, weight_decay=o.weight_decay)
 
 
 def _to_device(batch: dict, device: torch.device) -> dict:

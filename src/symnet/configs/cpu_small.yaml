@@ -109,7 +109,9 @@ optim:
   grad_clip: 10.0
 train:
   batch_size: 16         # twice the steps in the same time; P1 vs P0 (same samples): bits 1-3 0.44/0.37/0.40 vs 0.47/0.39/0.42
-  max_steps: 6000        # a cap: with max_minutes (the demo) the cosine spans the steps that fit (schedule_span)
+  # a cap: with max_minutes (the demo) the cosine spans the steps that fit (schedule_span). 12000 since the data
+  # path and fused Adam gave 1.3-1.4x the steps a second (BENCHMARKS "Training"): the demo could exceed 6000
+  max_steps: 12000
   schedule_span: minutes # issue-9 runs S0/S1: an annealed cosine vs one stopped at 38%: IoU +0.02, ADD(-S) 2x
   log_every: 20
   ckpt_every: 500
