@@ -32,6 +32,10 @@ class _Section:
         check_section(self, type(self).__name__)
 
 
+MAX_CODE_CELL_BITS = 8
+"""``model.code_cells``: at most 2^8 = 256 cell logits per pixel (checked here and by the model)."""
+
+
 @dataclass
 class ModelConfig(_Section):
     backbone: Literal["resnet18", "resnet34", "resnet50"] = "resnet34"
@@ -366,8 +370,9 @@ def validate_config(cfg: Config, source: str = "config") -> None:
     if cfg.loss.code_loss == "ce" and cfg.loss.bit_weighting:
         raise ValueError(f"{source}: loss.bit_weighting weighs bits, and loss.code_loss = 'ce' has one term over "
                          f"the cells: use code_loss 'bce' or 'l1' with it, or bit_weighting false")
-    if m.code_cells and m.bits > 8:
-        raise ValueError(f"{source}: model.code_cells needs model.bits <= 8 (2^bits cell logits per pixel), got {m.bits}")
+    if m.code_cells and m.bits > MAX_CODE_CELL_BITS:
+        raise ValueError(f"{source}: model.code_cells needs model.bits <= {MAX_CODE_CELL_BITS} (2^bits cell logits per pixel), "
+                         f"got {m.bits}")
     if m.deep_heads and not cfg.loss.deep_weight > 0:
         raise ValueError(f"{source}: model.deep_heads=true needs loss.deep_weight > 0 (got "
                          f"{cfg.loss.deep_weight}); without it the heads are never trained")

@@ -39,7 +39,7 @@ import torch.nn.functional as F
 import torchvision
 from torch import nn
 
-from symnet.config import ModelConfig
+from symnet.config import MAX_CODE_CELL_BITS, ModelConfig
 from symnet.geometry import allo_to_ego, rot6d_to_matrix, site_decode
 
 IMAGENET_MEAN = (0.485, 0.456, 0.406)
@@ -272,10 +272,6 @@ def expected_code_centres(code_prob: torch.Tensor, centres: torch.Tensor) -> tor
         p = code_prob[:, k:k + 1]
         prob = torch.stack([prob * (1 - p), prob * p], dim=2).flatten(1, 2)
     return torch.einsum("bchw,bcx->bxhw", prob, centres)
-
-
-MAX_CODE_CELL_BITS = 8
-"""``model.code_cells``: at most 2^8 = 256 cell logits per pixel."""
 
 
 def cell_bit_logits(cell_logits: torch.Tensor) -> torch.Tensor:
