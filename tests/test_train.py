@@ -540,6 +540,20 @@ def test_schedule_span_minutes_refits_the_horizon_when_the_steps_speed_up(monkey
     assert total == horizons[-1] and 0.85 * 600 < clock <= 600  # ended on its schedule, within the budget
 
 
+def test_schedule_span_minutes_refits_once_per_fraction(monkeypatch):
+    """A refit that moves the horizon up moves the 10% mark past the step it fired at; the mark
+    must not fire again on the next few dozen steps (the demo of 2026-12-21 refitted at steps 739
+    and 788 and kept the noisy 49-step estimate). The first fit, then one per fraction."""
+    from symnet.train import ScheduleToBudgetHook
+
+    fits = []
+    fit_once = ScheduleToBudgetHook._fit
+    monkeypatch.setattr(ScheduleToBudgetHook, "_fit",
+                        lambda self, state, first_fit: (fits.append(state.step), fit_once(self, state, first_fit))[1])
+    _drive_schedule_hook(monkeypatch, lambda step: 1.0 if step < 20 else 0.25, 10.0)
+    assert fits[:2] == [20, 58] and len(fits) == 3  # the warm-up fit (582 steps), 10% of 582, 25% of the refit
+
+
 def test_schedule_span_minutes_refits_down_when_the_steps_slow_down(monkeypatch):
     # 1 s per step, then 2 s from step 30: without a refit the time stops the run at ~60% of its
     # cosine (LR still high); with them the horizon comes down and the run ends on it

@@ -496,7 +496,7 @@ class ScheduleToBudgetHook(Hook):
 
     A few dozen steps time a noisy machine badly (the demo's steps 5-40 took 0.27 s each, its
     whole run 0.22 s, so it ended 2.4 of its 12 minutes early), so the horizon is refitted
-    whenever the run reaches ``refit_fractions`` of the horizon in force, from the mean step time
+    when the run reaches each of ``refit_fractions`` (once each) of the horizon in force, from the mean step time
     since the previous fit (validation included; a machine that slows down is seen sooner than
     in the mean since ``first``), when that moves it by more than ``refit_tolerance``.
     Refits stop at a quarter of the run: there a cosine's factor changes by at most ~6% when its
@@ -513,6 +513,7 @@ class ScheduleToBudgetHook(Hook):
     def before_train(self, state: LoopState) -> None:
         self.t0, self.active = time.monotonic(), state.start == 0
         self.cap, self.next_refit = state.total, 0
+        self.fractions_left = sorted(self.refit_fractions)
 
     def after_step(self, state: LoopState) -> None:
         if not self.active:
@@ -533,7 +534,7 @@ class ScheduleToBudgetHook(Hook):
         horizon = torch.tensor([float(min(self.cap, max(fit_steps, state.step + 1)))], device=state.device)
         if state.dinfo.world > 1:
             dist.all_reduce(horizon, op=dist.ReduceOp.MIN)
-        new_total = int(horizon.item())
+        new_total, old_total = int(horizon.item()), state.total
         if first_fit or abs(new_total - state.total) > self.refit_tolerance * state.total:
             state.total = state.cfg.train.max_steps = new_total
             o = state.cfg.optim
@@ -542,7 +543,10 @@ class ScheduleToBudgetHook(Hook):
             if state.dinfo.main:
                 print(f"train.schedule_span=minutes: {per_step:.3f} s/step over steps {window}; "
                       f"the LR schedule spans {state.total} steps", flush=True)
-        later = [s for s in (int(f * state.total) for f in self.refit_fractions) if s > state.step]
+        # a fraction fires once: a refit that moved the horizon up also moves its own mark past this step,
+        # and firing there again would time a window of a few dozen steps (the demo of 2026-12-21: 739 and 788)
+        self.fractions_left = [f for f in self.fractions_left if int(f * old_total) > state.step]
+        later = [s for s in (int(f * state.total) for f in self.fractions_left) if s > state.step]
         self.next_refit = min(later) if later else 0
 
 
