@@ -74,6 +74,33 @@ def test_tiny_model_overfits_eight_crops_symmetry_aware(tmp_path):
     assert float(rows[-1].split(",")[2]) < float(rows[1].split(",")[2])
 
 
+def test_optimiser_is_fused_where_torch_has_it_and_falls_back_where_not(monkeypatch):
+    """Adam / AdamW get torch's fused kernel; a build whose kernel refuses the device (CPU before torch
+    2.4 raises RuntimeError) gets the default loop with the same settings. Both take one update the same."""
+    from symnet.train import _optimizer
+
+    cfg = replace(tiny_config(10), optim={"optimizer": "adamw", "lr": 0.01, "weight_decay": 0.1})
+    w = [torch.nn.Parameter(torch.linspace(-1, 1, 7)) for _ in range(2)]
+    fused = _optimizer(cfg, iter([w[0]]))  # a generator, as model.parameters() is
+    real = torch.optim.AdamW
+
+    class NoFused(real):
+        def __init__(self, params, fused=None, **kw):
+            if fused:
+                raise RuntimeError("`fused=True` requires all the params to be CUDA, floating point Tensor")
+            super().__init__(params, **kw)
+
+    monkeypatch.setattr(torch.optim, "AdamW", NoFused)
+    loop = _optimizer(cfg, iter([w[1]]))
+    cpu_fused = tuple(int(v) for v in torch.__version__.split(".")[:2]) >= (2, 4)
+    assert bool(fused.defaults.get("fused")) == cpu_fused and not loop.defaults.get("fused")
+    assert loop.defaults["lr"] == fused.defaults["lr"] == 0.01 and loop.defaults["weight_decay"] == 0.1
+    for p, opt in zip(w, (fused, loop)):
+        p.grad = torch.cos(torch.arange(7.0))
+        opt.step()
+    assert torch.allclose(w[0], w[1], atol=1e-6)
+
+
 def test_checkpoint_round_trip_and_metadata(tmp_path):
     res = fit(tiny_data(8), tiny_config(4), tmp_path)
     last = tmp_path / "checkpoints" / "last.pt"
