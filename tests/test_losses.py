@@ -80,6 +80,37 @@ def test_closest_symmetric_target_and_point_matching_agree_with_brute_force(rng)
     assert abs(np.abs(x).max() * 2 - 1.0) < 0.05 and extent == pytest.approx(60.0, abs=5)
 
 
+def _point_matching_reference(loss: SymNetLoss, R_pred, R_gt, obj):
+    """The loss's formula with autograd through every candidate: min over k of the mean distance."""
+    x, S, t = loss.points[obj], loss.sym_R[obj], loss.sym_t[obj]
+    gt_sym = (x.unsqueeze(1) @ S.transpose(-1, -2) + t.unsqueeze(2)) @ R_gt.transpose(1, 2).unsqueeze(1)
+    dist = ((x @ R_pred.transpose(1, 2)).unsqueeze(1) - gt_sym).norm(dim=-1).mean(dim=-1)
+    return dist.min(dim=1).values
+
+
+def test_point_matching_value_and_gradient_equal_autograd_through_every_candidate(rng):
+    """Only the argmin candidate is differentiated; the loss and its gradient must not change.
+    Objects with different K (padded tables), random offsets t_k, random rotations."""
+    loss = _loss(LossConfig(pm_points=128, sym_disc_step=0.2), [BoxObject(), _Cylinder(), BoxObject()])
+    g = torch.Generator().manual_seed(3)
+    loss.sym_t[2] = torch.randn(loss.sym_t.shape[1], 3, generator=g) * 0.1  # offsets in extents
+    n = 12
+    R_gt = torch.as_tensor(random_rotation(rng, n), dtype=torch.float32)
+    r6 = matrix_to_rot6d(torch.as_tensor(random_rotation(rng, n), dtype=torch.float32))
+    obj = torch.as_tensor(rng.integers(0, 3, n))
+    from symnet.geometry import rot6d_to_matrix
+
+    grads = []
+    for f in (loss.point_matching, lambda R, Rg, o: _point_matching_reference(loss, R, Rg, o)):
+        leaf = r6.clone().requires_grad_(True)
+        value = f(rot6d_to_matrix(leaf), R_gt, obj)
+        (value * torch.arange(1.0, n + 1)).sum().backward()
+        grads.append((value.detach(), leaf.grad))
+    assert torch.allclose(grads[0][0], grads[1][0], atol=1e-6)
+    assert torch.allclose(grads[0][1], grads[1][1], atol=1e-5)
+    assert grads[0][1].abs().sum() > 0
+
+
 def test_continuous_symmetry_discretised_at_the_loss_step():
     step = 0.05
     loss = _loss(LossConfig(pm_points=256, sym_disc_step=step), [_Cylinder()])

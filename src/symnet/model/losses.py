@@ -165,10 +165,21 @@ class SymNetLoss(nn.Module):
         x = self.points[obj_index]  # (B,P,3)
         S = self.sym_R[obj_index]  # (B,K,3,3)
         t = self.sym_t[obj_index]  # (B,K,3)
-        pred = x @ R_pred.transpose(1, 2)  # (B,P,3)
-        gt_sym = (x.unsqueeze(1) @ S.transpose(-1, -2) + t.unsqueeze(2)) @ R_gt.transpose(1, 2).unsqueeze(1)
-        dist = (pred.unsqueeze(1) - gt_sym).norm(dim=-1).mean(dim=-1)  # (B,K)
-        return dist.min(dim=1).values
+        # The minimum's gradient reaches only its argmin, so the K candidates are compared without
+        # autograd and only the chosen one is differentiated: the same loss and gradient, but no
+        # (B,K,P,3) tensors saved for the backward pass (most of a cpu_small step's loss time with
+        # a continuous object's 63 candidates, BENCHMARKS "Training").
+        # R_pred x - R_gt (S_k x + t_k) = (R_pred - R_gt S_k) x - R_gt t_k.
+        with torch.no_grad():
+            B, K = S.shape[:2]
+            lin = R_pred.detach().unsqueeze(1) - R_gt.unsqueeze(1) @ S  # (B,K,3,3)
+            off = (R_gt.unsqueeze(1) @ t.unsqueeze(-1)).squeeze(-1)  # (B,K,3)
+            # one (P,3) @ (3,3K) product per sample rather than B*K tiny ones
+            diff = (x @ lin.transpose(-1, -2).permute(0, 2, 1, 3).reshape(B, 3, K * 3)).view(B, -1, K, 3)
+            k = (diff - off.unsqueeze(1)).norm(dim=-1).mean(dim=1).argmin(dim=1)  # (B,)
+        rows = torch.arange(len(k), device=k.device)
+        gt = (x @ S[rows, k].transpose(-1, -2) + t[rows, k].unsqueeze(1)) @ R_gt.transpose(1, 2)  # (B,P,3)
+        return (x @ R_pred.transpose(1, 2) - gt).norm(dim=-1).mean(dim=-1)
 
     def forward(self, out: dict[str, torch.Tensor], batch: dict[str, torch.Tensor]) -> dict[str, torch.Tensor]:
         """Loss terms and their weighted sum ``loss`` (scalars).
