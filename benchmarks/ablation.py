@@ -17,7 +17,9 @@ Pipeline (the same code path for every budget), all under ``--out``:
    IV and V: AR, AR_VSD, AR_MSSD, AR_MSPD, recall e_VSD < 0.3 (tau 20 mm) by symmetry type,
    ADD(-S) < 0.1 d, time per image.
 
-The figures go to ``OUT/ablation.json`` and ``OUT/ablation.md`` too.
+The figures go to ``OUT/ablation.json`` and ``OUT/ablation.md`` too. The same command again with
+the same ``--out`` goes on where it stopped: finished trainings and their scores are kept, a training
+cut short (the small budget's 14-minute safety stop, a kill) resumes exactly.
 """
 
 from __future__ import annotations
@@ -123,19 +125,26 @@ def run_ablation(out: Path, budget: Budget, models_dir: Path, obj_ids: list[int]
             run_dir = out / f"run_{tag}"
             overrides = [f"data.scheme={scheme}", f"data.sym_aware_labels={str(sat).lower()}",
                          f"model.bits={budget.bits}", f"train.device={budget.device}", *budget.extra]
-            t = time.perf_counter()
-            train(dataset, config=budget.config, out_dir=run_dir, max_steps=budget.steps, seed=train_seed,
-                  resume=(run_dir / "checkpoints" / "last.pt").is_file(), overrides=overrides)
-            timings[f"train_{tag}_s"] = time.perf_counter() - t
+            ckpt = run_dir / "checkpoints" / "last.pt"
+            # Running the same command again goes on where it stopped: a run that has all its steps is
+            # not trained again (or its data rebuilt), one cut short (the safety stop, a kill) resumes
+            # exactly, and scores newer than the checkpoint are read back instead of predicted again.
+            if not (ckpt.is_file() and _last_step(run_dir / "metrics.csv") >= budget.steps):
+                t = time.perf_counter()
+                train(dataset, config=budget.config, out_dir=run_dir, max_steps=budget.steps, seed=train_seed,
+                      resume=ckpt.is_file(), overrides=overrides)
+                timings[f"train_{tag}_s"] = time.perf_counter() - t
             timings[f"steps_{tag}"] = _last_step(run_dir / "metrics.csv")
             _log(f"trained {tag} ({timings[f'steps_{tag}']:.0f} steps)", t0)
-            ckpt = run_dir / "checkpoints" / "last.pt"
             for solver in ("cpr", "epnp-ransac"):
                 csv_path = out / f"{tag.lower()}-{solver.replace('-', '')}_synth-test.csv"
-                predict(ckpt, dataset, split="test", gt_boxes=True, out=csv_path, solver=solver,
-                        batch=32, device=budget.device, progress=False)
-                scores = evaluate(csv_path, dataset, split="test", out=csv_path.with_suffix(".scores.json"),
-                                  progress=False)
+                scores_path = csv_path.with_suffix(".scores.json")
+                if scores_path.is_file() and scores_path.stat().st_mtime >= ckpt.stat().st_mtime:
+                    scores = json.loads(scores_path.read_text())
+                else:
+                    predict(ckpt, dataset, split="test", gt_boxes=True, out=csv_path, solver=solver,
+                            batch=32, device=budget.device, progress=False)
+                    scores = evaluate(csv_path, dataset, split="test", out=scores_path, progress=False)
                 results[name][solver].append(scores)
                 _log(f"{tag} + {solver}: AR {_f(scores['bop19_average_recall'])}", t0)
     timings["total_s"] = time.perf_counter() - t0

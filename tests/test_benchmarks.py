@@ -76,6 +76,14 @@ def test_ablation_smoke_with_seeds(tless_models_dir, tmp_path):
     assert re.search(r"^CPR - EPnP-RANSAC, SymCode: AR [+-]\d\.\d{3} \(seed std", out, re.M)
     again = _run(["benchmarks/ablation.py", "--report", "--out", str(tmp_path / "abl")])
     assert again.strip().splitlines()[-4:] == table  # the tables come back from ablation.json alone
+    # the same command again goes on where it stopped: nothing finished is trained or scored again
+    made = {p: p.stat().st_mtime_ns for p in (tmp_path / "abl").glob("**/*") if p.suffix == ".pt"
+            or p.name.endswith(".scores.json")}
+    rerun = _run(["benchmarks/ablation.py", "--smoke", "--out", str(tmp_path / "abl"), "--seeds", "0,1",
+                  "--variants", "SymCode", "--models", str(tless_models_dir)], timeout=600)
+    assert rerun.strip().splitlines()[-4:] == table
+    assert len([p for p in made if p.suffix == ".pt"]) >= 2 and len(made) >= 6
+    assert {p: p.stat().st_mtime_ns for p in made} == made
 
 
 def test_ablation_compare_is_beyond_spread_only_without_overlap():
