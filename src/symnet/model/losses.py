@@ -167,8 +167,8 @@ class SymNetLoss(nn.Module):
         t = self.sym_t[obj_index]  # (B,K,3)
         # The minimum's gradient reaches only its argmin, so the K candidates are compared without
         # autograd and only the chosen one is differentiated: the same loss and gradient, but no
-        # (B,K,P,3) tensors saved for the backward pass (most of a cpu_small step's loss time with
-        # a continuous object's 63 candidates, BENCHMARKS "Training").
+        # (B,K,P,3) tensors saved for the backward pass (with cpu_small's 32 candidates of a continuous
+        # symmetry, to which every table is padded, 12-17 ms of a step against 3.5-3.8: BENCHMARKS "Training").
         # R_pred x - R_gt (S_k x + t_k) = (R_pred - R_gt S_k) x - R_gt t_k.
         with torch.no_grad():
             B, K = S.shape[:2]
