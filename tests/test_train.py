@@ -538,7 +538,7 @@ def _drive_schedule_hook(monkeypatch, seconds_per_step, max_minutes: float, **ho
     cfg = replace(tiny_config(100_000, max_minutes=max_minutes, schedule_span="minutes"), optim={"warmup_steps": 20})
     opt = torch.optim.SGD([torch.nn.Parameter(torch.zeros(1))], lr=1.0)
     sched = torch.optim.lr_scheduler.LambdaLR(opt, lr_lambda_factory(20, 100_000, "cosine"))
-    state = SimpleNamespace(cfg=cfg, scheduler=sched, total=100_000, start=0, step=0,
+    state = SimpleNamespace(cfg=cfg, scheduler=sched, total=100_000, start=0, step=0, schedule_anchor=None,
                             dinfo=DistInfo(rank=0, world=1, local_rank=0), device=torch.device("cpu"))
     hook = ScheduleToBudgetHook(max_minutes, last=20, **hook_kw)
     hook.before_train(state)
@@ -578,7 +578,81 @@ def test_schedule_span_minutes_refits_once_per_fraction(monkeypatch):
     monkeypatch.setattr(ScheduleToBudgetHook, "_fit",
                         lambda self, state, first_fit: (fits.append(state.step), fit_once(self, state, first_fit))[1])
     _drive_schedule_hook(monkeypatch, lambda step: 1.0 if step < 20 else 0.25, 10.0)
-    assert fits[:2] == [20, 58] and len(fits) == 3  # the warm-up fit (582 steps), 10% of 582, 25% of the refit
+    # the warm-up fit (582 steps), 10% of 582, then each later fraction of the horizon in force, once
+    assert fits[:2] == [20, 58] and len(fits) == 1 + len(ScheduleToBudgetHook(10.0).refit_fractions)
+    assert fits == sorted(set(fits))
+
+
+def test_schedule_progress_goes_on_from_an_anchor_to_the_new_horizon():
+    from symnet.train import lr_lambda_factory, schedule_progress
+
+    old = lr_lambda_factory(10, 110, "cosine")
+    assert old(60) == pytest.approx(0.5) and old(110) == 0.0 and old(5) == pytest.approx(0.6)  # warm-up: 6/10
+    assert schedule_progress(60, 10, 110) == pytest.approx(0.5)
+    anchor = (60, schedule_progress(60, 10, 110))
+    new = lr_lambda_factory(10, 260, "cosine", anchor)  # the refit at step 60 moved the horizon to 260
+    assert new(60) == pytest.approx(old(60), abs=1e-12) and new(260) == 0.0 and new(400) == 0.0
+    assert schedule_progress(160, 10, 260, anchor) == pytest.approx(0.75)  # halfway from 0.5 to 1
+    factors = [new(s) for s in range(60, 261)]
+    assert all(a >= b for a, b in zip(factors, factors[1:]))
+    assert schedule_progress(60, 10, 61, anchor) < schedule_progress(61, 10, 61, anchor) == 1.0  # cut short
+
+
+def test_schedule_span_minutes_refits_keep_the_lr_continuous(monkeypatch):
+    """Each refit after the warm-up (the speed-up run: the horizon moves from 582 to ~2,300) leaves
+    the LR factor of the step it fires at unchanged and anchors the cosine there."""
+    from symnet.train import ScheduleToBudgetHook
+
+    jumps, anchors = [], []
+    fit_once = ScheduleToBudgetHook._fit
+
+    def checked_fit(self, state, first_fit):
+        before = state.scheduler.lr_lambdas[0](state.step)
+        fit_once(self, state, first_fit)
+        jumps.append(abs(state.scheduler.lr_lambdas[0](state.step) - before))
+        anchors.append(state.schedule_anchor)
+
+    monkeypatch.setattr(ScheduleToBudgetHook, "_fit", checked_fit)
+    total, clock, horizons = _drive_schedule_hook(monkeypatch, lambda step: 1.0 if step < 20 else 0.25, 10.0)
+    assert len(horizons) >= 2 and max(jumps) < 1e-12
+    assert anchors[0] is None and anchors[-1] is not None and anchors[-1][0] > 20 and 0.0 < anchors[-1][1] < 1.0
+    assert 0.95 * 600 < clock <= 600  # ended on its schedule, within 5% of the budget
+
+
+def test_a_refitted_horizon_resumes_exactly(tmp_path, monkeypatch):
+    """1 s a step in the 20-step warm-up, then 0.25 s, 1 minute: the warm-up fit gives 59 steps and
+    the refit at step 23 (40% of 59) moves the horizon to ~175 with an anchor, which the checkpoints
+    hold. A run stopped at step 100 and resumed from its checkpoint reaches the weights of the
+    uninterrupted run: the resumed schedule goes on from the anchor too."""
+    import symnet.train as train_mod
+    from symnet.train import Hook
+
+    clock = [0.0]
+    monkeypatch.setattr(train_mod.time, "monotonic", lambda: clock[0])
+
+    class Tick(Hook):
+        def after_step(self, state) -> None:
+            clock[0] += 1.0 if state.step < 20 else 0.25
+
+    class StopAt100(Hook):
+        def after_step(self, state) -> None:
+            if state.step == 100:
+                state.stop = "test stop at 100"
+
+    cfg = replace(tiny_config(1000, max_minutes=1.0, schedule_span="minutes", ckpt_every=1000),
+                  optim={"warmup_steps": 20})
+    ref = fit(tiny_data(8), cfg, tmp_path / "ref", hooks=[Tick()])
+    a = read_checkpoint(tmp_path / "ref" / "checkpoints" / "last.pt")
+    assert not ref.stopped_on_time and 150 < ref.step == a["config"]["train"]["max_steps"]
+    assert a["schedule_anchor"][0] == 23 and 0.0 < a["schedule_anchor"][1] < 1.0
+    assert a["optimizer"]["param_groups"][0]["lr"] == pytest.approx(0.0, abs=1e-12)
+    clock[0] = 0.0
+    fit(tiny_data(8), cfg, tmp_path / "cut", hooks=[Tick(), StopAt100()])
+    assert read_checkpoint(tmp_path / "cut" / "checkpoints" / "last.pt")["step"] == 100
+    fit(tiny_data(8), cfg, tmp_path / "cut", resume=True, hooks=[Tick()])
+    b = read_checkpoint(tmp_path / "cut" / "checkpoints" / "last.pt")
+    assert b["step"] == ref.step and b["schedule_anchor"] == a["schedule_anchor"]
+    _assert_same_weights(a["model"], b["model"])
 
 
 def test_schedule_span_minutes_refits_down_when_the_steps_slow_down(monkeypatch):

@@ -9,7 +9,7 @@
 - ``checkpoints/step_XXXXXXX.pt`` every ``train.ckpt_every`` steps and at the end, and
   ``last.pt``, written atomically (temp file + rename), loadable with
   ``torch.load(weights_only=True)``: ``{'model', 'optimizer', 'scheduler', 'scaler', 'step',
-  'rng', 'config', 'obj_ids', 'scheme', 'bits', 'code_dir'}``, and ``'ema'`` (the averaged
+  'rng', 'config', 'obj_ids', 'scheme', 'bits', 'code_dir', 'schedule_anchor'}``, and ``'ema'`` (the averaged
   weights, which :func:`load_checkpoint` returns) with ``train.ema_decay`` (:class:`EMAHook`).
 
 Exact resume (``--resume``): model, optimiser, scheduler, grad scaler, step and the python /
@@ -245,9 +245,19 @@ def _init_distributed(device_pref: str) -> tuple[DistInfo, torch.device]:
     return info, device
 
 
-def lr_lambda_factory(warmup: int, total: int, schedule: str):
+def schedule_progress(step: int, warmup: int, total: int, anchor: tuple[int, float] | None = None) -> float:
+    """How far the cosine is at ``step``, in [0, 1]: ``(step - warmup) / (total - warmup)``, or after
+    a horizon refit at step ``s0`` where the progress was ``p0`` (``anchor = (s0, p0)``,
+    :class:`ScheduleToBudgetHook`) ``p0 + (1 - p0) * (step - s0) / (total - s0)``: the LR goes on
+    from where it was at ``s0`` and reaches 0 at the new ``total`` instead of jumping."""
+    s0, p0 = (int(warmup), 0.0) if anchor is None else (int(anchor[0]), float(anchor[1]))
+    return min(1.0, max(0.0, p0 + (1.0 - p0) * (step - s0) / max(1, total - s0)))
+
+
+def lr_lambda_factory(warmup: int, total: int, schedule: str, anchor: tuple[int, float] | None = None):
     """LR factor for step s: linear warm-up over ``warmup`` steps, then cosine to 0 at ``total``
-    (``schedule='cosine'``) or constant; another ``schedule`` raises ValueError (config's check)."""
+    (``schedule='cosine'``: ``0.5 * (1 + cos(pi * p))``, p = :func:`schedule_progress` with
+    ``anchor``) or constant; another ``schedule`` raises ValueError (config's check)."""
     check_choice("optim.schedule", schedule, "lr_lambda_factory")  # a plain str, not a validated config
 
     def f(step: int) -> float:
@@ -255,8 +265,7 @@ def lr_lambda_factory(warmup: int, total: int, schedule: str):
             return (step + 1) / warmup
         if schedule == "constant":
             return 1.0
-        p = min(1.0, (step - warmup) / max(1, total - warmup))
-        return 0.5 * (1.0 + math.cos(math.pi * p))
+        return 0.5 * (1.0 + math.cos(math.pi * schedule_progress(step, warmup, total, anchor)))
     return f
 
 
@@ -350,7 +359,9 @@ class LoopState:
     ``losses``: detached loss terms of the last step (scalars); ``out`` / ``batch``: that step's
     model output and batch; ``extra``: values hooks add to the next metrics row (validation);
     ``stop``: set by a hook to end the run after this step (its reason); ``ema_model``: the
-    averaged weights (``train.ema_decay``, :class:`EMAHook`), None when off."""
+    averaged weights (``train.ema_decay``, :class:`EMAHook`), None when off; ``schedule_anchor``:
+    ``(step, progress)`` of the LR schedule's last horizon refit (:func:`schedule_progress`), None
+    before one."""
 
     cfg: Config
     model: SymNet
@@ -371,6 +382,7 @@ class LoopState:
     extra: dict = field(default_factory=dict)
     stop: str | None = None
     ema_model: SymNet | None = None
+    schedule_anchor: tuple[int, float] | None = None  # the cosine's last refit (schedule_progress)
 
     @property
     def eval_model(self) -> SymNet:
@@ -383,6 +395,7 @@ class LoopState:
         return {"model": self.model.state_dict(), "optimizer": self.optimizer.state_dict(),
                 "scheduler": self.scheduler.state_dict(), "scaler": self.scaler.state_dict(),
                 "step": self.step, "rng": _rng_state(), "config": self.cfg.to_dict(), "site_depth": SITE_DEPTH,
+                "schedule_anchor": None if self.schedule_anchor is None else list(self.schedule_anchor),
                 **ema, **self.payload_extra}
 
 
@@ -495,17 +508,22 @@ class ScheduleToBudgetHook(Hook):
     clipped to 15..40 steps).
 
     A few dozen steps time a noisy machine badly (the demo's steps 5-40 took 0.27 s each, its
-    whole run 0.22 s, so it ended 2.4 of its 12 minutes early), so the horizon is refitted
-    when the run reaches each of ``refit_fractions`` (once each) of the horizon in force, from the mean step time
-    since the previous fit (validation included; a machine that slows down is seen sooner than
-    in the mean since ``first``), when that moves it by more than ``refit_tolerance``.
-    Refits stop at a quarter of the run: there a cosine's factor changes by at most ~6% when its
-    horizon moves by 25%, so the LR does not jump. ``margin`` leaves room for what the timing
-    does not predict, and TimeBudgetHook still stops the run on time. A run resumed from a
-    checkpoint keeps the horizon that checkpoint holds and is not refitted."""
+    whole run 0.22 s, so it ended 2.4 of its 12 minutes early), and a shared machine changes speed
+    during a run (the demo of 2026-12-21 13:24 UTC ran 0.150 s a step up to step 1,145 and 0.127
+    after, and with refits only up to a quarter of the run it ended 1.9 of its 11.4 minutes
+    early). So the horizon is refitted when the run reaches each of ``refit_fractions`` (once each)
+    of the horizon in force, from the mean step time since the previous fit (validation included;
+    a machine that slows down is seen sooner than in the mean since ``first``), when that moves it
+    by more than ``refit_tolerance``. A refit after the warm-up anchors the cosine at the current
+    step and progress (:func:`schedule_progress`, ``state.schedule_anchor``, held by the
+    checkpoints): the LR goes on from its current value and only its rate of decay changes, so
+    refits can go on until late in the run. ``margin`` leaves room for what the timing does not
+    predict, and TimeBudgetHook still stops the run on time. A run resumed from a checkpoint keeps
+    the horizon and anchor that checkpoint holds and is not refitted."""
 
     def __init__(self, max_minutes: float, first: int = 5, last: int = 40, margin: float = 0.97,
-                 refit_fractions: tuple[float, ...] = (0.1, 0.25), refit_tolerance: float = 0.03):
+                 refit_fractions: tuple[float, ...] = (0.1, 0.25, 0.4, 0.55, 0.7, 0.85),
+                 refit_tolerance: float = 0.03):
         self.max_s, self.first, self.last, self.margin = 60.0 * float(max_minutes), int(first), int(last), margin
         self.refit_fractions, self.refit_tolerance = tuple(refit_fractions), float(refit_tolerance)
         self.t_first: float | None = None
@@ -536,9 +554,13 @@ class ScheduleToBudgetHook(Hook):
             dist.all_reduce(horizon, op=dist.ReduceOp.MIN)
         new_total, old_total = int(horizon.item()), state.total
         if first_fit or abs(new_total - state.total) > self.refit_tolerance * state.total:
-            state.total = state.cfg.train.max_steps = new_total
             o = state.cfg.optim
-            state.scheduler.lr_lambdas = [lr_lambda_factory(int(o.warmup_steps), state.total, o.schedule)
+            if state.step > int(o.warmup_steps):  # inside the warm-up the cosine has not started: no anchor
+                state.schedule_anchor = (state.step, schedule_progress(state.step, int(o.warmup_steps), old_total,
+                                                                       state.schedule_anchor))
+            state.total = state.cfg.train.max_steps = new_total
+            state.scheduler.lr_lambdas = [lr_lambda_factory(int(o.warmup_steps), state.total, o.schedule,
+                                                            state.schedule_anchor)
                                           for _ in state.scheduler.lr_lambdas]
             if state.dinfo.main:
                 print(f"train.schedule_span=minutes: {per_step:.3f} s/step over steps {window}; "
@@ -848,8 +870,12 @@ def _build_state(data, cfg: Config, run_dir: Path, dinfo: DistInfo, device: torc
     loss_fn = build_loss(cfg.loss, [data.objects[i] for i in obj_ids], model.z_scale).to(device)
     optimizer = _optimizer(cfg, model.parameters())
     total = int(cfg.train.max_steps)
+    # a run whose horizon was refitted after its warm-up goes on from the refit's anchor (checkpoints
+    # before the key existed, and runs never refitted, hold none)
+    stored_anchor = None if ckpt is None else ckpt.get("schedule_anchor")
+    anchor = None if stored_anchor is None else (int(stored_anchor[0]), float(stored_anchor[1]))
     scheduler = torch.optim.lr_scheduler.LambdaLR(
-        optimizer, lr_lambda_factory(int(cfg.optim.warmup_steps), total, cfg.optim.schedule))
+        optimizer, lr_lambda_factory(int(cfg.optim.warmup_steps), total, cfg.optim.schedule, anchor))
     cuda = device.type == "cuda"
     scaler = torch.amp.GradScaler("cuda", enabled=cuda and cfg.train.precision == "fp16")
     start = 0
@@ -873,7 +899,7 @@ def _build_state(data, cfg: Config, run_dir: Path, dinfo: DistInfo, device: torc
              "code_dir": str(data.code_dir) if data.code_dir is not None else None}
     state = LoopState(cfg=cfg, model=model, optimizer=optimizer, scheduler=scheduler, scaler=scaler, dinfo=dinfo,
                       device=device, run_dir=run_dir, payload_extra=extra, total=total, start=start,
-                      steps_per_epoch=steps_per_epoch, step=start, ema_model=ema_model)
+                      steps_per_epoch=steps_per_epoch, step=start, ema_model=ema_model, schedule_anchor=anchor)
     return state, loss_fn
 
 
@@ -1094,6 +1120,6 @@ def train(dataset_dir: str | os.PathLike, config: str | os.PathLike | Config | N
 
 
 __all__ = ["train", "fit", "load_checkpoint", "read_checkpoint", "save_checkpoint", "FitResult",
-           "ResumableBatchSampler", "SeededSamples", "lr_lambda_factory", "Hook", "LoopState", "CheckpointHook",
+           "ResumableBatchSampler", "SeededSamples", "lr_lambda_factory", "schedule_progress", "Hook", "LoopState", "CheckpointHook",
            "MetricsHook", "ValidationHook", "EMAHook", "ema_update", "ema_decay_at", "TimeBudgetHook", "ScheduleToBudgetHook", "NonFiniteGuard", "validate", "pose_errors", "PoseErrors", "default_hooks",
            "find_resume_checkpoint", "resume_config", "resume_request", "RESUME_SAFE_KEYS", "metric_fields"]
