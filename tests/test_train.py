@@ -620,10 +620,10 @@ def test_schedule_span_minutes_refits_keep_the_lr_continuous(monkeypatch):
 
 
 def test_a_refitted_horizon_resumes_exactly(tmp_path, monkeypatch):
-    """1 s a step in the 20-step warm-up, then 0.25 s, 1 minute: the warm-up fit gives 59 steps and
-    the refit at step 23 (40% of 59) moves the horizon to ~175 with an anchor, which the checkpoints
-    hold. A run stopped at step 100 and resumed from its checkpoint reaches the weights of the
-    uninterrupted run: the resumed schedule goes on from the anchor too."""
+    """1 s a step in the 20-step warm-up, then 0.25 s, 30 s in all: the warm-up fit gives 30 steps
+    and the refit at step 21 (70% of 30) moves the horizon to 62 with an anchor, which the
+    checkpoints hold. A run stopped at step 40 and resumed from its checkpoint reaches the weights
+    of the uninterrupted run: the resumed schedule goes on from the anchor too."""
     import symnet.train as train_mod
     from symnet.train import Hook
 
@@ -634,21 +634,21 @@ def test_a_refitted_horizon_resumes_exactly(tmp_path, monkeypatch):
         def after_step(self, state) -> None:
             clock[0] += 1.0 if state.step < 20 else 0.25
 
-    class StopAt100(Hook):
+    class StopAt40(Hook):
         def after_step(self, state) -> None:
-            if state.step == 100:
-                state.stop = "test stop at 100"
+            if state.step == 40:
+                state.stop = "test stop at 40"
 
-    cfg = replace(tiny_config(1000, max_minutes=1.0, schedule_span="minutes", ckpt_every=1000),
+    cfg = replace(tiny_config(1000, max_minutes=0.5, schedule_span="minutes", ckpt_every=1000),
                   optim={"warmup_steps": 20})
     ref = fit(tiny_data(8), cfg, tmp_path / "ref", hooks=[Tick()])
     a = read_checkpoint(tmp_path / "ref" / "checkpoints" / "last.pt")
-    assert not ref.stopped_on_time and 150 < ref.step == a["config"]["train"]["max_steps"]
-    assert a["schedule_anchor"][0] == 23 and 0.0 < a["schedule_anchor"][1] < 1.0
+    assert not ref.stopped_on_time and ref.step == a["config"]["train"]["max_steps"] == 62
+    assert a["schedule_anchor"][0] == 21 and 0.0 < a["schedule_anchor"][1] < 1.0
     assert a["optimizer"]["param_groups"][0]["lr"] == pytest.approx(0.0, abs=1e-12)
     clock[0] = 0.0
-    fit(tiny_data(8), cfg, tmp_path / "cut", hooks=[Tick(), StopAt100()])
-    assert read_checkpoint(tmp_path / "cut" / "checkpoints" / "last.pt")["step"] == 100
+    fit(tiny_data(8), cfg, tmp_path / "cut", hooks=[Tick(), StopAt40()])
+    assert read_checkpoint(tmp_path / "cut" / "checkpoints" / "last.pt")["step"] == 40
     fit(tiny_data(8), cfg, tmp_path / "cut", resume=True, hooks=[Tick()])
     b = read_checkpoint(tmp_path / "cut" / "checkpoints" / "last.pt")
     assert b["step"] == ref.step and b["schedule_anchor"] == a["schedule_anchor"]
