@@ -551,6 +551,15 @@ def test_encode_command_uses_the_datasets_parts_file(tmp_path, capsys):
     # the body is continuous with the parts file; models_info alone annotates no symmetry
     assert (with_parts.sym_class == TYPE_CODES["continuous"]).mean() > 0.5
     assert (without.sym_class == TYPE_CODES["continuous"]).sum() == 0
+    # the parts file's half turn about x joins the turns about z: a body point and its flipped image
+    # (x, -y, -z) share their code, so no bit asks for the top or bottom of the plain cylinder
+    v = np.asarray(with_parts.vertices)
+    body = (with_parts.sym_class == TYPE_CODES["continuous"]) & (v[:, 0] < 15.0)
+    flipped = v[body] * np.array([1.0, -1.0, -1.0])
+    same = code_of_points(with_parts, flipped) == np.asarray(with_parts.codes)[body]
+    assert body.sum() > 1000 and same.mean() > 0.95
+    top_bit = np.asarray(with_parts.codes)[body] >> 3
+    assert 0.1 < top_bit.mean() < 0.9  # the bit still splits the body (by height from the middle)
     # the two options together are an error
     assert main(["encode", str(ds), "--bits", "4", "--parts", str(ds / "parts.json"), "--no-parts"]) == 2
     assert "exclude each other" in capsys.readouterr().err

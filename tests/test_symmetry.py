@@ -349,3 +349,23 @@ def test_closest_symmetric_pose_continuous_and_discrete():
         R1, t1 = closest_symmetric_pose_for_info(R @ S_R, R @ S_t + t, info)
         np.testing.assert_allclose(R1, R0, atol=1e-6)
         np.testing.assert_allclose(t1, t0, atol=1e-4)
+
+
+def test_parts_continuous_and_discrete_extras_are_one_product_candidate():
+    """A parts file's continuous axis with a discrete flip is what a BOP annotation with both is:
+    one continuous candidate whose group holds the identity and the flip (every turn composed with
+    each), tested first; either alone stays its own candidate."""
+    from symnet.symmetry import candidates_from_info
+
+    flip_x = [1, 0, 0, 0, 0, -1, 0, 0, 0, 0, -1, 0, 0, 0, 0, 1]
+    axis = {"axis": [0, 0, 1], "offset": [0, 0, 0]}
+    both = candidates_from_info({}, {"continuous": [axis], "discrete": [flip_x]}, continuous_steps=36)
+    assert len(both) == 1 and both[0].kind == SYM_CONTINUOUS and len(both[0].group_R) == 2
+    assert len(both[0].R) == 2 * 36 - 1  # every turn after each group element, identity excluded
+    np.testing.assert_allclose(both[0].group_R[1], np.diag([1.0, -1.0, -1.0]), atol=1e-12)
+    same_as_bop = candidates_from_info({"symmetries_continuous": [axis], "symmetries_discrete": [flip_x]},
+                                       continuous_steps=36)
+    np.testing.assert_allclose(both[0].R, same_as_bop[0].R, atol=1e-12)
+    apart = candidates_from_info({}, {"continuous": [axis]}, continuous_steps=36) + \
+        candidates_from_info({}, {"discrete": [flip_x]})
+    assert [c.kind for c in apart] == [SYM_CONTINUOUS, SYM_DISCRETE] and len(apart[0].group_R) == 1

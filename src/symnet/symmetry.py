@@ -18,7 +18,8 @@ continuous > none; a vertex taken by a higher-priority candidate is not tested a
 exception: an annotation with *both* a continuous and discrete symmetries (a cylinder that may
 also be flipped) is one candidate, class continuous, whose group is every rotation about the
 axis composed with the discrete transforms; it is tested before the plain discrete candidate
-because its group contains the discrete one.
+because its group contains the discrete one. A parts file's ``symmetries`` with both
+``continuous`` and ``discrete`` entries are combined the same way.
 
 Main vertices (all in the model frame, mm):
 
@@ -265,14 +266,18 @@ def candidates_from_info(info: dict, extra: dict | None = None,
         # with discrete transforms as well, the group is their product (see module doc)
         cands.append(continuous_candidate(c["axis"], c["offset"], disc, continuous_steps))
     extra = extra or {}
-    for m in extra.get("discrete", []):
+    # a parts file with continuous and discrete extras means what the BOP annotation with both means
+    # (a cylinder that may also be flipped): one candidate, the product group
+    combine = bool(extra.get("continuous")) and bool(extra.get("discrete"))
+    for m in ([] if combine else extra.get("discrete", [])):
         cands.append(discrete_candidate([m], source="parts"))
     if disc:
         cands.append(discrete_candidate(disc))
     for c in extra.get("nfold", []):
         cands.append(nfold_candidate(c["axis"], c.get("offset", [0, 0, 0]), c["n"]))
     for c in extra.get("continuous", []):
-        cands.append(continuous_candidate(c["axis"], c.get("offset", [0, 0, 0]), None,
+        cands.append(continuous_candidate(c["axis"], c.get("offset", [0, 0, 0]),
+                                          list(extra["discrete"]) if combine else None,
                                           continuous_steps, source="parts"))
     # priority: combined continuous+discrete first, then discrete > n-fold > continuous
     def rank(c: Candidate) -> int:

@@ -22,8 +22,9 @@ group of proper rotations, the way BOP annotates symmetries):
 4. ``mixture`` (the paper's "almost symmetric" case): a cylinder with a box knob on its side.
    Its exact symmetry group is trivial, and it is annotated with *no* symmetry (as BOP does for
    objects whose small feature breaks the symmetry, e.g. the YCB-V mug), so evaluation
-   stays exact; the continuous body is described in ``OUT/parts.json`` (a parts file for
-   :mod:`symnet.symmetry`: extra continuous candidate about z, the knob region ``none``) for
+   stays exact; the body is described in ``OUT/parts.json`` (a parts file for
+   :mod:`symnet.symmetry`: the turns about z with the half turn about x as one extra candidate, the
+   knob region ``none``) for
    SymCode to use (``symnet encode OUT`` reads it by default; ``--no-parts`` ignores it).
 5. ``asymmetric``: an L-block with a notch cut from one corner: no symmetry.
 
@@ -223,7 +224,11 @@ def builtin_objects() -> dict[int, tuple[np.ndarray, np.ndarray, dict]]:
 def builtin_parts() -> dict:
     """Parts-file content (:mod:`symnet.symmetry` format) for the built-in mixture object 4."""
     lo, hi = KNOB_BOX_MM
-    return {"4": {"symmetries": {"continuous": [{"axis": [0, 0, 1], "offset": [0, 0, 0]}]},
+    # the body is a plain cylinder: the turns about z and the half turn about x (its flip). Without the
+    # flip SymCode's first bit split the body into top and bottom, which only the knob tells apart: on
+    # the demos' fresh crops it stayed at 0.34-0.37 (BENCHMARKS "Where the codes stay at chance")
+    flip_x = [1, 0, 0, 0, 0, -1, 0, 0, 0, 0, -1, 0, 0, 0, 0, 1]
+    return {"4": {"symmetries": {"continuous": [{"axis": [0, 0, 1], "offset": [0, 0, 0]}], "discrete": [flip_x]},
                   "regions": [{"name": "knob", "box": {"min": [lo[0] - 4.5, lo[1] - 0.5, lo[2] - 0.5],
                                                        "max": [hi[0] + 0.5, hi[1] + 0.5, hi[2] + 0.5]},
                                "assign": "none"}]}}
