@@ -369,3 +369,60 @@ def test_parts_continuous_and_discrete_extras_are_one_product_candidate():
     apart = candidates_from_info({}, {"continuous": [axis]}, continuous_steps=36) + \
         candidates_from_info({}, {"discrete": [flip_x]})
     assert [c.kind for c in apart] == [SYM_CONTINUOUS, SYM_DISCRETE] and len(apart[0].group_R) == 1
+
+
+def test_close_group_generates_the_finite_group_and_refuses_an_infinite_one():
+    from symnet.symmetry import close_group
+
+    rz = np.eye(4)
+    rz[:3, :3] = rotation_about_axis(np.pi, [0, 0, 1])[0]
+    flip = np.diag([1.0, -1.0, -1.0, 1.0])
+    flip[2, 3] = -8.0  # a half turn about the x axis through z = -4
+    group = close_group([rz, flip])
+    assert len(group) == 3  # D2 without the identity
+    members = {tuple(np.round(m, 6).reshape(-1)) for m in group + [np.eye(4)]}
+    for a in group:
+        for b in group:  # closed under products
+            assert tuple(np.round(a @ b, 6).reshape(-1)) in members
+    six = np.eye(4)
+    six[:3, :3] = rotation_about_axis(np.pi / 3, [0, 0, 1])[0]
+    assert len(close_group([six])) == 5
+    odd = np.eye(4)
+    odd[:3, :3] = rotation_about_axis(1.0, [0, 0, 1])[0]  # one radian: no finite group
+    with pytest.raises(ValueError, match="not a finite group"):
+        close_group([odd])
+
+
+def test_parts_discrete_extras_extend_the_annotated_group_where_the_part_allows():
+    """The built-in box with a boss (obj 2, annotated with the half turn about z) and a parts
+    entry giving its body the half turn about x through the body's centre: body vertices take
+    the four-element group the two generate, so a body point and its flipped image share their
+    main vertex; the boss, which the flip maps off the surface, keeps the annotated half turn."""
+    from symnet.symmetry import candidates_from_info
+    from symnet.synth import builtin_objects
+
+    v, f, sym = builtin_objects()[2]
+    info = {"diameter": float(np.linalg.norm(v.max(0) - v.min(0))), **sym}
+    flip = [1, 0, 0, 0, 0, -1, 0, 0, 0, 0, -1, -8.0, 0, 0, 0, 1]
+    cands = candidates_from_info(info, {"discrete": [flip]})
+    assert [c.source for c in cands] == ["annotation+parts", "parts", "annotation"]
+    assert len(cands[0].group_R) == 4
+    r = analyse_model(v, f, info, {"symmetries": {"discrete": [flip]}}, min_vertices=SMALL)
+    p = r.vertices.astype(np.float64)
+    # the bottom under the boss's footprint has no flipped partner (the flip maps it under the boss)
+    under_boss = (p[:, 2] < -21.0) & (np.abs(p[:, 0]) < 17.0) & (np.abs(p[:, 1]) < 9.0)
+    body = (p[:, 2] < 13.0) & ~under_boss
+    boss = p[:, 2] > 17.0
+    assert (r.candidate[body] == 0).all()
+    assert (r.candidate[boss] == 2).all()
+    # a body point and its flip (x, -y, -8 - z) share their main vertex
+    from scipy.spatial import cKDTree
+
+    flipped = np.stack([p[:, 0], -p[:, 1], -8.0 - p[:, 2]], 1)
+    d, j = cKDTree(p).query(flipped[body])
+    near = d < 1e-3
+    assert near.mean() > 0.5
+    np.testing.assert_allclose(r.main_vertices[np.flatnonzero(body)[near]], r.main_vertices[j[near]], atol=1e-3)
+    # without the parts entry the same pairs are told apart (the annotation alone has no flip)
+    r0 = analyse_model(v, f, info, min_vertices=SMALL)
+    assert (np.abs(r0.main_vertices[np.flatnonzero(body)[near]] - r0.main_vertices[j[near]]).max(1) > 1e-3).mean() > 0.4

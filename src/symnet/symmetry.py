@@ -19,7 +19,11 @@ exception: an annotation with *both* a continuous and discrete symmetries (a cyl
 also be flipped) is one candidate, class continuous, whose group is every rotation about the
 axis composed with the discrete transforms; it is tested before the plain discrete candidate
 because its group contains the discrete one. A parts file's ``symmetries`` with both
-``continuous`` and ``discrete`` entries are combined the same way.
+``continuous`` and ``discrete`` entries are combined the same way. A parts file's ``discrete``
+entries on an object whose annotation has discrete symmetries give one more candidate, the group
+that the annotation's and the part's transforms generate (:func:`close_group`; a box body with its
+flips under a boss that keeps only the half turn about z), tested before the annotation's own
+and each part transform alone, which stay for the vertices it misses.
 
 Main vertices (all in the model frame, mm):
 
@@ -251,6 +255,35 @@ def nfold_candidate(axis: np.ndarray, offset: np.ndarray, n: int, source: str = 
     return Candidate(SYM_NFOLD, R[1:], t[1:], R, t, axis=a, offset=o, n=int(n), source=source)
 
 
+def close_group(mats: list, max_elements: int = 256) -> list[np.ndarray]:
+    """The non-identity elements (4x4 float64, mm) of the group that the 4x4 transforms ``mats``
+    generate: products of generators until no new element appears (equal up to 1e-6 in the
+    rotation, 1e-4 mm in the translation). ValueError when more than ``max_elements``: the
+    transforms are then no finite group (e.g. a turn by an irrational angle)."""
+    gens = [np.asarray(m, dtype=np.float64).reshape(4, 4) for m in mats]
+
+    def key(m: np.ndarray) -> tuple:
+        return tuple(np.round(m[:3, :3].reshape(-1) * 1e6).astype(np.int64)) + \
+            tuple(np.round(m[:3, 3] * 1e4).astype(np.int64))
+
+    seen = {key(np.eye(4)): np.eye(4)}
+    frontier = [np.eye(4)]
+    while frontier:
+        new = []
+        for a in frontier:
+            for g in gens:
+                m = g @ a
+                k = key(m)
+                if k not in seen:
+                    seen[k] = m
+                    new.append(m)
+        if len(seen) > max_elements:
+            raise ValueError(f"discrete symmetries: {len(gens)} transforms generate more than "
+                             f"{max_elements} elements (not a finite group)")
+        frontier = new
+    return [m for k, m in seen.items() if k != key(np.eye(4))]
+
+
 def discrete_candidate(mats: list, source: str = "annotation") -> Candidate:
     gR, gt = _discrete_group(mats)
     return Candidate(SYM_DISCRETE, gR[1:], gt[1:], gR, gt, source=source)
@@ -271,6 +304,12 @@ def candidates_from_info(info: dict, extra: dict | None = None,
     combine = bool(extra.get("continuous")) and bool(extra.get("discrete"))
     for m in ([] if combine else extra.get("discrete", [])):
         cands.append(discrete_candidate([m], source="parts"))
+    if disc and extra.get("discrete") and not combine:
+        # the whole object's symmetries hold on every part, so a part with extra discrete
+        # symmetries has the group both generate (a box body with its flips under a boss that
+        # keeps only the turn about z); tested before either, which stay for the vertices it misses
+        cands.append(discrete_candidate(close_group(disc + list(extra["discrete"])),
+                                        source="annotation+parts"))
     if disc:
         cands.append(discrete_candidate(disc))
     for c in extra.get("nfold", []):
@@ -279,11 +318,14 @@ def candidates_from_info(info: dict, extra: dict | None = None,
         cands.append(continuous_candidate(c["axis"], c.get("offset", [0, 0, 0]),
                                           list(extra["discrete"]) if combine else None,
                                           continuous_steps, source="parts"))
-    # priority: combined continuous+discrete first, then discrete > n-fold > continuous
+    # priority: product groups first (continuous+discrete, annotation+parts discrete), then
+    # discrete > n-fold > continuous
     def rank(c: Candidate) -> int:
         if c.kind == SYM_CONTINUOUS and len(c.group_R) > 1:
             return 0
-        return {SYM_DISCRETE: 1, SYM_NFOLD: 2, SYM_CONTINUOUS: 3}[c.kind]
+        if c.source == "annotation+parts":
+            return 1
+        return {SYM_DISCRETE: 2, SYM_NFOLD: 3, SYM_CONTINUOUS: 4}[c.kind]
     return sorted(cands, key=rank)
 
 
