@@ -19,7 +19,9 @@ Pipeline (the same code path for every budget), all under ``--out``:
 
 The figures go to ``OUT/ablation.json`` and ``OUT/ablation.md`` too. The same command again with
 the same ``--out`` goes on where it stopped: finished trainings and their scores are kept, a training
-cut short (the small budget's 14-minute safety stop, a kill) resumes exactly.
+cut short (the small budget's 14-minute safety stop, a kill) resumes exactly. Runs are
+``run_<variant>_s<training seed>``, so more seeds later (``--seeds 0,1,2`` after a one-seed run)
+train only the new ones.
 """
 
 from __future__ import annotations
@@ -121,7 +123,8 @@ def run_ablation(out: Path, budget: Budget, models_dir: Path, obj_ids: list[int]
         scheme, sat = VARIANTS[name]
         results[name] = {"cpr": [], "epnp-ransac": []}
         for train_seed in seeds:
-            tag = name if len(seeds) == 1 else f"{name}_s{train_seed}"
+            # the seed is in every run's name, so seeds added later re-use the runs already made
+            tag = f"{name}_s{train_seed}"
             run_dir = out / f"run_{tag}"
             overrides = [f"data.scheme={scheme}", f"data.sym_aware_labels={str(sat).lower()}",
                          f"model.bits={budget.bits}", f"train.device={budget.device}", *budget.extra]

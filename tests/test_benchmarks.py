@@ -47,43 +47,47 @@ def test_eval_memory_smoke():
     assert re.fullmatch(r"peak RSS 4 vs 2 images: \d+\.\d{3}x \(.*\)", lines[-1]), lines[-1]
 
 
-def test_ablation_smoke(tless_models_dir, tmp_path):
+def test_ablation_smoke_then_more_seeds_re_use_the_runs(tless_models_dir, tmp_path):
+    """One seed of every variant (the paper-layout table), then a second seed of SymCode in the same
+    --out: only the new seed is trained and scored, the mean ± std tables come back from
+    ablation.json alone, and the same command again trains and scores nothing."""
     if not (tless_models_dir / "obj_000018.ply").is_file():
         pytest.skip("T-LESS models incomplete")
-    out = _run(["benchmarks/ablation.py", "--smoke", "--out", str(tmp_path / "abl"),
-                "--models", str(tless_models_dir)], timeout=600)
+    abl = tmp_path / "abl"
+    out = _run(["benchmarks/ablation.py", "--smoke", "--out", str(abl), "--models", str(tless_models_dir)],
+               timeout=600)
     table = out.strip().splitlines()[-8:]
     assert table[0].startswith("| codes | solver | AR |")
     rows = [r for r in table[2:] if r.startswith("| ")]
     assert {r.split("|")[1].strip() for r in rows} == {"SymCode", "ZebraPose", "ZebraPoseSAT"}
-    assert (tmp_path / "abl" / "ablation.json").is_file()
+    assert (abl / "ablation.json").is_file()
 
+    def made() -> dict:
+        return {p: p.stat().st_mtime_ns for p in abl.glob("**/*") if p.suffix == ".pt" or p.name.endswith(".scores.json")}
 
-def test_ablation_smoke_with_seeds(tless_models_dir, tmp_path):
-    if not (tless_models_dir / "obj_000018.ply").is_file():
-        pytest.skip("T-LESS models incomplete")
-    out = _run(["benchmarks/ablation.py", "--smoke", "--out", str(tmp_path / "abl"), "--seeds", "0,1",
-                "--variants", "SymCode", "--models", str(tless_models_dir)], timeout=600)
+    one_seed = made()
+    seeds = ["benchmarks/ablation.py", "--smoke", "--out", str(abl), "--seeds", "0,1", "--variants", "SymCode",
+             "--models", str(tless_models_dir)]
+    out = _run(seeds, timeout=600)
     table = out.strip().splitlines()[-4:]
     assert table[0].startswith("| codes | solver | seeds | AR |")
     rows = [r.split("|") for r in table[2:]]
     assert [(r[1].strip(), r[2].strip(), r[3].strip()) for r in rows] == [("SymCode", "cpr", "2"),
                                                                           ("SymCode", "epnp-ransac", "2")]
     assert all(re.fullmatch(r" \d\.\d{3} ± \d\.\d{3} ", r[4]) for r in rows)
-    assert (tmp_path / "abl" / "run_SymCode_s0").is_dir() and (tmp_path / "abl" / "run_SymCode_s1").is_dir()
+    assert (abl / "run_SymCode_s0").is_dir() and (abl / "run_SymCode_s1").is_dir()
+    assert {p: p.stat().st_mtime_ns for p in one_seed} == one_seed  # seed 0 re-used, not made again
     assert re.search(r"^\| codes \| solver \| obj 1 \(continuous\) \| obj 5 \(discrete\) \| obj 18 \(none\) \|$",
                      out, re.M)
     assert re.search(r"^CPR - EPnP-RANSAC, SymCode: AR [+-]\d\.\d{3} \(seed std", out, re.M)
-    again = _run(["benchmarks/ablation.py", "--report", "--out", str(tmp_path / "abl")])
+    again = _run(["benchmarks/ablation.py", "--report", "--out", str(abl)])
     assert again.strip().splitlines()[-4:] == table  # the tables come back from ablation.json alone
     # the same command again goes on where it stopped: nothing finished is trained or scored again
-    made = {p: p.stat().st_mtime_ns for p in (tmp_path / "abl").glob("**/*") if p.suffix == ".pt"
-            or p.name.endswith(".scores.json")}
-    rerun = _run(["benchmarks/ablation.py", "--smoke", "--out", str(tmp_path / "abl"), "--seeds", "0,1",
-                  "--variants", "SymCode", "--models", str(tless_models_dir)], timeout=600)
+    both = made()
+    rerun = _run(seeds, timeout=600)
     assert rerun.strip().splitlines()[-4:] == table
-    assert len([p for p in made if p.suffix == ".pt"]) >= 2 and len(made) >= 6
-    assert {p: p.stat().st_mtime_ns for p in made} == made
+    assert len([p for p in both if p.suffix == ".pt"]) >= 4 and len(both) >= 12
+    assert {p: p.stat().st_mtime_ns for p in both} == both
 
 
 def test_ablation_compare_is_beyond_spread_only_without_overlap():
