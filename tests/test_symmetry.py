@@ -8,6 +8,7 @@ import json
 
 import numpy as np
 import pytest
+from scipy.spatial import cKDTree
 
 from symnet.bop import load_object_models
 from symnet.geometry import rotation_about_axis
@@ -18,6 +19,8 @@ from symnet.symmetry import (
     SYM_NONE,
     TYPE_CODES,
     analyse_model,
+    candidates_from_info,
+    close_group,
     closest_symmetric_pose,
     closest_symmetric_pose_for_info,
     densify,
@@ -355,8 +358,6 @@ def test_parts_continuous_and_discrete_extras_are_one_product_candidate():
     """A parts file's continuous axis with a discrete flip is what a BOP annotation with both is:
     one continuous candidate whose group holds the identity and the flip (every turn composed with
     each), tested first; either alone stays its own candidate."""
-    from symnet.symmetry import candidates_from_info
-
     flip_x = [1, 0, 0, 0, 0, -1, 0, 0, 0, 0, -1, 0, 0, 0, 0, 1]
     axis = {"axis": [0, 0, 1], "offset": [0, 0, 0]}
     both = candidates_from_info({}, {"continuous": [axis], "discrete": [flip_x]}, continuous_steps=36)
@@ -372,8 +373,6 @@ def test_parts_continuous_and_discrete_extras_are_one_product_candidate():
 
 
 def test_close_group_generates_the_finite_group_and_refuses_an_infinite_one():
-    from symnet.symmetry import close_group
-
     rz = np.eye(4)
     rz[:3, :3] = rotation_about_axis(np.pi, [0, 0, 1])[0]
     flip = np.diag([1.0, -1.0, -1.0, 1.0])
@@ -398,7 +397,6 @@ def test_parts_discrete_extras_extend_the_annotated_group_where_the_part_allows(
     entry giving its body the half turn about x through the body's centre: body vertices take
     the four-element group the two generate, so a body point and its flipped image share their
     main vertex; the boss, which the flip maps off the surface, keeps the annotated half turn."""
-    from symnet.symmetry import candidates_from_info
     from symnet.synth import builtin_objects
 
     v, f, sym = builtin_objects()[2]
@@ -416,8 +414,6 @@ def test_parts_discrete_extras_extend_the_annotated_group_where_the_part_allows(
     assert (r.candidate[body] == 0).all()
     assert (r.candidate[boss] == 2).all()
     # a body point and its flip (x, -y, -8 - z) share their main vertex
-    from scipy.spatial import cKDTree
-
     flipped = np.stack([p[:, 0], -p[:, 1], -8.0 - p[:, 2]], 1)
     d, j = cKDTree(p).query(flipped[body])
     near = d < 1e-3

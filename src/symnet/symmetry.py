@@ -266,7 +266,8 @@ def close_group(mats: list, max_elements: int = 256) -> list[np.ndarray]:
         return tuple(np.round(m[:3, :3].reshape(-1) * 1e6).astype(np.int64)) + \
             tuple(np.round(m[:3, 3] * 1e4).astype(np.int64))
 
-    seen = {key(np.eye(4)): np.eye(4)}
+    identity = key(np.eye(4))
+    seen = {identity: np.eye(4)}
     frontier = [np.eye(4)]
     while frontier:
         new = []
@@ -281,7 +282,7 @@ def close_group(mats: list, max_elements: int = 256) -> list[np.ndarray]:
             raise ValueError(f"discrete symmetries: {len(gens)} transforms generate more than "
                              f"{max_elements} elements (not a finite group)")
         frontier = new
-    return [m for k, m in seen.items() if k != key(np.eye(4))]
+    return [m for k, m in seen.items() if k != identity]
 
 
 def discrete_candidate(mats: list, source: str = "annotation") -> Candidate:
