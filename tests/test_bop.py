@@ -80,6 +80,42 @@ def test_ply_round_trip_and_errors(tmp_path, rng):
         bop.load_ply(tmp_path / "missing.ply")
 
 
+def _trimesh_ply(path):
+    import trimesh
+
+    mesh = trimesh.load(path, file_type="ply", process=False, force="mesh")
+    colors = mesh.visual.vertex_colors[:, :3] if mesh.visual.kind == "vertex" else None
+    return np.asarray(mesh.vertices, dtype=np.float32), np.asarray(mesh.faces, dtype=np.int64), colors
+
+
+def test_ascii_ply_read_by_numpy_equals_trimesh(tless_models_dir, tmp_path, rng):
+    import trimesh
+
+    v = (rng.normal(size=(50, 3)) * 30).astype(np.float32)
+    f = rng.integers(0, 50, size=(80, 3))
+    bop.save_ply(tmp_path / "c.ply", v, f, colors=rng.integers(0, 255, size=(50, 3)).astype(np.uint8),
+                 normals=rng.normal(size=(50, 3)))
+    paths = [tmp_path / "c.ply"] + [tless_models_dir / f"obj_{i:06d}.ply" for i in (1, 18)
+                                    if (tless_models_dir / f"obj_{i:06d}.ply").is_file()]
+    for path in paths:
+        assert bop._ascii_triangle_ply(path) is not None, path  # the numpy path is taken
+        for got, ref in zip(bop.load_ply(path), _trimesh_ply(path)):
+            assert (got is None and ref is None) or (np.array_equal(got, ref) and got.dtype == ref.dtype), path
+    # binary and non-triangle files go through trimesh, with the same arrays
+    trimesh.Trimesh(v, f, process=False).export(tmp_path / "b.ply", encoding="binary")
+    assert bop._ascii_triangle_ply(tmp_path / "b.ply") is None
+    assert np.array_equal(bop.load_ply(tmp_path / "b.ply")[0], v)
+    text = (tmp_path / "c.ply").read_text()
+    (tmp_path / "q.ply").write_text(text.replace("\n3 ", "\n4 0 ", 1))  # one quad face
+    assert bop._ascii_triangle_ply(tmp_path / "q.ply") is None
+    bop.save_ply(tmp_path / "oob.ply", v, np.vstack([f, [[0, 1, 50]]]))
+    with pytest.raises(BopFormatError, match=r"oob.ply: face vertex indices outside 0..49"):
+        bop.load_ply(tmp_path / "oob.ply")
+    (tmp_path / "short.ply").write_text(text[: len(text) // 2])  # cut in the middle of the body
+    with pytest.raises(BopFormatError, match="short.ply"):
+        bop.load_ply(tmp_path / "short.ply")
+
+
 def test_load_object_models_unknown_id(tless_models_dir):
     models = bop.load_object_models(tless_models_dir, [18])
     assert models[18].vertices.dtype == np.float32 and models[18].faces.shape[1] == 3

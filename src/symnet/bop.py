@@ -26,6 +26,7 @@ import io
 import json
 import os
 import tempfile
+import warnings
 from collections.abc import Iterator, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -231,8 +232,64 @@ def symmetry_type(info: dict) -> str:
     return "none"
 
 
+def _ascii_triangle_ply(path: Path) -> tuple[np.ndarray, np.ndarray, np.ndarray | None] | None:
+    """The common BOP case, read with numpy: an ASCII PLY of one vertex element of scalar
+    properties (x, y, z, optionally red, green, blue, others ignored) and one face element whose
+    only property is a list, every face a triangle. None for anything else (trimesh reads it).
+
+    trimesh parses ASCII rows one at a time (~0.8 s for a 42k-vertex T-LESS model; this ~0.1 s),
+    and every stage loads the models again. Values are parsed as float64 and cast to float32, as
+    trimesh does, so both give the same arrays (tests/test_bop.py compares them).
+    """
+    data = path.read_bytes()
+    end = data.find(b"end_header")
+    if not data.startswith(b"ply") or end < 0:
+        return None
+    elements: list[tuple[str, int, list[str], list[str]]] = []  # name, count, scalar names, list names
+    for line in data[:end].decode("ascii", "replace").splitlines()[1:]:
+        words = line.split()
+        if not words or words[0] in ("comment", "obj_info"):
+            continue
+        if words[0] == "format" and words[1:2] != ["ascii"]:
+            return None
+        if words[0] == "element" and len(words) == 3 and words[2].isdigit():
+            elements.append((words[1], int(words[2]), [], []))
+        elif words[0] == "property" and elements:
+            (elements[-1][3] if words[1:2] == ["list"] else elements[-1][2]).append(words[-1])
+        elif words[0] not in ("format", "element", "property"):
+            return None
+    if [e[0] for e in elements] != ["vertex", "face"]:
+        return None
+    (_, n_v, v_props, v_lists), (_, n_f, f_props, f_lists) = elements
+    if v_lists or f_props or len(f_lists) != 1 or not {"x", "y", "z"} <= set(v_props) or n_v == 0:
+        return None
+    rows = data[data.index(b"\n", end) + 1:].split(b"\n", n_v)
+    if len(rows) <= n_v:
+        return None
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")  # a malformed body leaves the counts wrong: trimesh then reports it
+        try:
+            v_vals = np.fromstring(b"\n".join(rows[:n_v]).decode("ascii"), sep=" ")
+            f_vals = np.fromstring(rows[n_v].decode("ascii"), dtype=np.int64, sep=" ")
+        except (ValueError, UnicodeDecodeError):
+            return None
+    if v_vals.size != n_v * len(v_props) or f_vals.size != 4 * n_f:
+        return None
+    table = v_vals.reshape(n_v, len(v_props))
+    faces = f_vals.reshape(n_f, 4)
+    if n_f == 0 or not (faces[:, 0] == 3).all():
+        return None
+    col = {name: i for i, name in enumerate(v_props)}
+    vertices = table[:, [col["x"], col["y"], col["z"]]].astype(np.float32)
+    colors = None
+    if {"red", "green", "blue"} <= set(col):
+        colors = table[:, [col["red"], col["green"], col["blue"]]].astype(np.uint8)
+    return vertices, faces[:, 1:].copy(), colors
+
+
 def load_ply(path: str | os.PathLike) -> tuple[np.ndarray, np.ndarray, np.ndarray | None]:
-    """Read a triangle mesh PLY (via trimesh) without merging or reordering vertices.
+    """Read a triangle mesh PLY without merging or reordering vertices (ASCII triangle meshes
+    with numpy, anything else via trimesh).
 
     Returns ``vertices`` (N, 3) float32 mm, ``faces`` (M, 3) int64, ``colors`` (N, 3) uint8
     or None.
@@ -242,6 +299,12 @@ def load_ply(path: str | os.PathLike) -> tuple[np.ndarray, np.ndarray, np.ndarra
     path = Path(path)
     if not path.is_file():
         raise BopFormatError(f"{path}: PLY file not found")
+    fast = _ascii_triangle_ply(path)
+    if fast is not None:
+        vertices, faces, colors = fast
+        if faces.min() < 0 or faces.max() >= len(vertices):
+            raise BopFormatError(f"{path}: face vertex indices outside 0..{len(vertices) - 1}")
+        return fast
     try:
         mesh = trimesh.load(path, file_type="ply", process=False, force="mesh")
     except Exception as e:  # trimesh raises many types
