@@ -294,6 +294,26 @@ def test_mssd_mspd_blocks_give_the_same_value(rng, monkeypatch):
     assert (ev.mssd(R_e, t + 2, R, t, pts, sym_R, sym_t), ev.mspd(R_e, t + 2, R, t, K, pts, sym_R, sym_t)) == whole
 
 
+def test_mssd_mspd_pruned_search_equals_every_symmetry_in_full(rng):
+    """The pruned minimum over symmetries equals the brute-force one (every symmetry, every point)."""
+    K = np.array([[900.0, 0, 300], [0, 900.0, 200], [0, 0, 1]])
+    for n_pts, n_sym in ((3000, 120), (200, 7), (1500, 1)):
+        pts = rng.normal(size=(n_pts, 3)) * [40.0, 25.0, 10.0]
+        axis = rng.normal(size=3)
+        sym_R = np.stack([_rot(a, axis) for a in np.linspace(0, 2 * np.pi, n_sym, endpoint=False)])
+        sym_t = rng.normal(size=(n_sym, 3))
+        R, t = _rot(rng.uniform(0, 3), rng.normal(size=3)), np.array([5.0, 10.0, 650.0])
+        R_e, t_e = _rot(0.3, rng.normal(size=3)) @ R, t + rng.normal(size=3) * 4
+        gt_R, gt_t = R @ sym_R, sym_t @ R.T + t
+        x_e = pts @ R_e.T + t_e
+        x_g = np.einsum("kij,nj->kni", gt_R, pts) + gt_t[:, None]
+        brute_mssd = np.sqrt(((x_e[None] - x_g) ** 2).sum(-1)).max(1).min()
+        uv = lambda x: (x @ K.T)[..., :2] / (x @ K.T)[..., 2:]  # noqa: E731
+        brute_mspd = np.sqrt(((uv(x_e)[None] - uv(x_g)) ** 2).sum(-1)).max(1).min()
+        assert ev.mssd(R_e, t_e, R, t, pts, sym_R, sym_t) == pytest.approx(brute_mssd, rel=1e-12)
+        assert ev.mspd(R_e, t_e, R, t, K, pts, sym_R, sym_t) == pytest.approx(brute_mspd, rel=1e-12)
+
+
 def test_vsd_from_depths_on_planes():
     K = np.array([[500.0, 0, 20], [0, 500.0, 15], [0, 0, 1]])
     gt = np.zeros((30, 40), np.float32)

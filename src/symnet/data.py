@@ -46,8 +46,8 @@ above the image's own resolution). Every epoch still draws a fresh DZI box and a
 resampled from the base crop, so pre-rendering changes where pixels come from, not what varies.
 The dataset's length is then N and its label source a :class:`PreRenderedSource`. Whenever a
 pre-rendered row needs a render (no cache, ZebraPoseSAT, rows a partial cache lacks), the
-pre-render runs in spawned processes, so the calling process never holds a GL context (fork
-DataLoader workers stay safe).
+pre-render runs in other processes (forkserver, else spawn), so the calling process never holds
+a GL context (fork DataLoader workers stay safe).
 
 DataLoader workers: on-the-fly rendering makes a GL context per worker; use
 ``multiprocessing_context='spawn'`` (or forkserver) whenever the parent process has made one.
@@ -844,8 +844,7 @@ class TrainDataset(torch.utils.data.Dataset):
         bar = tqdm(total=len(uniq), desc="pre-render", unit="crop", disable=not progress)
         results = {}
         if needs_gl:
-            # render in spawned processes: this process must stay free of GL contexts
-            ctx = mp.get_context("spawn")
+            ctx = _render_pool_context()  # this process must stay free of GL contexts
             chunks = np.array_split(uniq, max(1, min(len(uniq), 4 * max(1, workers))))
             with ctx.Pool(max(1, workers)) as pool:
                 for part in pool.imap(_base_crops_worker, [(self, c.tolist()) for c in chunks]):
@@ -859,6 +858,22 @@ class TrainDataset(torch.utils.data.Dataset):
         self.source = PreRenderedSource({int(r): BaseCrop(*results[int(r)], *self.base_box(int(r))) for r in uniq})
         self.sample_rows = rows
         self.images.free()
+
+
+def _render_pool_context():
+    """Where pre-rendering runs: ``forkserver`` where the platform has it, else ``spawn``.
+
+    Neither copies this process, which must stay free of GL contexts. The fork server is a fresh
+    interpreter that imports this module once per process; every pool after the first (the
+    training crops, then the validation crops, each run of a benchmark) forks from it in well
+    under a second, where each spawned worker imports torch again (3-10 s a pool on 2 cores;
+    BENCHMARKS.md "The suite's time").
+    """
+    if "forkserver" in mp.get_all_start_methods():
+        ctx = mp.get_context("forkserver")
+        ctx.set_forkserver_preload(["symnet.data"])
+        return ctx
+    return mp.get_context("spawn")
 
 
 def _base_crops_worker(args) -> dict:

@@ -125,7 +125,7 @@ def adi(R_est: np.ndarray, t_est: np.ndarray, R_gt: np.ndarray, t_gt: np.ndarray
 
     p_est = transform_points(pts, R_est, t_est)
     p_gt = transform_points(pts, R_gt, t_gt)
-    dist, _ = cKDTree(p_est).query(p_gt, k=1)
+    dist, _ = cKDTree(p_est).query(p_gt, k=1, workers=-1)
     return float(dist.mean())
 
 
@@ -141,20 +141,42 @@ def _sym_gt_poses(R_gt: np.ndarray, t_gt: np.ndarray, sym_R: np.ndarray,
 _CHUNK_ELEMS = 1 << 22  # symmetries x points per block: bounds memory for big models
 
 
-def _min_max_distance(x_est: np.ndarray, pts: np.ndarray, Rs: np.ndarray, ts: np.ndarray,
-                      K: np.ndarray | None) -> float:
-    """``min_k max_n ||x_est[n] - f(Rs[k] pts[n] + ts[k])||`` with f = identity (K None) or
-    the projection by K; x_est (N, 3) camera points or (N, 2) pixels. Vectorised over blocks
-    of symmetries ((k, N, 3) float64 at a time, k * N <= 4M)."""
+def _max_sq_distances(x_est: np.ndarray, pts: np.ndarray, Rs: np.ndarray, ts: np.ndarray,
+                      K: np.ndarray | None) -> np.ndarray:
+    """``max_n ||x_est[n] - f(Rs[k] pts[n] + ts[k])||^2`` for every k: (k,) float64; blocks of
+    symmetries ((k, N, 3) float64 at a time, k * N <= 4M)."""
     step = max(1, _CHUNK_ELEMS // max(1, len(pts)))
-    best_sq = math.inf
+    out = np.empty(len(Rs))
     for i in range(0, len(Rs), step):
         x_gt = transform_points(pts, Rs[i:i + step], ts[i:i + step])  # (k, N, 3)
         if K is not None:
             x_gt = project_points(x_gt, K)
         x_gt -= x_est[None]
-        d_sq = np.einsum("kni,kni->kn", x_gt, x_gt)  # squared: sqrt is monotone, taken once
-        best_sq = min(best_sq, float(d_sq.max(axis=1).min()))
+        out[i:i + step] = np.einsum("kni,kni->kn", x_gt, x_gt).max(axis=1)  # squared: sqrt is monotone
+    return out
+
+
+def _min_max_distance(x_est: np.ndarray, pts: np.ndarray, Rs: np.ndarray, ts: np.ndarray,
+                      K: np.ndarray | None) -> float:
+    """``min_k max_n ||x_est[n] - f(Rs[k] pts[n] + ts[k])||`` with f = identity (K None) or
+    the projection by K; x_est (N, 3) camera points or (N, 2) pixels.
+
+    Exact, with pruning: the maximum over a fixed subset of ~512 points is a lower bound of the
+    maximum over all of them, so the symmetries are evaluated in full in the order of their
+    bounds, and the search stops at the first bound that is not below the best full value. A
+    continuous symmetry discretised into hundreds of rotations then costs a few full passes.
+    """
+    sub = slice(None, None, max(1, len(pts) // 512))
+    lower = _max_sq_distances(x_est[sub], pts[sub], Rs, ts, K)
+    order = np.argsort(lower, kind="stable")
+    block = max(1, min(16, _CHUNK_ELEMS // max(1, len(pts))))
+    best_sq = math.inf
+    for i in range(0, len(order), block):
+        ks = order[i:i + block]
+        ks = ks[lower[ks] < best_sq]
+        if not len(ks):
+            break  # sorted bounds: none of the rest can be below the best either
+        best_sq = min(best_sq, float(_max_sq_distances(x_est, pts, Rs[ks], ts[ks], K).min()))
     return math.sqrt(best_sq)
 
 
