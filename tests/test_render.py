@@ -3,6 +3,9 @@ barycentrics reproduce the points, masks agree with depth ordering (T-LESS model
 
 from __future__ import annotations
 
+import subprocess
+import sys
+
 import numpy as np
 import pytest
 import trimesh
@@ -264,3 +267,18 @@ def test_amodal_where_instance_boxes_meet_partly_or_not(tless, renderer):
         assert single.amodal_masks[0].any()
         np.testing.assert_array_equal(single.amodal_masks[0], out.amodal_masks[i])
         np.testing.assert_allclose(single.depth_mm, out.inst_depth_mm[i], atol=1e-4)
+
+
+def test_map_in_fresh_processes_keeps_order_passes_errors_and_refuses_an_unguarded_script(tmp_path):
+    from symnet.render import map_in_fresh_processes
+
+    assert list(map_in_fresh_processes(abs, [3, -1, -4, 1, -5], 2)) == [3, 1, 4, 1, 5]
+    with pytest.raises(ValueError, match="invalid literal"):
+        list(map_in_fresh_processes(int, ["1", "x"], 2))
+    # a script that calls it at import time: every worker re-imports it and dies; Pool used to hang
+    script = tmp_path / "unguarded.py"
+    script.write_text("from symnet.render import map_in_fresh_processes\n"
+                      "print(list(map_in_fresh_processes(abs, [1, -2], 2)))\n")
+    run = subprocess.run([sys.executable, str(script)], capture_output=True, text=True, timeout=300)
+    assert run.returncode != 0
+    assert "put the call under `if __name__ == \"__main__\":`" in run.stderr, run.stderr[-2000:]

@@ -58,7 +58,6 @@ Call ``dataset.set_epoch(e)`` every epoch (as with DistributedSampler), or index
 from __future__ import annotations
 
 import math
-import multiprocessing as mp
 import os
 from collections import OrderedDict
 from collections.abc import Callable
@@ -844,12 +843,13 @@ class TrainDataset(torch.utils.data.Dataset):
         bar = tqdm(total=len(uniq), desc="pre-render", unit="crop", disable=not progress)
         results = {}
         if needs_gl:
-            ctx = _render_pool_context()  # this process must stay free of GL contexts
+            # in other processes: this one must stay free of GL contexts
+            from symnet.render import map_in_fresh_processes
+
             chunks = np.array_split(uniq, max(1, min(len(uniq), 4 * max(1, workers))))
-            with ctx.Pool(max(1, workers)) as pool:
-                for part in pool.imap(_base_crops_worker, [(self, c.tolist()) for c in chunks]):
-                    results.update(part)
-                    bar.update(len(part))
+            for part in map_in_fresh_processes(_base_crops_worker, [(self, c.tolist()) for c in chunks], workers):
+                results.update(part)
+                bar.update(len(part))
         else:
             for r in uniq:
                 results[int(r)] = self.base_crop(int(r))
@@ -858,22 +858,6 @@ class TrainDataset(torch.utils.data.Dataset):
         self.source = PreRenderedSource({int(r): BaseCrop(*results[int(r)], *self.base_box(int(r))) for r in uniq})
         self.sample_rows = rows
         self.images.free()
-
-
-def _render_pool_context():
-    """Where pre-rendering runs: ``forkserver`` where the platform has it, else ``spawn``.
-
-    Neither copies this process, which must stay free of GL contexts. The fork server is a fresh
-    interpreter that imports this module once per process; every pool after the first (the
-    training crops, then the validation crops, each run of a benchmark) forks from it in well
-    under a second, where each spawned worker imports torch again (3-10 s a pool on 2 cores;
-    BENCHMARKS.md "The suite's time").
-    """
-    if "forkserver" in mp.get_all_start_methods():
-        ctx = mp.get_context("forkserver")
-        ctx.set_forkserver_preload(["symnet.data"])
-        return ctx
-    return mp.get_context("spawn")
 
 
 def _base_crops_worker(args) -> dict:

@@ -62,6 +62,49 @@ _MAX_INSTANCES = 1 << 16
 _MAX_FACES = 1 << 24  # face ids travel as exact integers in float32
 
 # --------------------------------------------------------------------------------------
+# Worker processes that render (each its own context; this process's stays out of them)
+
+_WORKERS_DIED = (
+    "a worker process that renders died while starting or running ({cause}). The usual cause: a script "
+    "that calls symnet at its top level; the worker processes import the main module again (Python's "
+    "forkserver and spawn start methods), so put the call under `if __name__ == \"__main__\":`")
+
+
+def fresh_process_context():
+    """The multiprocessing context of rendering workers: ``forkserver`` where the platform has
+    it, else ``spawn``. Neither copies the calling process, which may hold a GL context (Mesa
+    llvmpipe cannot render in a forked copy). The fork server is a fresh interpreter that imports
+    symnet's data and synth modules once per process, so every pool after the first starts in
+    well under a second, where spawned workers import torch again (3-10 s a pool on 2 cores)."""
+    import multiprocessing as mp
+
+    if "forkserver" in mp.get_all_start_methods():
+        ctx = mp.get_context("forkserver")
+        ctx.set_forkserver_preload(["symnet.data", "symnet.synth"])
+        return ctx
+    return mp.get_context("spawn")
+
+
+def map_in_fresh_processes(fn, items: Sequence, workers: int, initializer=None, initargs: tuple = ()):
+    """``fn(item)`` for each of ``items``, in order, computed by ``workers`` processes of
+    :func:`fresh_process_context` (``initializer(*initargs)`` runs once in each); a generator.
+
+    A worker that dies raises RuntimeError saying why that usually happens, where
+    ``multiprocessing.Pool`` would replace it forever and hang. Errors raised by ``fn`` reach the
+    caller as they are.
+    """
+    from concurrent.futures import ProcessPoolExecutor
+    from concurrent.futures.process import BrokenProcessPool
+
+    try:
+        with ProcessPoolExecutor(max(1, int(workers)), mp_context=fresh_process_context(),
+                                 initializer=initializer, initargs=initargs) as pool:
+            yield from pool.map(fn, items)
+    except BrokenProcessPool as e:
+        raise RuntimeError(_WORKERS_DIED.format(cause=e)) from None
+
+
+# --------------------------------------------------------------------------------------
 # Context (one per process)
 
 _CTX = None

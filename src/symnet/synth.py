@@ -559,17 +559,16 @@ def _writer_run(job: SceneJob) -> list[dict]:
 
 def write_scenes(jobs: list[SceneJob], writer_args: tuple, workers: int = 1) -> list[list[dict]]:
     """Run :class:`SceneWriter` (built from ``writer_args``) on ``jobs``, in this process or in
-    ``workers`` spawned ones (each its own GL context); returns each job's targets, in order."""
+    ``workers`` fresh ones (:func:`symnet.render.map_in_fresh_processes`, each its own GL
+    context); returns each job's targets, in order."""
     if not jobs:  # no GL context for a split without images
         return []
     if workers <= 1 or len(jobs) <= 1:
         writer = SceneWriter(*writer_args)
         return [writer(j) for j in jobs]
-    import multiprocessing as mp
+    from symnet.render import map_in_fresh_processes
 
-    with mp.get_context("spawn").Pool(min(int(workers), len(jobs)), initializer=_writer_init,
-                                      initargs=(writer_args,)) as pool:
-        return pool.map(_writer_run, jobs, chunksize=1)
+    return list(map_in_fresh_processes(_writer_run, jobs, min(int(workers), len(jobs)), _writer_init, (writer_args,)))
 
 
 def make_dataset(out_dir: str | os.PathLike, models_dir: str | os.PathLike | None = None,
