@@ -254,10 +254,10 @@ def _ascii_triangle_ply(path: Path) -> tuple[np.ndarray, np.ndarray, np.ndarray 
             return None
         if words[0] == "element" and len(words) == 3 and words[2].isdigit():
             elements.append((words[1], int(words[2]), [], []))
-        elif words[0] == "property" and elements:
-            (elements[-1][3] if words[1:2] == ["list"] else elements[-1][2]).append(words[-1])
-        elif words[0] not in ("format", "element", "property"):
-            return None
+        elif words[0] == "property" and elements and len(words) >= 3:
+            (elements[-1][3] if words[1] == "list" else elements[-1][2]).append(words[-1])
+        elif words[0] != "format":
+            return None  # a line this reader does not know: trimesh reads the file, or says what is wrong
     if [e[0] for e in elements] != ["vertex", "face"]:
         return None
     (_, n_v, v_props, v_lists), (_, n_f, f_props, f_lists) = elements

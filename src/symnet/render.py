@@ -51,7 +51,7 @@ from __future__ import annotations
 import hashlib
 import os
 from collections import OrderedDict
-from collections.abc import Sequence
+from collections.abc import Callable, Iterator, Sequence
 from dataclasses import dataclass
 
 import numpy as np
@@ -85,7 +85,8 @@ def fresh_process_context():
     return mp.get_context("spawn")
 
 
-def map_in_fresh_processes(fn, items: Sequence, workers: int, initializer=None, initargs: tuple = ()):
+def map_in_fresh_processes(fn: Callable, items: Sequence, workers: int, initializer: Callable | None = None,
+                           initargs: tuple = ()) -> Iterator:
     """``fn(item)`` for each of ``items``, in order, computed by ``workers`` processes of
     :func:`fresh_process_context` (``initializer(*initargs)`` runs once in each); a generator.
 
