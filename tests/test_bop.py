@@ -114,6 +114,9 @@ def test_ascii_ply_read_by_numpy_equals_trimesh(tless_models_dir, tmp_path, rng)
     (tmp_path / "short.ply").write_text(text[: len(text) // 2])  # cut in the middle of the body
     with pytest.raises(BopFormatError, match="short.ply"):
         bop.load_ply(tmp_path / "short.ply")
+    (tmp_path / "head.ply").write_text(text[: text.index("end_header") + len("end_header")])  # no body
+    with pytest.raises(BopFormatError, match="head.ply"):
+        bop.load_ply(tmp_path / "head.ply")
 
 
 def test_load_object_models_unknown_id(tless_models_dir):

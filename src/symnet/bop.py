@@ -263,7 +263,10 @@ def _ascii_triangle_ply(path: Path) -> tuple[np.ndarray, np.ndarray, np.ndarray 
     (_, n_v, v_props, v_lists), (_, n_f, f_props, f_lists) = elements
     if v_lists or f_props or len(f_lists) != 1 or not {"x", "y", "z"} <= set(v_props) or n_v == 0:
         return None
-    rows = data[data.index(b"\n", end) + 1:].split(b"\n", n_v)
+    body = data.find(b"\n", end)
+    if body < 0:
+        return None
+    rows = data[body + 1:].split(b"\n", n_v)
     if len(rows) <= n_v:
         return None
     with warnings.catch_warnings():

@@ -97,12 +97,14 @@ def map_in_fresh_processes(fn: Callable, items: Sequence, workers: int, initiali
     from concurrent.futures import ProcessPoolExecutor
     from concurrent.futures.process import BrokenProcessPool
 
+    pool = ProcessPoolExecutor(max(1, int(workers)), mp_context=fresh_process_context(),
+                               initializer=initializer, initargs=initargs)
     try:
-        with ProcessPoolExecutor(max(1, int(workers)), mp_context=fresh_process_context(),
-                                 initializer=initializer, initargs=initargs) as pool:
-            yield from pool.map(fn, items)
+        yield from pool.map(fn, items)
     except BrokenProcessPool as e:
         raise RuntimeError(_WORKERS_DIED.format(cause=e)) from None
+    finally:  # after an error (or a caller that stops early) the items not started are dropped
+        pool.shutdown(wait=True, cancel_futures=True)
 
 
 # --------------------------------------------------------------------------------------
