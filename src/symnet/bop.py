@@ -297,17 +297,20 @@ def load_ply(path: str | os.PathLike) -> tuple[np.ndarray, np.ndarray, np.ndarra
     Returns ``vertices`` (N, 3) float32 mm, ``faces`` (M, 3) int64, ``colors`` (N, 3) uint8
     or None.
     """
-    import trimesh
-
     path = Path(path)
     if not path.is_file():
         raise BopFormatError(f"{path}: PLY file not found")
-    fast = _ascii_triangle_ply(path)
-    if fast is not None:
-        vertices, faces, colors = fast
-        if faces.min() < 0 or faces.max() >= len(vertices):
-            raise BopFormatError(f"{path}: face vertex indices outside 0..{len(vertices) - 1}")
-        return fast
+    mesh = _ascii_triangle_ply(path) or _trimesh_ply(path)
+    vertices, faces, _ = mesh
+    if faces.min() < 0 or faces.max() >= len(vertices):
+        raise BopFormatError(f"{path}: face vertex indices outside 0..{len(vertices) - 1}")
+    return mesh
+
+
+def _trimesh_ply(path: Path) -> tuple[np.ndarray, np.ndarray, np.ndarray | None]:
+    """:func:`load_ply` of the files :func:`_ascii_triangle_ply` leaves to trimesh."""
+    import trimesh
+
     try:
         mesh = trimesh.load(path, file_type="ply", process=False, force="mesh")
     except Exception as e:  # trimesh raises many types

@@ -166,8 +166,10 @@ def _min_max_distance(x_est: np.ndarray, pts: np.ndarray, Rs: np.ndarray, ts: np
     bounds, and the search stops at the first bound that is not below the best full value. A
     continuous symmetry discretised into hundreds of rotations then costs a few full passes.
     """
-    sub = slice(None, None, max(1, len(pts) // 512))
-    lower = _max_sq_distances(x_est[sub], pts[sub], Rs, ts, K)
+    stride = len(pts) // 512
+    if stride <= 1:  # a small model: the bounds would be the full maxima already
+        return math.sqrt(float(_max_sq_distances(x_est, pts, Rs, ts, K).min()))
+    lower = _max_sq_distances(x_est[::stride], pts[::stride], Rs, ts, K)
     order = np.argsort(lower, kind="stable")
     block = max(1, min(16, _CHUNK_ELEMS // max(1, len(pts))))
     best_sq = math.inf
