@@ -113,7 +113,9 @@ def main(argv: list[str] | None = None) -> int:
     collate = torch.utils.data.default_collate
     val_batches = [(b, gt_maps(b, bits_kept, flip, rng)) for b in (collate(val[i:i + 256]) for i in range(0, len(val), 256))]
     model = build_training_model(cfg, data)
-    loss_fn = build_loss(cfg.loss, [data.objects[o] for o in data.obj_ids], model.z_scale)
+    tables = getattr(data.dataset, "tables", None)
+    loss_fn = build_loss(cfg.loss, [data.objects[o] for o in data.obj_ids], model.z_scale,
+                         None if tables is None else [tables[o] for o in data.obj_ids], cfg.model.bits)
     opt = torch.optim.Adam(model.cpr.parameters(), lr=cfg.optim.lr, weight_decay=cfg.optim.weight_decay)
     sched = torch.optim.lr_scheduler.LambdaLR(opt, lr_lambda_factory(cfg.optim.warmup_steps, a.steps, cfg.optim.schedule))
     samples = SeededSamples(data.dataset, a.seed)

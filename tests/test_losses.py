@@ -293,3 +293,70 @@ def test_deep_weight_adds_the_deep_term_to_the_loss():
 def test_table_length_mismatch_is_an_error():
     with pytest.raises(ValueError, match="one entry per object"):
         SymNetLoss(LossConfig(), [torch.eye(3)[None]], [], [1.0], 1.0)
+
+
+@pytest.fixture(scope="module")
+def mixture_object(tmp_path_factory):
+    """The built-in mixture object 4 (a cylinder with a knob) and its 4-bit SymCode table with the
+    built-in parts file (body: turns about z and the half turn about x; knob: no symmetry)."""
+    from symnet import bop
+    from symnet.encoding import encode_object
+    from symnet.symmetry import validate_parts
+    from symnet.synth import builtin_parts, write_builtin_models
+
+    models = tmp_path_factory.mktemp("mixture") / "models"
+    write_builtin_models(models, [4])
+    model = bop.load_object_models(models, [4])[4]
+    return model, encode_object(model, 4, parts=validate_parts(builtin_parts())[4], min_vertices=20000)
+
+
+def test_hidden_part_tables_give_the_mixture_bodys_group_and_the_codes_only_its_parts_carry(mixture_object):
+    from symnet.encoding import encode_object
+    from symnet.model.losses import hidden_part_tables
+
+    model, table = mixture_object
+    (body,), part_codes = hidden_part_tables([table], 4, 0.1)
+    R, t = body
+    assert R.shape == (2 * math.ceil(math.pi / 0.1), 3, 3) and torch.allclose(t, torch.zeros_like(t), atol=1e-9)
+    # each transform keeps the axis line (z to +-z) and is a rotation
+    assert torch.allclose(R[:, 2, 2].abs(), torch.ones(len(R)), atol=1e-6)
+    assert torch.allclose(torch.linalg.det(R), torch.ones(len(R)), atol=1e-6)
+    codes = np.asarray(table.codes)
+    in_body = np.asarray(table.group_id) == np.bincount(table.group_id).argmax()
+    shown = part_codes[0].nonzero().flatten().numpy()
+    assert len(shown) > 0 and not np.isin(codes[in_body], shown).any() and np.isin(codes[~in_body], shown).any()
+    # one-group objects (no parts file) have no body to switch to
+    (none,), none_codes = hidden_part_tables([encode_object(model, 4, min_vertices=20000)], 4, 0.1)
+    assert none is None and not none_codes.any()
+
+
+def test_hidden_part_px_takes_the_body_symmetries_only_where_the_crop_shows_no_part(mixture_object):
+    model, table = mixture_object
+    rng = np.random.default_rng(3)
+    R_gt = torch.as_tensor(random_rotation(rng, 2), dtype=torch.float32)
+    flip = torch.diag(torch.tensor([1.0, -1.0, -1.0]))  # the body's half turn about x
+    out, batch = _batch_out(R_gt, R_gt @ flip, b_size=8)
+    part_code = int(np.flatnonzero(_part_codes(table))[0])
+    body_code = int(np.setdiff1d(np.arange(16), np.flatnonzero(_part_codes(table)))[0])
+    vis = torch.ones(2, 8, 8)
+    cells = torch.full((2, 8, 8), body_code)
+    cells[1, :2, :3] = part_code  # crop 1 shows 6 pixels of the knob's codes, crop 0 none
+    batch.update(mask_visib=vis, mask_amodal=vis, code_bits=((cells[:, None] >> torch.arange(3, -1, -1)[None, :, None, None]) & 1).float())
+    cfg = LossConfig(pm_points=128, sym_disc_step=0.1, hidden_part_px=4)
+    # two objects (the same model twice), so that rows n + i of the body tables are exercised
+    loss = build_loss(cfg, [model, model], z_scale=1000.0, tables=[table, table], bits=4)
+    batch["obj_index"] = torch.tensor([1, 1])
+    assert loss.symmetry_rows(batch).tolist() == [3, 1]  # body row for crop 0, annotation row for crop 1
+    assert loss.points.shape == (2, 128, 3) and loss.sym_t.shape[0] == 4
+    pm = loss.point_matching(out["R_allo"], R_gt, loss.symmetry_rows(batch))
+    assert pm[0] < 1e-5 < 0.1 < pm[1]  # the flip is free only where the knob is hidden
+    off = build_loss(LossConfig(pm_points=128, sym_disc_step=0.1), [model], z_scale=1000.0)
+    assert (off.point_matching(out["R_allo"], R_gt, torch.zeros(2, dtype=torch.long)) > 0.1).all()
+    with pytest.raises(ValueError, match="code tables"):
+        build_loss(cfg, [model], z_scale=1000.0)
+
+
+def _part_codes(table) -> np.ndarray:
+    from symnet.model.losses import hidden_part_tables
+
+    return hidden_part_tables([table], 4, 0.1)[1][0].numpy()

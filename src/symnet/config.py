@@ -166,6 +166,10 @@ class LossConfig(_Section):
     # sigma 0.7, two seeds): the median depth error +0.05 / +0.07 diameters, ADD(-S) -0.015 / -0.044
     cpr_gt_maps_blur: float = 0.0
     sym_disc_step: float = 0.05  # discretisation of continuous symmetries for the losses (rad)
+    # not in the paper; 0 = off: a mixture object's crop whose GT visible mask shows fewer than this many
+    # pixels of the codes only its symmetry-breaking parts carry takes its body's symmetries (parts
+    # file) in the rotation and point-matching losses (symnet.model.losses module doc)
+    hidden_part_px: int = 0
 
 
 @dataclass
@@ -356,6 +360,7 @@ def validate_config(cfg: Config, source: str = "config") -> None:
     check_probability("loss.cpr_gt_maps", cfg.loss.cpr_gt_maps, source)
     check_probability("loss.cpr_gt_maps_end", cfg.loss.cpr_gt_maps_end, source)
     check_non_negative("loss.cpr_gt_maps_blur", cfg.loss.cpr_gt_maps_blur, source)
+    check_non_negative("loss.hidden_part_px", cfg.loss.hidden_part_px, source)
     d = cfg.train.ema_decay
     if d is not None and not 0.0 <= d < 1.0:
         raise ValueError(f"{source}: train.ema_decay must be in [0, 1) or null (off), got {d}")

@@ -867,7 +867,9 @@ def _build_state(data, cfg: Config, run_dir: Path, dinfo: DistInfo, device: torc
     np.random.seed(seed % 2**32)
     random.seed(seed)
     model = build_training_model(cfg, data).to(device)
-    loss_fn = build_loss(cfg.loss, [data.objects[i] for i in obj_ids], model.z_scale).to(device)
+    tables = getattr(data.dataset, "tables", None)
+    loss_fn = build_loss(cfg.loss, [data.objects[i] for i in obj_ids], model.z_scale,
+                         None if tables is None else [tables[i] for i in obj_ids], int(cfg.model.bits)).to(device)
     optimizer = _optimizer(cfg, model.parameters())
     total = int(cfg.train.max_steps)
     # a run whose horizon was refitted after its warm-up goes on from the refit's anchor (checkpoints

@@ -34,7 +34,17 @@ the four terms without weights):
   rotation, points (and symmetry offsets) divided by the object's extent so that every object
   weighs the same. Weight ``pm_weight``.
 
-The per-object tables come from ``bop.ObjectModel`` (this module does not import bop).
+``hidden_part_px`` (not in the paper; 0 = off): the symmetries of those two pose terms for a
+mixture object (a parts file's symmetric body with parts that break its symmetry, e.g. a cylinder
+with a knob) depend on what the crop shows. A crop whose GT visible mask has fewer than
+``hidden_part_px`` pixels of codes that only the breaking parts carry (:func:`hidden_part_tables`)
+takes the body's symmetries: nothing in it tells those poses apart. A crop that shows the parts
+takes the annotation's. With the annotation's alone, an L1 target that the image cannot decide
+pulls the prediction to the median of its modes (for a cylinder whose knob is hidden, R6d columns
+near 0 and an arbitrary orthonormalised rotation).
+
+The per-object tables come from ``bop.ObjectModel`` (this module does not import bop) and, for
+``hidden_part_px``, from the code tables (``symnet.encoding.CodeTable``).
 """
 
 from __future__ import annotations
@@ -66,6 +76,47 @@ def object_tables(objects: list, sym_disc_step: float, n_points: int, seed: int 
         points.append(torch.as_tensor(v[idx]))
         extents.append(float((v.max(0) - v.min(0)).max()))
     return sym_R, sym_t, points, extents
+
+
+def hidden_part_tables(tables: list, bits: int, sym_disc_step: float
+                       ) -> tuple[list[tuple[torch.Tensor, torch.Tensor] | None], torch.Tensor]:
+    """The body symmetries and breaking-part codes of ``loss.hidden_part_px``, per code table.
+
+    tables: ``symnet.encoding.CodeTable`` per object (the run's order), with their group fields.
+    An object's body is the symmetric group (``group_kind`` not none) holding most of its
+    vertices; when its table has vertices in other groups too (a mixture object), the body's
+    transforms are ``(R (K,3,3), t (K,3) mm)`` float32 as BOP discretises them
+    (:func:`symnet.bop.symmetry_transformations` of the group's discrete part and axis, at
+    ``sym_disc_step`` rad), else None. Returns those and ``part_codes`` (n, 2^bits) bool: the codes
+    of the first ``bits`` bits that vertices outside the body carry and none of the body's does.
+    """
+    from symnet.bop import symmetry_transformations
+    from symnet.symmetry import SYM_CONTINUOUS, SYM_NONE
+
+    bodies, part_codes = [], torch.zeros(len(tables), 2 ** int(bits), dtype=torch.bool)
+    for i, table in enumerate(tables):
+        table.require_groups()
+        present = [int(g) for g in table.groups_present()]
+        symmetric = [g for g in present if table.group_kind[g] != SYM_NONE]
+        if len(present) < 2 or not symmetric:
+            bodies.append(None)
+            continue
+        counts = np.bincount(table.group_id.astype(np.int64), minlength=len(table.group_kind))
+        body = max(symmetric, key=lambda g: counts[g])
+        R, t = table.group_transforms_Rt(body)
+        m = np.tile(np.eye(4), (len(R), 1, 1))
+        m[:, :3, :3], m[:, :3, 3] = R, t
+        info = {"symmetries_discrete": [x.reshape(-1).tolist() for x in m[1:]]}
+        if table.group_kind[body] == SYM_CONTINUOUS:
+            info["symmetries_continuous"] = [{"axis": table.group_axis[body].tolist(),
+                                              "offset": table.group_offset[body].tolist()}]
+        bR, bt = symmetry_transformations(info, sym_disc_step)
+        bodies.append((torch.as_tensor(bR, dtype=torch.float32), torch.as_tensor(bt, dtype=torch.float32)))
+        prefix = table.codes.astype(np.int64) >> (int(table.bits) - int(bits))
+        in_body = table.group_id == body
+        only_parts = np.setdiff1d(np.unique(prefix[~in_body]), np.unique(prefix[in_body]))
+        part_codes[i, torch.as_tensor(only_parts)] = True
+    return bodies, part_codes
 
 
 def _pad_stack(tensors: list[torch.Tensor]) -> torch.Tensor:
@@ -131,7 +182,8 @@ class SymNetLoss(nn.Module):
     """
 
     def __init__(self, cfg: LossConfig, sym_R: list[torch.Tensor], points: list[torch.Tensor],
-                 extents: list[float], z_scale: float, sym_t: list[torch.Tensor] | None = None):
+                 extents: list[float], z_scale: float, sym_t: list[torch.Tensor] | None = None,
+                 hidden_parts: tuple[list, torch.Tensor] | None = None):
         super().__init__()
         if not (len(sym_R) == len(points) == len(extents)):
             raise ValueError("SymNetLoss: sym_R, points and extents need one entry per object")
@@ -143,16 +195,42 @@ class SymNetLoss(nn.Module):
         self.cfg = cfg
         self.z_scale = float(z_scale)
         ext = torch.as_tensor(extents, dtype=torch.float32).clamp_min(1e-6)
-        self.register_buffer("sym_R", _pad_stack([torch.as_tensor(r, dtype=torch.float32) for r in sym_R]))
-        self.register_buffer("sym_t", _pad_stack([torch.as_tensor(t, dtype=torch.float32) for t in sym_t])
-                             / ext[:, None, None])
+        sym_R = [torch.as_tensor(r, dtype=torch.float32) for r in sym_R]
+        sym_t = [torch.as_tensor(t, dtype=torch.float32) for t in sym_t]
+        n = len(sym_R)
+        if cfg.hidden_part_px > 0:
+            # hidden_parts: hidden_part_tables' (bodies, part_codes); the bodies' tables stacked after
+            # the annotation's, all padded to one K
+            if hidden_parts is None:
+                raise ValueError("loss.hidden_part_px > 0 needs the code tables' bodies (hidden_part_tables)")
+            bodies, part_codes = hidden_parts
+            sym_R = sym_R + [sym_R[i] if b is None else b[0] for i, b in enumerate(bodies)]
+            sym_t = sym_t + [sym_t[i] if b is None else b[1] for i, b in enumerate(bodies)]
+            self.register_buffer("part_codes", torch.as_tensor(part_codes, dtype=torch.bool))
+        rows_ext = ext.repeat(len(sym_R) // n)  # the extent of each row's object
+        self.register_buffer("sym_R", _pad_stack(sym_R))
+        self.register_buffer("sym_t", _pad_stack(sym_t) / rows_ext[:, None, None])
+        self.n_objects = n
         self.register_buffer("points", torch.stack([torch.as_tensor(p, dtype=torch.float32) for p in points])
                              / ext[:, None, None])
+
+    def symmetry_rows(self, batch: dict[str, torch.Tensor]) -> torch.Tensor:
+        """(B,) int64 row of each sample's symmetry table: its object's annotation, or with
+        ``hidden_part_px`` its body's (row ``n_objects + obj_index``) when the GT visible mask shows
+        fewer than ``hidden_part_px`` pixels of the object's breaking-part codes."""
+        obj = batch["obj_index"]
+        if self.cfg.hidden_part_px <= 0:
+            return obj
+        cells = code_cell_index(batch["code_bits"].float()).flatten(1)  # (B, HW)
+        shown = torch.gather(self.part_codes[obj], 1, cells) & (batch["mask_visib"].flatten(1) > 0.5)
+        hidden = shown.sum(dim=1) < int(self.cfg.hidden_part_px)
+        return torch.where(hidden, obj + self.n_objects, obj)
 
     def closest_symmetric(self, R_pred: torch.Tensor, R_gt: torch.Tensor, obj_index: torch.Tensor
                           ) -> tuple[torch.Tensor, torch.Tensor]:
         """Index (B,) and rotation (B,3,3) of the symmetric GT ``R_gt @ S_k`` closest to ``R_pred``
-        (Frobenius distance, i.e. smallest rotation angle)."""
+        (Frobenius distance, i.e. smallest rotation angle). ``obj_index``: rows of the symmetry
+        tables (:meth:`symmetry_rows`; the object's index without ``hidden_part_px``)."""
         S = self.sym_R[obj_index]  # (B,K,3,3)
         cand = R_gt.unsqueeze(1) @ S
         d = (cand - R_pred.detach().unsqueeze(1)).pow(2).sum(dim=(-1, -2))
@@ -161,8 +239,8 @@ class SymNetLoss(nn.Module):
 
     def point_matching(self, R_pred: torch.Tensor, R_gt: torch.Tensor, obj_index: torch.Tensor) -> torch.Tensor:
         """(B,) ADD-S style distance: min over k of mean_p |R_pred x_p - R_gt (S_k x_p + t_k)|
-        in object extents."""
-        x = self.points[obj_index]  # (B,P,3)
+        in object extents. ``obj_index``: rows of the symmetry tables, as in :meth:`closest_symmetric`."""
+        x = self.points[obj_index % self.n_objects]  # (B,P,3)
         S = self.sym_R[obj_index]  # (B,K,3,3)
         t = self.sym_t[obj_index]  # (B,K,3)
         # The minimum's gradient reaches only its argmin, so the K candidates are compared without
@@ -187,7 +265,6 @@ class SymNetLoss(nn.Module):
         out: the model's output dict; batch: a collated training batch (``docs/interfaces.md``).
         """
         c = self.cfg
-        obj = batch["obj_index"]
         vis = batch["mask_visib"].unsqueeze(1).float()
         amo = batch["mask_amodal"].unsqueeze(1).float()
         p_vis = torch.sigmoid(out["mask_visib_logits"].float())
@@ -219,13 +296,14 @@ class SymNetLoss(nn.Module):
 
         R_allo_gt = batch["R_allo"].float()
         R_allo_pred = out["R_allo"] if "R_allo" in out else rot6d_to_matrix(out["r6d"])
-        _, R_target = self.closest_symmetric(R_allo_pred, R_allo_gt, obj)
+        rows = self.symmetry_rows(batch)
+        _, R_target = self.closest_symmetric(R_allo_pred, R_allo_gt, rows)
         l_rot = (out["r6d"] - matrix_to_rot6d(R_target)).abs().mean()
         site_t = batch["site"].float()
         site_p = out["site"]
         scale = site_p.new_tensor([1.0, 1.0, 1.0 / self.z_scale])
         l_trans = ((site_p - site_t) * scale).abs().mean()
-        l_pm = self.point_matching(R_allo_pred, R_allo_gt, obj).mean()
+        l_pm = self.point_matching(R_allo_pred, R_allo_gt, rows).mean()
 
         l_xyz = logits.new_zeros(())
         if c.xyz_weight > 0:
@@ -241,7 +319,14 @@ class SymNetLoss(nn.Module):
                 "trans": l_trans.detach(), "pm": l_pm.detach(), "xyz": l_xyz.detach(), "deep": l_deep.detach()}
 
 
-def build_loss(cfg: LossConfig, objects: list, z_scale: float) -> SymNetLoss:
-    """:class:`SymNetLoss` for ``objects`` (``bop.ObjectModel``, in the run's obj_ids order)."""
+def build_loss(cfg: LossConfig, objects: list, z_scale: float, tables: list | None = None,
+               bits: int | None = None) -> SymNetLoss:
+    """:class:`SymNetLoss` for ``objects`` (``bop.ObjectModel``, in the run's obj_ids order);
+    ``loss.hidden_part_px`` also needs their code tables and the bits trained (``model.bits``)."""
     sym_R, sym_t, points, extents = object_tables(objects, cfg.sym_disc_step, cfg.pm_points)
-    return SymNetLoss(cfg, sym_R, points, extents, z_scale, sym_t=sym_t)
+    hidden = None
+    if cfg.hidden_part_px > 0:
+        if tables is None or bits is None:
+            raise ValueError("loss.hidden_part_px > 0 needs the objects' code tables and model.bits")
+        hidden = hidden_part_tables(tables, bits, cfg.sym_disc_step)
+    return SymNetLoss(cfg, sym_R, points, extents, z_scale, sym_t=sym_t, hidden_parts=hidden)
