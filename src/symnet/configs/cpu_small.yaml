@@ -100,6 +100,15 @@ loss:
   # A schedule 1.0 -> 0.5 instead (loss.cpr_gt_maps_end, runs TFS, two seeds): rotation +4.7 / +5.1 deg,
   # ADD(-S) -0.005 / -0.010, so constant it stays.
   cpr_gt_maps: 0.8
+  # a crop of the mixture object (obj 4: a cylinder whose knob alone breaks the body's turns and flip)
+  # that shows fewer than 4 GT pixels of the knob's own codes takes the body's symmetries in the pose
+  # losses. With the annotation's alone CPR hedged between the poses such a crop cannot tell apart: its
+  # R6d columns for obj 4 had norms 0.20-0.29 (others 0.94-1.0), the axis 21-28 deg off even with the
+  # knob in view. Issue-9 runs HP (3,000 steps, two seeds, fresh sets 4242 / 777): R6d norms 0.81-0.87,
+  # obj 4's axis 11-16 deg off where the knob shows, obj 4's AR +0.051 / +0.022 / +0.051 / +0.240,
+  # ADD(-S) +0.061 / 0.000 / +0.015 / +0.010; the AR of all objects +0.007 / +0.009 / -0.027 / +0.013
+  # (the other objects' seed noise). tless_pbr keeps it off (not measured at GPU budgets).
+  hidden_part_px: 4
 optim:
   optimizer: adam
   lr: 3.0e-3              # rung 0 (600 steps): bit 1 0.33 -> 0.28, bit 2 0.25 -> 0.22
