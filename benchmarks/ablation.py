@@ -28,6 +28,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import shutil
 import sys
 import time
 from dataclasses import dataclass
@@ -106,6 +107,8 @@ def run_ablation(out: Path, budget: Budget, models_dir: Path, obj_ids: list[int]
     dataset = out / "dataset"
     timings: dict[str, float] = {}
     if not (dataset / "test_targets_bop19.json").is_file():
+        if dataset.exists():  # a run killed while it synthesised: start the dataset again
+            shutil.rmtree(dataset)
         t = time.perf_counter()
         make_dataset(dataset, models_dir=models_dir, obj_ids=obj_ids, n_train=budget.train_images,
                      n_test=budget.test_images, seed=seed, width=budget.width, height=budget.height)

@@ -292,3 +292,94 @@ def test_image_size_reads_the_header(bop_fixture_dir):
     w, h = bop.image_size(ds, "test_primesense", r.scene_id, r.im_id)
     assert bop.load_image(ds.rgb_path("test_primesense", r.scene_id, r.im_id)).shape[:2] == (h, w)
     assert ds.image_size("test_primesense", r.scene_id, r.im_id) == (w, h)
+
+
+def test_sixteen_bit_grey_images_are_scaled_not_clipped(tmp_path, rng):
+    from PIL import Image
+
+    grey16 = rng.integers(0, 65536, size=(6, 9)).astype(np.uint16)
+    Image.fromarray(grey16).save(tmp_path / "g16.png")
+    im = bop.load_image(tmp_path / "g16.png")
+    assert im.shape == (6, 9, 3) and im.dtype == np.uint8
+    np.testing.assert_array_equal(im[..., 0], np.round(grey16 * (255 / 65535)).astype(np.uint8))
+    assert (im[..., 0] == im[..., 2]).all() and 0 < im.mean() < 255
+    Image.fromarray(rng.random((4, 4)).astype(np.float32)).save(tmp_path / "f.tiff")
+    with pytest.raises(BopFormatError, match=r"f.tiff: a floating-point image"):
+        bop.load_image(tmp_path / "f.tiff")
+
+
+@pytest.mark.parametrize("K", [[0, 0, 3, 0, 5, 4, 0, 0, 1], [5, 0, 3, 0, -5, 4, 0, 0, 1],
+                               [5, 0, 3, 0, 5, 4, 0, 0, 0], [5, 0, 3, 2, 5, 4, 0, 0, 1]])
+def test_cameras_that_are_not_pinhole_matrices_are_refused(tmp_path, K):
+    cams = {"0": {"cam_K": K, "depth_scale": 0.1}}
+    (tmp_path / "scene_camera.json").write_text(json.dumps(cams))
+    with pytest.raises(BopFormatError, match=r"scene_camera.json: image 0.*cam_K must be finite with fx > 0"):
+        bop.load_scene_camera(tmp_path / "scene_camera.json")
+    with pytest.raises(BopFormatError, match="cam_K must be finite"):
+        bop.check_camera_K("K.json", "camera", np.asarray(K, float))
+
+
+def test_atomic_write_gives_files_the_usual_mode_and_refuses_a_folder(tmp_path):
+    import os
+
+    mask = os.umask(0o022)
+    os.umask(mask)
+    bop.save_json(tmp_path / "a.json", {"x": 1})  # the mode open() gives (mkstemp's is 0600)
+    assert (tmp_path / "a.json").stat().st_mode & 0o777 == 0o666 & ~mask
+    os.chmod(tmp_path / "a.json", 0o640)
+    bop.save_json(tmp_path / "a.json", {"x": 2})  # a replaced file keeps its mode
+    assert (tmp_path / "a.json").stat().st_mode & 0o777 == 0o640
+    (tmp_path / "d").mkdir()
+    with pytest.raises(BopFormatError, match="is a folder"):
+        bop.save_json(tmp_path / "d", {})
+    with pytest.raises(ValueError, match=r"b.json: cannot be written as JSON.*NaN or infinite"):
+        bop.save_json(tmp_path / "b.json", {"x": float("nan")})
+    assert not (tmp_path / "b.json").exists()
+
+
+def test_results_csv_header_and_non_finite_numbers(tmp_path):
+    p = tmp_path / "r.csv"
+    R = "1 0 0 0 1 0 0 0 1"
+    p.write_text(f"scene_id,obj_id,im_id,score,R,t,time\n1,0,4,0.9,{R},0 0 700,0.1\n")
+    with pytest.raises(BopFormatError, match=r"r.csv: line 1: header .*expected 'scene_id,im_id,obj_id,score,R,t,time'"):
+        bop.load_results_csv(p)
+    p.write_text(f"\ufeffscene_id,im_id,obj_id,score,R,t,time\n1,0,4,0.9,{R},0 0 700,0.1\n", encoding="utf-8")
+    assert len(bop.load_results_csv(p)) == 1  # a byte-order mark before the header is fine
+    for score, time_s in (("nan", "0.1"), ("0.9", "inf")):
+        p.write_text(f"scene_id,im_id,obj_id,score,R,t,time\n1,0,4,{score},{R},0 0 700,{time_s}\n")
+        with pytest.raises(BopFormatError, match="line 2: score and time must be finite"):
+            bop.load_results_csv(p)
+    est = bop.PoseEstimate(1, 0, 4, 0.9, np.eye(3), np.array([0.0, 0.0, np.nan]), 0.1)
+    with pytest.raises(ValueError, match=r"o.csv: estimate 0 \(scene 1, image 0, obj 4\) has a non-finite"):
+        bop.save_results_csv(tmp_path / "o.csv", [est])
+    assert not (tmp_path / "o.csv").exists()
+
+
+@pytest.mark.parametrize("target", [{"scene_id": 1, "im_id": 0, "obj_id": 4, "inst_count": 0},
+                                    {"scene_id": 1, "im_id": 0, "obj_id": 4.5, "inst_count": 1},
+                                    {"scene_id": 1, "im_id": "0", "obj_id": 4, "inst_count": 1}])
+def test_test_targets_need_integer_ids_and_a_positive_count(tmp_path, target):
+    (tmp_path / "t.json").write_text(json.dumps([target]))
+    with pytest.raises(BopFormatError, match=r"t.json: target 0: .*inst_count an integer >= 1"):
+        bop.load_test_targets(tmp_path / "t.json")
+
+
+def test_detections_fields_of_the_wrong_type_are_named(tmp_path):
+    det = {"scene_id": 1, "image_id": 0, "category_id": 4, "bbox": [1, 2, 3, 4], "score": 0.5, "time": 0.1}
+    (tmp_path / "d.json").write_text(json.dumps([{**det, "category_id": 4.0}]))
+    assert bop.load_detections(tmp_path / "d.json")[0].obj_id == 4  # an integral float is an id
+    for key, value, message in (("category_id", "x", "must be an integer"), ("image_id", 1.5, "must be an integer"),
+                                ("time", "x", "must be a finite number"), ("score", None, "must be a finite number")):
+        (tmp_path / "d.json").write_text(json.dumps([{**det, key: value}]))
+        with pytest.raises(BopFormatError, match=rf"d.json: detection 0: '{key}' {message}"):
+            bop.load_detections(tmp_path / "d.json")
+
+
+def test_models_info_misspelt_symmetry_keys_are_refused(tmp_path):
+    for info, message in (({"diameter": 10.0, "symmetries_discret": []}, "unknown key 'symmetries_discret'"),
+                          ({"diameter": 10.0, "symmetries_continuous": [{"axis": [0, 0, 1], "offset": [0, 0, 0],
+                                                                         "axsi": 1}]}, r"unknown keys \['axsi'\]"),
+                          ({"diameter": float("inf")}, "'diameter' must be a finite positive number")):
+        (tmp_path / "models_info.json").write_text(json.dumps({"1": info}))
+        with pytest.raises(BopFormatError, match=r"models_info.json: object 1: .*" + message):
+            bop.load_models_info(tmp_path / "models_info.json")

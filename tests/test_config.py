@@ -172,3 +172,17 @@ def test_a_key_given_twice_in_a_config_file_is_an_error(tmp_path):
     # the shipped configs have no repeated key
     for name in ("cpu_small", "tless_pbr"):
         assert C.load_config(name).model.bits > 0
+
+
+@pytest.mark.parametrize("override, message", [
+    ("train.batch_size=0", "train.batch_size must be a finite number > 0"),
+    ("optim.lr=nan", "optim.lr must be a finite number > 0"),
+    ("optim.lr=-1", "optim.lr must be a finite number > 0"),
+    ("data.num_workers=-1", "data.num_workers must be a finite number >= 0"),
+    ("train.max_minutes=-1", "train.max_minutes must be a finite number > 0"),
+    ("data.dzi_scale=-1", "data.dzi_scale must be a finite number >= 0"),
+    ("loss.hidden_part_px=-2", "loss.hidden_part_px must be a finite number >= 0"),
+])
+def test_numeric_options_out_of_range_are_refused_by_key(override, message):
+    with pytest.raises(ValueError, match="overrides: " + message):
+        C.load_config("cpu_small", [override])

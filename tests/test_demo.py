@@ -5,6 +5,7 @@ from __future__ import annotations
 import json
 
 import numpy as np
+import pytest
 
 from symnet import bop
 
@@ -77,3 +78,13 @@ def test_demo_end_to_end(tmp_path):
         scores = json.loads((report.parent / f"scores_{name}.json").read_text())
         assert scores["counts"]["rows"] == len(rows) and scores["counts"]["rows_evaluated"] > 0
         assert 0.0 <= scores["bop19_average_recall"] <= 1.0
+
+
+def test_demo_refuses_bad_options_before_any_work(tmp_path):
+    from symnet.demo import run_demo
+
+    for kwargs, message in (({"minutes": -1.0}, "minutes must be a finite number > 0"),
+                            ({"overrides": ["optim.lr=abc"]}, "optim.lr")):
+        with pytest.raises(ValueError, match=message):
+            run_demo(tmp_path / "demo", **kwargs)
+    assert not (tmp_path / "demo").exists()

@@ -564,3 +564,28 @@ def test_encode_command_uses_the_datasets_parts_file(tmp_path, capsys):
     assert main(["encode", str(ds), "--bits", "4", "--parts", str(ds / "parts.json"), "--no-parts"]) == 2
     assert "exclude each other" in capsys.readouterr().err
     assert dataset_parts_path(tmp_path) is None and dataset_parts_path(ds) == ds / "parts.json"
+
+
+def test_an_encode_never_leaves_a_folder_of_mixed_code_lengths(tmp_path):
+    """Encoding some objects again keeps the others' summaries; another --bits or --scheme beside
+    tables that stay is refused, and a folder mixed anyway (a killed run) is refused on load."""
+    import json
+    import shutil
+
+    from symnet.encoding import encode_dataset
+    from symnet.labels import load_code_tables
+    from symnet.synth import write_builtin_models
+
+    write_builtin_models(tmp_path / "ds" / "models", [1, 5])
+    out = tmp_path / "codes"
+    encode_dataset(tmp_path / "ds", bits=4, out_dir=out, min_vertices=4000, verbose=False)
+    encode_dataset(tmp_path / "ds", bits=4, obj_ids=[5], out_dir=out, min_vertices=4000, verbose=False)
+    assert set(json.loads((out / "summary.json").read_text())) == {"1", "5"}
+    with pytest.raises(ValueError, match=r"obj_000001.npz \(4 bits, symcode\).*\(8 bits, symcode\)"):
+        encode_dataset(tmp_path / "ds", bits=8, obj_ids=[5], out_dir=out, min_vertices=4000, verbose=False)
+    assert len(load_code_tables(out)) == 2  # nothing was written by the refused run
+    encode_dataset(tmp_path / "ds", bits=8, obj_ids=[5], out_dir=tmp_path / "codes8", min_vertices=4000,
+                   verbose=False)
+    shutil.copy(tmp_path / "codes8" / "obj_000005.npz", out / "obj_000005.npz")
+    with pytest.raises(ValueError, match="code tables disagree on the number of bits or the scheme"):
+        load_code_tables(out)

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import json
 from types import SimpleNamespace
 
 import numpy as np
@@ -359,3 +360,43 @@ def test_list_images_ids_and_load_camera_errors(tmp_path):
     cam.write_text('{"f": 1}')
     with pytest.raises(bop.BopFormatError, match="cam_K"):
         load_camera(cam)
+
+
+def test_boxes_files_and_image_inputs_are_checked(tmp_path):
+    from symnet.infer import _check_image_input, load_boxes
+
+    images = {0: tmp_path / "IMG_0001.png"}
+    box = {"obj_id": 1, "bbox": [8, 0, 158, 76]}
+    for bad, message in (({**box, "scroe": 0.3}, r"unknown keys \['scroe'\]"),
+                         ({**box, "obj_id": 1.7}, "'obj_id' must be an integer, got 1.7"),
+                         ({**box, "obj_id": "abc"}, "'obj_id' must be an integer, got 'abc'"),
+                         ({**box, "score": "high"}, "'score' must be a finite number, got 'high'"),
+                         ({**box, "score": float("nan")}, "'score' must be a finite number, got nan")):
+        (tmp_path / "b.json").write_text(json.dumps({"IMG_0001.png": [bad]}))
+        with pytest.raises(bop.BopFormatError, match=r"b.json: image 'IMG_0001.png', box 0: .*" + message):
+            load_boxes(tmp_path / "b.json", images)
+    (tmp_path / "b.json").write_text(json.dumps({"IMG_0001.png": [{**box, "score": 0.5}]}))
+    (det,) = load_boxes(tmp_path / "b.json", images)
+    assert det.obj_id == 1 and det.score == 0.5
+    image = np.zeros((540, 720, 3), np.uint8)
+    _check_image_input(image, K_FULL, [det])
+    for img, message in ((image.astype(np.float32) / 255, "uint8 RGB array"), (image[..., 0], "uint8 RGB array")):
+        with pytest.raises(ValueError, match=message):
+            _check_image_input(img, K_FULL, [det])
+    with pytest.raises(ValueError, match=r"K: expected a \(3, 3\) camera matrix"):
+        _check_image_input(image, K_FULL.reshape(-1), [det])
+    outside = bop.Detection(0, 0, 1, np.array([5000.0, 5000.0, 100.0, 100.0]), 1.0, 0.0)
+    with pytest.raises(ValueError, match=r"detection 0 .*lies outside the 720x540 image"):
+        _check_image_input(image, K_FULL, [outside])
+
+
+def test_predict_refuses_box_noise_it_would_not_use_and_an_output_folder(tmp_path):
+    from symnet.infer import predict
+
+    for noise, message in ((-0.5, "finite fraction >= 0"), (float("nan"), "finite fraction >= 0")):
+        with pytest.raises(ValueError, match=message):
+            predict("ck.pt", tmp_path, gt_boxes=True, box_noise=noise)
+    with pytest.raises(ValueError, match="box_noise jitters the GT boxes: it needs gt_boxes=True"):
+        predict("ck.pt", tmp_path, detections="d.json", box_noise=0.5)
+    with pytest.raises(bop.BopFormatError, match="is a folder"):
+        predict("ck.pt", tmp_path, gt_boxes=True, out=tmp_path)

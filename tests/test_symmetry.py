@@ -422,3 +422,17 @@ def test_parts_discrete_extras_extend_the_annotated_group_where_the_part_allows(
     # without the parts entry the same pairs are told apart (the annotation alone has no flip)
     r0 = analyse_model(v, f, info, min_vertices=SMALL)
     assert (np.abs(r0.main_vertices[np.flatnonzero(body)[near]] - r0.main_vertices[j[near]]).max(1) > 1e-3).mean() > 0.4
+
+
+@pytest.mark.parametrize("symmetries, message", [
+    ({"discrete": [["a"] + [0] * 15]}, r"discrete\[0\]: expected 16 finite numbers"),
+    ({"discrete": [[[1, 0, 0, 0], [0, 1, 0]]]}, r"discrete\[0\]: expected 16 finite numbers"),
+    ({"discrete": [[1, 0, 0, float("nan"), 0, 1, 0, 0, 0, 0, 1, 0, 0, 0, 0, 1]]}, r"discrete\[0\]: expected 16 finite"),
+    ({"discrete": [[1, 0, 0, 0, 0, 1, 0, 0, 0, 0, 1, 0, 0, 0, 0, 0]]}, r"discrete\[0\]: the last row must be 0 0 0 1"),
+    ({"continuous": {"axis": [0, 0, 1]}}, "symmetries.continuous must be a list, got dict"),
+])
+def test_parts_file_symmetries_that_are_not_transforms_are_refused(symmetries, message):
+    from symnet.symmetry import validate_parts
+
+    with pytest.raises(ValueError, match=r"P.json: object 2: (symmetries\.)?" + message):
+        validate_parts({"2": {"symmetries": symmetries}}, "P.json")

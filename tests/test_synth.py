@@ -256,7 +256,10 @@ def test_bop_models_folder(tless_models_dir, tmp_path):
     assert ids <= {1, 5}
     assert not (out / "parts.json").exists()
     with pytest.raises(ValueError, match="unknown obj_id 99"):
-        synth.make_dataset(tmp_path / "bad", models_dir=tless_models_dir, obj_ids=[99], n_train=1, n_test=0)
+        synth.make_dataset(tmp_path / "bad", models_dir=tless_models_dir, obj_ids=[1, 99], n_train=1, n_test=0)
+    assert not (tmp_path / "bad" / "models" / "obj_000001.ply").exists()  # nothing copied before the check
+    with pytest.raises(ValueError, match=r"tl: already holds models, train_pbr, test, camera.json"):
+        synth.make_dataset(out, models_dir=tless_models_dir, obj_ids=[1], n_train=1, n_test=0)
 
 
 def test_cli(tmp_path, capsys):

@@ -95,3 +95,16 @@ def test_viz_code_writes_model_and_crop_pictures(bop_fixture_dir, tmp_path):
     assert im.std() > 20  # not a blank picture
     with pytest.raises(FileNotFoundError, match="code table"):
         viz_code(ds_dir, tmp_path / "v2", obj_ids=[19], code_dir=codes)
+
+
+def test_counts_out_of_range_are_refused(tmp_path):
+    from symnet.labels import cache_labels
+    from symnet.viz import viz_code, viz_overlay
+
+    with pytest.raises(ValueError, match="n_crops must be >= 0"):
+        viz_code(tmp_path, tmp_path / "pictures", n_crops=-1)
+    with pytest.raises(ValueError, match="max_images must be >= 1, got 0"):
+        viz_overlay(tmp_path / "r.csv", tmp_path, max_images=0)
+    with pytest.raises(ValueError, match="workers must be >= 1, got 0"):
+        cache_labels(tmp_path, workers=0)
+    assert not (tmp_path / "pictures").exists()

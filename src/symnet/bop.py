@@ -49,13 +49,34 @@ class BopFormatError(ValueError):
 # Atomic writing
 
 
+def _new_file_mode() -> int:
+    mask = os.umask(0)
+    os.umask(mask)
+    return 0o666 & ~mask
+
+
+_NEW_FILE_MODE = _new_file_mode()  # read once: os.umask can only be read by setting it
+
+
+def check_output_file(path: str | os.PathLike) -> Path:
+    """``path`` as a Path; BopFormatError when it is an existing folder (call it before the work
+    whose result goes there, not after)."""
+    path = Path(path)
+    if path.is_dir():
+        raise BopFormatError(f"{path}: is a folder; expected the path of a file to write")
+    return path
+
+
 @contextlib.contextmanager
 def atomic_write(path: str | os.PathLike, mode: str = "w", **kwargs: Any) -> Iterator[Any]:
     """Open a temporary file beside ``path``; rename it onto ``path`` only on success."""
-    path = Path(path)
+    path = check_output_file(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
     try:
+        # mkstemp makes the file 0600; give it the mode open() would (or the replaced file's) so that
+        # others on a shared cluster can read what symnet writes
+        os.chmod(tmp, (path.stat().st_mode & 0o7777) if path.exists() else _NEW_FILE_MODE)
         with os.fdopen(fd, mode, **kwargs) as f:
             yield f
             f.flush()
@@ -90,17 +111,22 @@ def _float_str(x: float) -> str:
 def _dump_json(obj: Any) -> str:
     """JSON in the BOP style: one top-level key per line."""
     if isinstance(obj, dict):
-        lines = [f"  {json.dumps(str(k))}: {json.dumps(v, sort_keys=True)}" for k, v in obj.items()]
+        lines = [f"  {json.dumps(str(k))}: {json.dumps(v, sort_keys=True, allow_nan=False)}" for k, v in obj.items()]
         return "{\n" + ",\n".join(lines) + "\n}\n"
     if isinstance(obj, list):
-        lines = [f"  {json.dumps(v, sort_keys=True)}" for v in obj]
+        lines = [f"  {json.dumps(v, sort_keys=True, allow_nan=False)}" for v in obj]
         return "[\n" + ",\n".join(lines) + "\n]\n"
-    return json.dumps(obj) + "\n"
+    return json.dumps(obj, allow_nan=False) + "\n"
 
 
 def save_json(path: str | os.PathLike, obj: Any) -> None:
+    """Write ``obj`` as JSON (BOP style); NaN and infinities, which JSON has no numbers for, raise."""
+    try:
+        text = _dump_json(obj)
+    except ValueError as e:
+        raise ValueError(f"{path}: cannot be written as JSON ({e}): a value is NaN or infinite") from None
     with atomic_write(path) as f:
-        f.write(_dump_json(obj))
+        f.write(text)
 
 
 def _int_key(path: Path, key: str) -> int:
@@ -157,8 +183,12 @@ def load_models_info(path: str | os.PathLike) -> dict[int, dict]:
         if not isinstance(info, dict):
             raise BopFormatError(f"{path}: {where}: expected an object")
         diam = _get(path, where, info, "diameter")
-        if not isinstance(diam, (int, float)) or not diam > 0:
-            raise BopFormatError(f"{path}: {where}: 'diameter' must be a positive number, got {diam!r}")
+        if isinstance(diam, bool) or not isinstance(diam, (int, float)) or not (np.isfinite(diam) and diam > 0):
+            raise BopFormatError(f"{path}: {where}: 'diameter' must be a finite positive number, got {diam!r}")
+        typo = [k for k in info if k.startswith("symmetr") and k not in ("symmetries_discrete", "symmetries_continuous")]
+        if typo:  # an annotation under a misspelt key would make the object asymmetric without a word
+            raise BopFormatError(f"{path}: {where}: unknown key {typo[0]!r} (symmetry annotations are "
+                                 f"'symmetries_discrete' and 'symmetries_continuous')")
         for i, sym in enumerate(info.get("symmetries_discrete", [])):
             m = _array(path, f"{where}: symmetries_discrete[{i}]", sym, 16, "matrix").reshape(4, 4)
             _check_rigid(path, f"{where}: symmetries_discrete[{i}]", m[:3, :3])
@@ -168,6 +198,9 @@ def load_models_info(path: str | os.PathLike) -> dict[int, dict]:
                 )
         for i, sym in enumerate(info.get("symmetries_continuous", [])):
             w = f"{where}: symmetries_continuous[{i}]"
+            if isinstance(sym, dict) and set(sym) - {"axis", "offset"}:
+                raise BopFormatError(f"{path}: {w}: unknown keys {sorted(set(sym) - {'axis', 'offset'})} "
+                                     "(expected 'axis' and 'offset')")
             axis = _array(path, w, _get(path, w, sym, "axis"), 3, "axis")
             _array(path, w, _get(path, w, sym, "offset"), 3, "offset")
             if np.linalg.norm(axis) < 1e-9:
@@ -449,7 +482,7 @@ def load_scene_camera(path: str | os.PathLike) -> dict[int, dict]:
     for key, cam in raw.items():
         im_id = _int_key(path, key)
         where = f"image {key}"
-        entry = {"cam_K": _array(path, where, _get(path, where, cam, "cam_K"), 9, "cam_K").reshape(3, 3)}
+        entry = {"cam_K": check_camera_K(path, where, _array(path, where, _get(path, where, cam, "cam_K"), 9, "cam_K"))}
         entry["depth_scale"] = float(cam.get("depth_scale", 1.0))
         if "cam_R_w2c" in cam:
             entry["cam_R_w2c"] = _array(path, where, cam["cam_R_w2c"], 9, "cam_R_w2c").reshape(3, 3)
@@ -541,7 +574,12 @@ def load_test_targets(path: str | os.PathLike) -> list[dict]:
     out = []
     for i, t in enumerate(raw):
         where = f"target {i}"
-        out.append({k: int(_get(path, where, t, k)) for k in ("scene_id", "im_id", "obj_id", "inst_count")})
+        vals = {k: _get(path, where, t, k) for k in ("scene_id", "im_id", "obj_id", "inst_count")}
+        bad = [k for k, v in vals.items() if isinstance(v, bool) or not isinstance(v, int)]
+        if bad or vals["inst_count"] < 1:
+            raise BopFormatError(f"{path}: {where}: scene_id, im_id, obj_id must be integers and inst_count an "
+                                 f"integer >= 1, got {vals}")
+        out.append(vals)
     return out
 
 
@@ -561,10 +599,33 @@ def load_image(path: str | os.PathLike) -> np.ndarray:
     if not path.is_file():
         raise BopFormatError(f"{path}: image not found")
     try:
-        im = np.asarray(Image.open(path).convert("RGB"))
+        pil = Image.open(path)
+        if pil.mode.startswith("I"):
+            # 16-bit grey (PIL modes I;16*, I): convert("RGB") would clip every value above 255 to white
+            grey = np.asarray(pil).astype(np.float64)
+        elif pil.mode == "F":
+            raise BopFormatError(f"{path}: a floating-point image (PIL mode F); expected 8- or 16-bit RGB or grey")
+        else:
+            return np.asarray(pil.convert("RGB"))
+    except BopFormatError:
+        raise
     except Exception as e:
         raise BopFormatError(f"{path}: image does not load ({e})") from None
-    return im
+    if grey.size and (grey.min() < 0 or grey.max() > 65535):
+        raise BopFormatError(f"{path}: grey values {grey.min():.0f}..{grey.max():.0f}, expected a 16-bit image (0..65535)")
+    grey8 = np.round(grey * (255.0 / 65535.0)).astype(np.uint8)
+    return np.repeat(grey8[..., None], 3, axis=-1)
+
+
+def check_camera_K(path: str | os.PathLike, where: str, K: np.ndarray) -> np.ndarray:
+    """A camera matrix K (3, 3) read from ``path`` (``where``: its place in the file), checked: finite,
+    fx > 0 and fy > 0, a last row of 0 0 1 (a pinhole camera). Returns K."""
+    K = np.asarray(K, dtype=np.float64).reshape(3, 3)
+    if not (np.isfinite(K).all() and K[0, 0] > 0 and K[1, 1] > 0 and K[1, 0] == 0
+            and np.array_equal(K[2], [0.0, 0.0, 1.0])):
+        raise BopFormatError(f"{path}: {where}: cam_K must be finite with fx > 0, fy > 0, a second row "
+                             f"starting with 0 and a last row of 0 0 1, got {K.reshape(-1).tolist()}")
+    return K
 
 
 def save_image(path: str | os.PathLike, image: np.ndarray) -> None:
@@ -666,6 +727,8 @@ def _results_row(path: Path, lineno: int, line: str) -> PoseEstimate:
         raise BopFormatError(f"{path}: line {lineno}: t must have 3 values (mm), got {t.size}")
     if not (np.all(np.isfinite(R)) and np.all(np.isfinite(t))):
         raise BopFormatError(f"{path}: line {lineno}: R and t must be finite")
+    if not (np.isfinite(score) and np.isfinite(time_s)):
+        raise BopFormatError(f"{path}: line {lineno}: score and time must be finite (time -1 when unknown)")
     return PoseEstimate(scene_id, im_id, obj_id, score, R.reshape(3, 3), t, time_s)
 
 
@@ -685,7 +748,10 @@ def load_results_csv(path: str | os.PathLike,
             line = line.strip()
             if not line:
                 continue
-            if lineno == 1 and line.replace(" ", "").startswith("scene_id"):
+            if lineno == 1 and line.lstrip("\ufeff").replace(" ", "").startswith("scene_id"):
+                if line.lstrip("\ufeff").replace(" ", "") != RESULTS_HEADER:
+                    raise BopFormatError(f"{path}: line 1: header {line!r}, expected {RESULTS_HEADER!r} "
+                                         "(BOP 2019 results: the columns in this order)")
                 continue
             try:
                 out.append(_results_row(path, lineno, line))
@@ -697,7 +763,12 @@ def load_results_csv(path: str | os.PathLike,
 
 
 def save_results_csv(path: str | os.PathLike, estimates: Sequence[PoseEstimate]) -> None:
-    """Write a BOP 2019 results CSV (R row-major, t in mm, full float precision)."""
+    """Write a BOP 2019 results CSV (R row-major, t in mm, full float precision). A non-finite
+    number raises ValueError before anything is written (the evaluation would refuse the row)."""
+    for i, e in enumerate(estimates):
+        if not all(np.isfinite(np.asarray(x, np.float64)).all() for x in (e.R, e.t_mm, e.score, e.time_s)):
+            raise ValueError(f"{path}: estimate {i} (scene {e.scene_id}, image {e.im_id}, obj {e.obj_id}) "
+                             "has a non-finite R, t, score or time")
     with atomic_write(path) as f:
         f.write(RESULTS_HEADER + "\n")
         for e in estimates:
@@ -718,6 +789,23 @@ class Detection:
     time_s: float = 0.0
 
 
+def int_field(path: Path, where: str, d: dict, key: str) -> int:
+    """``d[key]`` as an int: an integer (or an integral float, 3.0); else BopFormatError naming
+    the file, the entry and the key."""
+    v = _get(path, where, d, key)
+    if isinstance(v, bool) or not isinstance(v, (int, float)) or not float(v).is_integer():
+        raise BopFormatError(f"{path}: {where}: {key!r} must be an integer, got {v!r}")
+    return int(v)
+
+
+def number_field(path: Path, where: str, d: dict, key: str, default: float) -> float:
+    """``d.get(key, default)`` as a finite float; else BopFormatError naming the file, entry and key."""
+    v = d.get(key, default)
+    if isinstance(v, bool) or not isinstance(v, (int, float)) or not np.isfinite(v):
+        raise BopFormatError(f"{path}: {where}: {key!r} must be a finite number, got {v!r}")
+    return float(v)
+
+
 def load_detections(path: str | os.PathLike) -> list[Detection]:
     """Read BOP default detections ``[{scene_id, image_id, category_id, bbox, score, time}]``."""
     path = Path(path)
@@ -733,12 +821,12 @@ def load_detections(path: str | os.PathLike) -> list[Detection]:
         if bbox[0] < 0 or bbox[1] < 0:
             raise BopFormatError(f"{path}: {where}: bbox [x, y, w, h] must not be negative, got {bbox.tolist()}")
         out.append(Detection(
-            scene_id=int(_get(path, where, d, "scene_id")),
-            im_id=int(_get(path, where, d, "image_id")),
-            obj_id=int(_get(path, where, d, "category_id")),
+            scene_id=int_field(path, where, d, "scene_id"),
+            im_id=int_field(path, where, d, "image_id"),
+            obj_id=int_field(path, where, d, "category_id"),
             bbox_xywh=bbox,
-            score=float(d.get("score", 1.0)),
-            time_s=float(d.get("time", 0.0)),
+            score=number_field(path, where, d, "score", 1.0),
+            time_s=number_field(path, where, d, "time", 0.0),
         ))
     return out
 

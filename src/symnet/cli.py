@@ -75,9 +75,9 @@ def cmd_predict(a: argparse.Namespace) -> None:
     from symnet.infer import predict, predict_images
 
     if a.images is not None:
-        if a.camera is None or a.gt_boxes or a.split is not None:
+        if a.camera is None or a.gt_boxes or a.split is not None or a.box_noise:
             raise ValueError("--images needs --camera K.json and --detections or --boxes "
-                             "(--gt-boxes and --split are for --dataset)")
+                             "(--gt-boxes, --box-noise and --split are for --dataset)")
         out = predict_images(a.checkpoint, a.images, a.camera, detections=a.detections, boxes=a.boxes,
                              out=a.out, solver=a.solver, batch=a.batch, device=a.device,
                              code_dir=a.code_dir)
@@ -258,7 +258,7 @@ def main(argv: list[str] | None = None) -> int:
     args = parse_args(argv)
     try:
         args.func(args)
-    except (BopFormatError, ValueError, FileNotFoundError, KeyError) as e:
+    except (BopFormatError, ValueError, OSError, KeyError) as e:  # OSError: a path that is a folder, unwritable, ...
         if os.environ.get("SYMNET_DEBUG"):
             raise
         msg = e.args[0] if isinstance(e, KeyError) and e.args else e

@@ -328,6 +328,16 @@ def check_non_negative(key: str, value: float, source: str | None = None) -> Non
         raise ValueError(f"{where}{key} must be a finite number >= 0, got {value}")
 
 
+def check_positive(key: str, value: float | None, source: str | None = None, allow_none: bool = False) -> None:
+    """Raise ValueError naming ``key`` (prefixed by ``source`` when given) and the value unless it
+    is a finite number > 0 (or None when ``allow_none``)."""
+    if value is None and allow_none:
+        return
+    if not (isinstance(value, (int, float)) and math.isfinite(value) and value > 0):
+        where = f"{source}: " if source else ""
+        raise ValueError(f"{where}{key} must be a finite number > 0, got {value}")
+
+
 def check_choice(key: str, value: Any, source: str = "config") -> None:
     """Raise ValueError naming ``source``, ``key`` (``section.field`` of :data:`CHOICES`), the
     value and the allowed values unless ``value`` is one of them ("cuda:N": any cuda:<digits>)."""
@@ -361,6 +371,14 @@ def validate_config(cfg: Config, source: str = "config") -> None:
     check_probability("loss.cpr_gt_maps_end", cfg.loss.cpr_gt_maps_end, source)
     check_non_negative("loss.cpr_gt_maps_blur", cfg.loss.cpr_gt_maps_blur, source)
     check_non_negative("loss.hidden_part_px", cfg.loss.hidden_part_px, source)
+    for key in ("train.batch_size", "train.max_steps", "optim.lr", "data.dzi_pad", "loss.pm_points"):
+        sec, name = key.split(".")
+        check_positive(key, getattr(getattr(cfg, sec), name), source)
+    check_positive("train.max_minutes", cfg.train.max_minutes, source, allow_none=True)
+    for key in ("data.dzi_scale", "data.dzi_shift", "data.num_workers", "optim.weight_decay", "optim.warmup_steps",
+                "optim.grad_clip", "train.log_every", "train.ckpt_every", "train.val_every"):
+        sec, name = key.split(".")
+        check_non_negative(key, getattr(getattr(cfg, sec), name), source)
     d = cfg.train.ema_decay
     if d is not None and not 0.0 <= d < 1.0:
         raise ValueError(f"{source}: train.ema_decay must be in [0, 1) or null (off), got {d}")

@@ -900,10 +900,7 @@ def build_train_data(dataset_dir: str | os.PathLike, cfg: Config, *, progress: b
     code_dir = Path(d.code_dir) if d.code_dir else lbl.default_code_dir(root, d.scheme)
     tables = lbl.load_code_tables(code_dir, d.obj_ids, dataset_dir=root, scheme=d.scheme)
     obj_ids = sorted(tables)
-    bits = {int(t.bits) for t in tables.values()}
-    if len(bits) != 1:
-        raise ValueError(f"{code_dir}: code tables disagree on the number of bits ({sorted(bits)})")
-    table_bits = bits.pop()
+    table_bits = int(next(iter(tables.values())).bits)  # load_code_tables: all tables have the same bits
     objects = bop.load_object_models(bop.find_models_dir(root), obj_ids)
     index = build_index(root, d.split, obj_ids, float(d.visib_fract_min))
     cache_dir = None

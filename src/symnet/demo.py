@@ -309,6 +309,7 @@ def run_demo(out_dir: str | Path = "demo_out", minutes: float | None = None, see
     dataset; ``config``/``overrides`` the training (``section.key=value``);
     ``encode_min_vertices`` the mesh densification of ``symnet encode`` (default: its own).
     """
+    from symnet.config import check_positive, load_config
     from symnet.data import build_train_data, build_val_crops
     from symnet.encoding import dataset_parts_path, encode_dataset
     from symnet.eval import evaluate
@@ -317,6 +318,10 @@ def run_demo(out_dir: str | Path = "demo_out", minutes: float | None = None, see
     from symnet.train import fit
     from symnet.viz import viz_code, viz_overlay
 
+    # bad options fail here, not after minutes of synthesis
+    check_positive("minutes", minutes, "symnet demo", allow_none=True)
+    check_positive("total_minutes", total_minutes, "symnet demo")
+    load_config(config, overrides or [])
     t0 = time.perf_counter()
     out_dir = Path(out_dir)
     _prepare_out_dir(out_dir)

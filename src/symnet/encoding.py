@@ -518,11 +518,18 @@ def encode_dataset(dataset_dir: str | os.PathLike, models_dir_name: str | None =
     if unknown:
         raise ValueError(f"{parts_path}: object {unknown[0]} is not in {models_dir / 'models_info.json'}")
     out = Path(out_dir) if out_dir is not None else dataset_dir / scheme
+    others = _tables_kept(out, set(models), bits, scheme)
     out.mkdir(parents=True, exist_ok=True)
-    summaries = {}
+    old_summary = json.loads((out / "summary.json").read_text()) if (out / "summary.json").is_file() else {}
+    summaries = {o: old_summary[str(o)] for o in sorted(others) if str(o) in old_summary}
     for obj_id, model in models.items():
-        table = encode_object(model, bits, scheme, parts.get(obj_id), seed, balanced, min_vertices,
-                              threshold)
+        try:
+            table = encode_object(model, bits, scheme, parts.get(obj_id), seed, balanced, min_vertices,
+                                  threshold)
+        except ValueError as e:
+            if obj_id not in parts:
+                raise
+            raise ValueError(f"{e} (object {obj_id}'s entry of the parts file {parts_path})") from None
         table.summary["nn_hamming_bits"] = round(nn_hamming(table), 4)
         table.summary["models_dir"] = str(models_dir)
         save_code_table(out / f"obj_{obj_id:06d}.npz", table)
@@ -533,8 +540,26 @@ def encode_dataset(dataset_dir: str | os.PathLike, models_dir_name: str | None =
             print(f"obj {obj_id:6d}: {s['num_vertices']} vertices {s['vertex_counts']}, "
                   f"{s['codes_used']} codes, NN Hamming {s['nn_hamming_bits']:.2f} bits, "
                   f"{s['time_s']['total_s']:.2f} s", flush=True)
-    save_json(out / "summary.json", {str(k): v for k, v in summaries.items()})
+    save_json(out / "summary.json", {str(k): v for k, v in sorted(summaries.items())})
     return out
+
+
+def _tables_kept(out: Path, encoding: set[int], bits: int, scheme: str) -> set[int]:
+    """Ids of the tables in ``out`` that an encode of the objects ``encoding`` keeps; ValueError
+    when one has another number of bits or scheme (the folder would mix code lengths)."""
+    kept = set()
+    for p in sorted(out.glob("obj_*.npz")) if out.is_dir() else []:
+        obj_id = int(p.stem.split("_")[1])
+        if obj_id in encoding:
+            continue
+        with np.load(p) as z:
+            old_bits, old_scheme = int(z["bits"]), str(z["scheme"])
+        if (old_bits, old_scheme) != (bits, scheme):
+            raise ValueError(f"{out}: holds {p.name} ({old_bits} bits, {old_scheme}), which this encode "
+                             f"({bits} bits, {scheme}) of objects {sorted(encoding)} would leave beside "
+                             f"tables of another code length: encode every object, or choose another --out")
+        kept.add(obj_id)
+    return kept
 
 
 __all__ = ["CodeTable", "encode_object", "encode_dataset", "dataset_parts_path", "load_code_table", "save_code_table",

@@ -213,8 +213,9 @@ def sphere_projections_overlap(t_est: np.ndarray, t_gt: np.ndarray, radius: floa
     approximately as the toolkit decides it: in normalised image coordinates the centres
     ``t[:2] / t[2]`` are closer than ``radius (1 / z_est + 1 / z_gt)``."""
     t_est, t_gt = _f64(t_est, (3,)), _f64(t_gt, (3,))
-    dist = np.linalg.norm(t_est[:2] / t_est[2] - t_gt[:2] / t_gt[2])
-    return bool(dist < radius * (1.0 / t_est[2] + 1.0 / t_gt[2]))
+    with np.errstate(divide="ignore", invalid="ignore"):  # an estimate at z = 0 overlaps nothing (NaN < x is False)
+        dist = np.linalg.norm(t_est[:2] / t_est[2] - t_gt[:2] / t_gt[2])
+        return bool(dist < radius * (1.0 / t_est[2] + 1.0 / t_gt[2]))
 
 
 def depth_to_dist(depth_mm: np.ndarray, K: np.ndarray, rows: np.ndarray | None = None,
@@ -942,6 +943,8 @@ def evaluate(results_csv: str | os.PathLike, dataset_dir: str | os.PathLike, spl
     tau and threshold), ``paper_vsd_tau20mm_recall_0.3`` and ``adds_recall_0.1d`` (per object
     and by symmetry type), ``counts``, ``warnings``, ``settings``.
     """
+    if out is not None:
+        bop.check_output_file(out)
     data = compute_errors(results_csv, dataset_dir, split, models_dir_name, targets_path, progress,
                           skip_invalid_rows=skip_invalid_rows)
     scored = score_groups(data.groups, data.diameters, data.image_widths, data.sym_types, data.with_vsd)

@@ -274,7 +274,10 @@ def _resolve_code_dir(meta: dict, dataset_dir: Path | None, code_dir: Path | Non
 def _device(device: str | torch.device) -> torch.device:
     if str(device).startswith("cuda") and not torch.cuda.is_available():
         raise ValueError(f"device {device!r} requested but CUDA is not available")
-    return torch.device(device)
+    try:
+        return torch.device(device)
+    except RuntimeError:
+        raise ValueError(f"device {device!r}: expected cpu, cuda or cuda:N (a torch device)") from None
 
 
 def _check_solver(solver: str, batch: int) -> None:
@@ -399,6 +402,7 @@ class Predictor:
 
     def predict_image(self, image: np.ndarray, K: np.ndarray, detections: list[bop.Detection]) -> ImagePrediction:
         """:meth:`predict` with the number of EPnP fallbacks and the pose time."""
+        _check_image_input(image, K, detections)
         unknown = sorted({d.obj_id for d in detections if d.obj_id not in self._obj_index})
         if unknown:
             raise ValueError(f"{self.source}: the checkpoint does not know objects {unknown} "
@@ -493,6 +497,11 @@ def predict(checkpoint: str | Path, dataset_dir: str | Path, split: str | None =
     """
     _check_args(solver, batch, int(detections is not None) + int(bool(gt_boxes)),
                 "detections=FILE or gt_boxes=True")
+    if not (np.isfinite(box_noise) and box_noise >= 0):
+        raise ValueError(f"box_noise must be a finite fraction >= 0, got {box_noise}")
+    if box_noise > 0 and not gt_boxes:
+        raise ValueError("box_noise jitters the GT boxes: it needs gt_boxes=True (--gt-boxes)")
+    bop.check_output_file(out)
     dataset_dir = Path(dataset_dir)
     ds = bop.BopDataset(dataset_dir)
     split = split or ds.find_split("test")
@@ -528,16 +537,38 @@ def predict(checkpoint: str | Path, dataset_dir: str | Path, split: str | None =
 IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg", ".bmp", ".tif", ".tiff")
 
 
+def _check_image_input(image: np.ndarray, K: np.ndarray, detections: list[bop.Detection]) -> None:
+    """ValueError unless image is (H, W, 3) uint8, K a pinhole (3, 3) (:func:`symnet.bop.check_camera_K`),
+    and every detection's box [x, y, w, h] (px) finite, of positive size, overlapping the image, its
+    score finite."""
+    if not (isinstance(image, np.ndarray) and image.dtype == np.uint8 and image.ndim == 3 and image.shape[2] == 3):
+        got = f"{image.dtype} {image.shape}" if isinstance(image, np.ndarray) else type(image).__name__
+        raise ValueError(f"image: expected an (H, W, 3) uint8 RGB array (symnet.bop.load_image), got {got}")
+    if np.shape(K) != (3, 3):
+        raise ValueError(f"K: expected a (3, 3) camera matrix, got shape {np.shape(K)}")
+    bop.check_camera_K("K", "argument", K)
+    h, w = image.shape[:2]
+    for i, d in enumerate(detections):
+        x, y, bw, bh = (float(v) for v in d.bbox_xywh)
+        where = f"detection {i} (scene {d.scene_id}, image {d.im_id}, obj {d.obj_id})"
+        if not (np.isfinite([x, y, bw, bh]).all() and bw > 0 and bh > 0):
+            raise ValueError(f"{where}: bbox [x, y, w, h] must be finite with w, h > 0, got {[x, y, bw, bh]}")
+        if x >= w or y >= h or x + bw <= 0 or y + bh <= 0:
+            raise ValueError(f"{where}: bbox {[x, y, bw, bh]} lies outside the {w}x{h} image")
+        if not np.isfinite(d.score):
+            raise ValueError(f"{where}: score must be finite, got {d.score}")
+
+
 def load_camera(path: str | Path) -> np.ndarray:
     """K (3, 3) float64 from a camera JSON: ``{"cam_K": [9 numbers, row-major]}`` or BOP's
     ``camera.json`` ``{"fx", "fy", "cx", "cy", ...}`` (px)."""
     path = Path(path)
     raw = bop._load_json(path)
     if isinstance(raw, dict) and "cam_K" in raw:
-        return bop._array(path, "camera", raw["cam_K"], 9, "cam_K").reshape(3, 3)
+        return bop.check_camera_K(path, "camera", bop._array(path, "camera", raw["cam_K"], 9, "cam_K"))
     if isinstance(raw, dict) and all(k in raw for k in ("fx", "fy", "cx", "cy")):
         fx, fy, cx, cy = bop._array(path, "camera", [raw[k] for k in ("fx", "fy", "cx", "cy")], 4, "fx, fy, cx, cy")
-        return np.array([[fx, 0.0, cx], [0.0, fy, cy], [0.0, 0.0, 1.0]])
+        return bop.check_camera_K(path, "camera (fx, fy, cx, cy)", np.array([[fx, 0.0, cx], [0.0, fy, cy], [0.0, 0.0, 1.0]]))
     raise BopFormatError(f"{path}: expected {{\"cam_K\": [9 numbers]}} or {{\"fx\", \"fy\", \"cx\", \"cy\"}}")
 
 
@@ -571,11 +602,15 @@ def load_boxes(path: str | Path, images: dict[int, Path], scene_id: int = 0) -> 
             raise BopFormatError(f"{path}: image {name!r}: expected a list of boxes")
         for i, b in enumerate(boxes):
             where = f"image {name!r}, box {i}"
+            if not isinstance(b, dict) or set(b) - {"obj_id", "bbox", "score"}:
+                extra = sorted(set(b) - {"obj_id", "bbox", "score"}) if isinstance(b, dict) else None
+                raise BopFormatError(f"{path}: {where}: expected {{\"obj_id\", \"bbox\", [\"score\"]}}"
+                                     + (f", got unknown keys {extra}" if extra else f", got {type(b).__name__}"))
             bbox = bop._array(path, where, bop._get(path, where, b, "bbox"), 4, "bbox")
             if bbox[2] <= 0 or bbox[3] <= 0:
                 raise BopFormatError(f"{path}: {where}: bbox [x, y, w, h] must have positive w and h")
-            out.append(bop.Detection(scene_id, ids[name], int(bop._get(path, where, b, "obj_id")), bbox,
-                                     float(b.get("score", 1.0)), 0.0))
+            out.append(bop.Detection(scene_id, ids[name], bop.int_field(path, where, b, "obj_id"), bbox,
+                                     bop.number_field(path, where, b, "score", 1.0), 0.0))
     return out
 
 
@@ -594,6 +629,7 @@ def predict_images(checkpoint: str | Path, images_dir: str | Path, camera: str |
     """
     _check_args(solver, batch, int(detections is not None) + int(boxes is not None),
                 "detections=FILE or boxes=FILE")
+    bop.check_output_file(out)
     images = list_images(images_dir)
     K = load_camera(camera)
     if boxes is not None:

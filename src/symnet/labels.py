@@ -101,7 +101,9 @@ def load_code_tables(code_dir: str | os.PathLike, obj_ids: Sequence[int] | None 
                      dataset_dir: str | os.PathLike | None = None, scheme: str = "symcode") -> dict:
     """``{obj_id: CodeTable}`` from ``code_dir/obj_XXXXXX.npz`` (all of them unless ``obj_ids``).
 
-    A missing folder or table raises FileNotFoundError telling the user to run ``symnet encode``.
+    A missing folder or table raises FileNotFoundError telling the user to run ``symnet encode``;
+    tables that disagree on the number of bits or the scheme (a folder encoded twice with other
+    options) raise ValueError: one set of labels, one network, needs one code length.
     """
     code_dir = Path(code_dir)
     ds = dataset_dir if dataset_dir is not None else code_dir.parent
@@ -116,7 +118,13 @@ def load_code_tables(code_dir: str | os.PathLike, obj_ids: Sequence[int] | None 
     missing = [i for i in ids if i not in found]
     if missing:
         raise FileNotFoundError(f"{code_dir}: no code table for objects {missing}; {hint}")
-    return {i: load_code_table(found[i]) for i in ids}
+    tables = {i: load_code_table(found[i]) for i in ids}
+    kinds = {(int(t.bits), str(t.scheme)) for t in tables.values()}
+    if len(kinds) > 1:
+        per = {i: f"{int(t.bits)} bits {t.scheme}" for i, t in tables.items()}
+        raise ValueError(f"{code_dir}: code tables disagree on the number of bits or the scheme ({per}); "
+                         f"encode every object again with one --bits and --scheme")
+    return tables
 
 
 def check_label_mode(label_mode: str) -> str:
@@ -612,6 +620,8 @@ def cache_labels(dataset_dir: str | os.PathLike, split: str = "train_pbr", schem
     """
     from tqdm import tqdm
 
+    if int(workers) < 1:
+        raise ValueError(f"workers must be >= 1, got {workers}")
     dataset_dir = Path(dataset_dir)
     code_dir = Path(code_dir) if code_dir is not None else default_code_dir(dataset_dir, scheme)
     out_dir = labels_dir(dataset_dir, split, scheme)

@@ -389,6 +389,9 @@ def validate_parts(raw: Any, source: str = "parts") -> dict[int, dict]:
 def _validate_symmetries(syms: Any, w: str) -> None:
     """Check an object's ``symmetries`` entry (continuous, nfold, discrete); ``w`` names it."""
     _check_keys(syms, _SYM_KEYS, f"{w}: symmetries")
+    for kind in _SYM_KEYS:
+        if not isinstance(syms.get(kind, []), list):
+            raise ValueError(f"{w}: symmetries.{kind} must be a list, got {type(syms[kind]).__name__}")
     for i, c in enumerate(syms.get("continuous", [])):
         _check_keys(c, {"axis", "offset"}, f"{w}: symmetries.continuous[{i}]")
         _axis(c.get("axis"), f"{w}: symmetries.continuous[{i}]")
@@ -401,9 +404,14 @@ def _validate_symmetries(syms: Any, w: str) -> None:
         if not isinstance(n, int) or isinstance(n, bool) or n < 2:
             raise ValueError(f"{w}: symmetries.nfold[{i}]: 'n' must be an integer >= 2, got {n!r}")
     for i, m in enumerate(syms.get("discrete", [])):
-        a = np.asarray(m, dtype=np.float64).reshape(-1) if isinstance(m, list) else np.zeros(0)
-        if a.size != 16:
-            raise ValueError(f"{w}: symmetries.discrete[{i}]: expected 16 numbers (row-major 4x4)")
+        try:
+            a = np.asarray(m, dtype=np.float64).reshape(-1) if isinstance(m, list) else np.zeros(0)
+        except (TypeError, ValueError):
+            a = np.zeros(0)
+        if a.size != 16 or not np.isfinite(a).all():
+            raise ValueError(f"{w}: symmetries.discrete[{i}]: expected 16 finite numbers (row-major 4x4), got {m!r}")
+        if not np.array_equal(a[12:], [0.0, 0.0, 0.0, 1.0]):
+            raise ValueError(f"{w}: symmetries.discrete[{i}]: the last row must be 0 0 0 1, got {a[12:].tolist()}")
         R = a.reshape(4, 4)[:3, :3]
         if not np.allclose(R @ R.T, np.eye(3), atol=1e-4) or abs(np.linalg.det(R) - 1) > 1e-4:
             raise ValueError(f"{w}: symmetries.discrete[{i}]: rotation part is not a rotation")

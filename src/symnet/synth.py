@@ -277,12 +277,13 @@ def copy_bop_models(src_dir: str | os.PathLike, dst_dir: str | os.PathLike,
     src_dir, dst_dir = Path(src_dir), Path(dst_dir)
     info = bop.load_models_info(src_dir / "models_info.json")
     ids = sorted(info) if obj_ids is None else list(obj_ids)
-    for i in ids:
+    for i in ids:  # every check before the first copy: an error leaves nothing behind
         if i not in info:
             raise ValueError(f"{src_dir / 'models_info.json'}: unknown obj_id {i} (have {sorted(info)})")
+        if not (src_dir / f"obj_{i:06d}.ply").is_file():
+            raise bop.BopFormatError(f"{src_dir / f'obj_{i:06d}.ply'}: PLY file not found")
+    for i in ids:
         src = src_dir / f"obj_{i:06d}.ply"
-        if not src.is_file():
-            raise bop.BopFormatError(f"{src}: PLY file not found")
         bop.atomic_write_bytes(dst_dir / src.name, src.read_bytes())
     sel = {i: info[i] for i in ids}
     bop.save_models_info(dst_dir / "models_info.json", sel)
@@ -571,6 +572,9 @@ def write_scenes(jobs: list[SceneJob], writer_args: tuple, workers: int = 1) -> 
     return list(map_in_fresh_processes(_writer_run, jobs, min(int(workers), len(jobs)), _writer_init, (writer_args,)))
 
 
+DATASET_ENTRIES = ("models", "train_pbr", "test", "camera.json", "parts.json", "test_targets_bop19.json")
+
+
 def make_dataset(out_dir: str | os.PathLike, models_dir: str | os.PathLike | None = None,
                  obj_ids: Sequence[int] | None = None, n_train: int = 50, n_test: int = 10,
                  seed: int = 0, width: int = 720, height: int = 540, verbose: bool = False,
@@ -592,6 +596,10 @@ def make_dataset(out_dir: str | os.PathLike, models_dir: str | os.PathLike | Non
     if obj_ids is not None and len(obj_ids) == 0:
         raise ValueError("obj_ids: give at least one object id")
     root = Path(out_dir)
+    held = [n for n in DATASET_ENTRIES if (root / n).exists()]
+    if held:
+        raise ValueError(f"{root}: already holds {', '.join(held)}: a dataset written here would leave the old "
+                         f"files beside the new ones; give a new or empty folder")
     t0 = time.perf_counter()
     if models_dir is None:
         infos = write_builtin_models(root / "models", obj_ids)

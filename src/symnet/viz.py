@@ -142,6 +142,8 @@ def viz_code(dataset_dir: str | Path, out_dir: str | Path, obj_ids: list[int] | 
     """
     from symnet.render import Renderer
 
+    if n_crops < 0 or n_views < 1:
+        raise ValueError(f"n_crops must be >= 0 and n_views >= 1, got {n_crops} and {n_views}")
     dataset_dir = Path(dataset_dir)
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
@@ -317,6 +319,8 @@ def viz_overlay(results_csv: str | Path, dataset_dir: str | Path, split: str | N
     """
     from symnet.render import Renderer
 
+    if max_images < 1:
+        raise ValueError(f"max_images must be >= 1, got {max_images}")
     dataset_dir = Path(dataset_dir)
     out_dir = Path(out_dir)
     ds = bop.BopDataset(dataset_dir)
