@@ -197,6 +197,20 @@ def test_results_csv_errors(tmp_path):
     p.write_text("scene_id,im_id,obj_id,score,R,t,time\n1,0,4,0.9,1 0 0,0 0 700,0.1\n")
     with pytest.raises(BopFormatError, match="line 2: R must have 9 values"):
         bop.load_results_csv(p)
+    # the header, non-finite numbers, and the writer's refusal of them
+    p.write_text(f"scene_id,obj_id,im_id,score,R,t,time\n1,0,4,0.9,{R},0 0 700,0.1\n")
+    with pytest.raises(BopFormatError, match=r"x.csv: line 1: header .*expected 'scene_id,im_id,obj_id,score,R,t,time'"):
+        bop.load_results_csv(p)
+    p.write_text(f"\ufeffscene_id,im_id,obj_id,score,R,t,time\n1,0,4,0.9,{R},0 0 700,0.1\n", encoding="utf-8")
+    assert len(bop.load_results_csv(p)) == 1  # a byte-order mark before the header is fine
+    for score, time_s in (("nan", "0.1"), ("0.9", "inf")):
+        p.write_text(f"scene_id,im_id,obj_id,score,R,t,time\n1,0,4,{score},{R},0 0 700,{time_s}\n")
+        with pytest.raises(BopFormatError, match="line 2: score and time must be finite"):
+            bop.load_results_csv(p)
+    est = bop.PoseEstimate(1, 0, 4, 0.9, np.eye(3), np.array([0.0, 0.0, np.nan]), 0.1)
+    with pytest.raises(ValueError, match=r"o.csv: estimate 0 \(scene 1, image 0, obj 4\) has a non-finite"):
+        bop.save_results_csv(tmp_path / "o.csv", [est])
+    assert not (tmp_path / "o.csv").exists()
 
 
 def test_detections_round_trip_and_errors(tmp_path):
@@ -336,23 +350,6 @@ def test_atomic_write_gives_files_the_usual_mode_and_refuses_a_folder(tmp_path):
         bop.save_json(tmp_path / "b.json", {"x": float("nan")})
     assert not (tmp_path / "b.json").exists()
 
-
-def test_results_csv_header_and_non_finite_numbers(tmp_path):
-    p = tmp_path / "r.csv"
-    R = "1 0 0 0 1 0 0 0 1"
-    p.write_text(f"scene_id,obj_id,im_id,score,R,t,time\n1,0,4,0.9,{R},0 0 700,0.1\n")
-    with pytest.raises(BopFormatError, match=r"r.csv: line 1: header .*expected 'scene_id,im_id,obj_id,score,R,t,time'"):
-        bop.load_results_csv(p)
-    p.write_text(f"\ufeffscene_id,im_id,obj_id,score,R,t,time\n1,0,4,0.9,{R},0 0 700,0.1\n", encoding="utf-8")
-    assert len(bop.load_results_csv(p)) == 1  # a byte-order mark before the header is fine
-    for score, time_s in (("nan", "0.1"), ("0.9", "inf")):
-        p.write_text(f"scene_id,im_id,obj_id,score,R,t,time\n1,0,4,{score},{R},0 0 700,{time_s}\n")
-        with pytest.raises(BopFormatError, match="line 2: score and time must be finite"):
-            bop.load_results_csv(p)
-    est = bop.PoseEstimate(1, 0, 4, 0.9, np.eye(3), np.array([0.0, 0.0, np.nan]), 0.1)
-    with pytest.raises(ValueError, match=r"o.csv: estimate 0 \(scene 1, image 0, obj 4\) has a non-finite"):
-        bop.save_results_csv(tmp_path / "o.csv", [est])
-    assert not (tmp_path / "o.csv").exists()
 
 
 @pytest.mark.parametrize("target", [{"scene_id": 1, "im_id": 0, "obj_id": 4, "inst_count": 0},
