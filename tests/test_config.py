@@ -179,7 +179,7 @@ def test_a_key_given_twice_in_a_config_file_is_an_error(tmp_path):
     ("optim.lr=nan", "optim.lr must be a finite number > 0"),
     ("optim.lr=-1", "optim.lr must be a finite number > 0"),
     ("data.num_workers=-1", "data.num_workers must be a finite number >= 0"),
-    ("train.max_minutes=-1", "train.max_minutes must be a finite number > 0"),
+    ("train.max_minutes=-1", "train.max_minutes must be a finite number >= 0"),
     ("data.dzi_scale=-1", "data.dzi_scale must be a finite number >= 0"),
     ("loss.hidden_part_px=-2", "loss.hidden_part_px must be a finite number >= 0"),
 ])

@@ -374,7 +374,8 @@ def validate_config(cfg: Config, source: str = "config") -> None:
     for key in ("train.batch_size", "train.max_steps", "optim.lr", "data.dzi_pad", "loss.pm_points"):
         sec, name = key.split(".")
         check_positive(key, getattr(getattr(cfg, sec), name), source)
-    check_positive("train.max_minutes", cfg.train.max_minutes, source, allow_none=True)
+    if cfg.train.max_minutes is not None:  # 0: stop after the first step (a smoke run)
+        check_non_negative("train.max_minutes", cfg.train.max_minutes, source)
     for key in ("data.dzi_scale", "data.dzi_shift", "data.num_workers", "optim.weight_decay", "optim.warmup_steps",
                 "optim.grad_clip", "train.log_every", "train.ckpt_every", "train.val_every"):
         sec, name = key.split(".")
