@@ -621,8 +621,8 @@ def check_camera_K(path: str | os.PathLike, where: str, K: np.ndarray) -> np.nda
     """A camera matrix K (3, 3) read from ``path`` (``where``: its place in the file), checked: finite,
     fx > 0 and fy > 0, a last row of 0 0 1 (a pinhole camera). Returns K."""
     K = np.asarray(K, dtype=np.float64).reshape(3, 3)
-    if not (np.isfinite(K).all() and K[0, 0] > 0 and K[1, 1] > 0 and K[1, 0] == 0
-            and np.array_equal(K[2], [0.0, 0.0, 1.0])):
+    if not (np.isfinite(K).all() and K[0, 0] > 0 and K[1, 1] > 0 and abs(K[1, 0]) < 1e-9
+            and np.allclose(K[2], [0.0, 0.0, 1.0], rtol=0.0, atol=1e-9)):
         raise BopFormatError(f"{path}: {where}: cam_K must be finite with fx > 0, fy > 0, a second row "
                              f"starting with 0 and a last row of 0 0 1, got {K.reshape(-1).tolist()}")
     return K

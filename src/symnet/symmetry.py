@@ -410,7 +410,7 @@ def _validate_symmetries(syms: Any, w: str) -> None:
             a = np.zeros(0)
         if a.size != 16 or not np.isfinite(a).all():
             raise ValueError(f"{w}: symmetries.discrete[{i}]: expected 16 finite numbers (row-major 4x4), got {m!r}")
-        if not np.array_equal(a[12:], [0.0, 0.0, 0.0, 1.0]):
+        if not np.allclose(a[12:], [0.0, 0.0, 0.0, 1.0], atol=1e-6):  # as models_info's check
             raise ValueError(f"{w}: symmetries.discrete[{i}]: the last row must be 0 0 0 1, got {a[12:].tolist()}")
         R = a.reshape(4, 4)[:3, :3]
         if not np.allclose(R @ R.T, np.eye(3), atol=1e-4) or abs(np.linalg.det(R) - 1) > 1e-4:
