@@ -94,8 +94,12 @@ def main(argv: list[str] | None = None) -> int:
     torch.set_num_threads(a.threads)
     from symnet.config import load_config
     from symnet.data import build_train_data, build_val_crops
-    from symnet.model.losses import build_loss
-    from symnet.train import SeededSamples, build_training_model, lr_lambda_factory
+    from symnet.train import (
+        SeededSamples,
+        build_training_loss,
+        build_training_model,
+        lr_lambda_factory,
+    )
 
     # the dense losses see the GT maps and weigh nothing: only CPR's pose losses train
     cfg = load_config(a.config, [*a.overrides, "loss.mask_weight=0", "loss.code_weight=0", "loss.deep_weight=0",
@@ -113,9 +117,7 @@ def main(argv: list[str] | None = None) -> int:
     collate = torch.utils.data.default_collate
     val_batches = [(b, gt_maps(b, bits_kept, flip, rng)) for b in (collate(val[i:i + 256]) for i in range(0, len(val), 256))]
     model = build_training_model(cfg, data)
-    tables = getattr(data.dataset, "tables", None)
-    loss_fn = build_loss(cfg.loss, [data.objects[o] for o in data.obj_ids], model.z_scale,
-                         None if tables is None else [tables[o] for o in data.obj_ids], cfg.model.bits)
+    loss_fn = build_training_loss(cfg, data, model.z_scale)
     opt = torch.optim.Adam(model.cpr.parameters(), lr=cfg.optim.lr, weight_decay=cfg.optim.weight_decay)
     sched = torch.optim.lr_scheduler.LambdaLR(opt, lr_lambda_factory(cfg.optim.warmup_steps, a.steps, cfg.optim.schedule))
     samples = SeededSamples(data.dataset, a.seed)

@@ -748,8 +748,9 @@ def load_results_csv(path: str | os.PathLike,
             line = line.strip()
             if not line:
                 continue
-            if lineno == 1 and line.lstrip("\ufeff").replace(" ", "").startswith("scene_id"):
-                if line.lstrip("\ufeff").replace(" ", "") != RESULTS_HEADER:
+            header = line.lstrip("\ufeff").replace(" ", "") if lineno == 1 else ""
+            if header.startswith("scene_id"):
+                if header != RESULTS_HEADER:
                     raise BopFormatError(f"{path}: line 1: header {line!r}, expected {RESULTS_HEADER!r} "
                                          "(BOP 2019 results: the columns in this order)")
                 continue

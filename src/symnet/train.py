@@ -858,6 +858,15 @@ def build_training_model(cfg: Config, data) -> SymNet:
     return model
 
 
+def build_training_loss(cfg: Config, data, z_scale: float) -> torch.nn.Module:
+    """The run's :class:`symnet.model.losses.SymNetLoss` for ``data`` (``.obj_ids``, ``.objects``,
+    and ``.dataset.tables`` where it has them, which ``loss.hidden_part_px`` needs)."""
+    obj_ids = [int(i) for i in data.obj_ids]
+    tables = getattr(data.dataset, "tables", None)
+    return build_loss(cfg.loss, [data.objects[i] for i in obj_ids], z_scale,
+                      None if tables is None else [tables[i] for i in obj_ids], int(cfg.model.bits))
+
+
 def _build_state(data, cfg: Config, run_dir: Path, dinfo: DistInfo, device: torch.device,
                  ckpt: dict | None, steps_per_epoch: int) -> tuple[LoopState, Any]:
     """Model, loss, optimiser, schedule and scaler, restored from ``ckpt`` when given."""
@@ -867,9 +876,7 @@ def _build_state(data, cfg: Config, run_dir: Path, dinfo: DistInfo, device: torc
     np.random.seed(seed % 2**32)
     random.seed(seed)
     model = build_training_model(cfg, data).to(device)
-    tables = getattr(data.dataset, "tables", None)
-    loss_fn = build_loss(cfg.loss, [data.objects[i] for i in obj_ids], model.z_scale,
-                         None if tables is None else [tables[i] for i in obj_ids], int(cfg.model.bits)).to(device)
+    loss_fn = build_training_loss(cfg, data, model.z_scale).to(device)
     optimizer = _optimizer(cfg, model.parameters())
     total = int(cfg.train.max_steps)
     # a run whose horizon was refitted after its warm-up goes on from the refit's anchor (checkpoints
