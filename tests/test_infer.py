@@ -122,6 +122,33 @@ def test_epnp_ransac_reports_failure_on_too_few_points():
     assert not ok and n == 0 and np.allclose(R, np.eye(3))
 
 
+def test_epnp_ransac_counts_inliers_at_the_pose_it_returns(rng, monkeypatch):
+    """OpenCV's final EPnP refit on a near-degenerate consensus set can return a pose far off its
+    inliers: the inliers are counted again, over all points, at the returned pose."""
+    import cv2
+
+    R = random_rotation(rng)
+    t = np.array([10.0, -20.0, 600.0])
+    p3 = rng.uniform(-40, 40, (200, 3))
+    p2 = project_points(p3, K_FULL, R, t)
+    rvec = cv2.Rodrigues(R)[0]
+
+    def opencv_returns(t_out, inliers):
+        def fake(obj, img, K, dist, **kw):
+            return True, rvec.copy(), np.asarray(t_out, np.float64).reshape(3, 1), inliers.reshape(-1, 1)
+        monkeypatch.setattr(cv2, "solvePnPRansac", fake)
+
+    opencv_returns(t, np.arange(20))  # the right pose, a partial consensus: every point is an inlier
+    ok, R_est, t_est, n = solve_epnp_ransac(p2, p3, K_FULL)
+    assert ok and n == 200 and rotation_angle_deg(R_est, R) < 1e-6 and np.allclose(t_est, t, atol=1e-6)
+    for far in ([1e3, -2e3, 1e13], [0.0, 0.0, 3e4]):  # far off: no point within 3 px
+        opencv_returns(far, np.arange(200))
+        ok, R_est, t_est, n = solve_epnp_ransac(p2, p3, K_FULL)
+        assert not ok and n < 6 and np.allclose(R_est, np.eye(3)) and not t_est.any()
+    opencv_returns([0.0, 0.0, -600.0], np.arange(200))  # behind the camera
+    assert not solve_epnp_ransac(p2, p3, K_FULL)[0]
+
+
 # --------------------------------------------------------------------------------------
 # predict end to end (a tiny synthetic dataset and an untrained tiny checkpoint)
 
@@ -157,11 +184,14 @@ def tiny_run(tmp_path_factory, bop_fixture_dir):
 def test_predict_round_trip(tiny_run, solver):
     from symnet.infer import gt_box_detections, predict
 
+    stats: dict = {}
     out = predict(tiny_run.ckpt, tiny_run.data, split=tiny_run.split, gt_boxes=True,
-                  out=tiny_run.root / f"res_{solver}.csv", solver=solver, progress=False)
+                  out=tiny_run.root / f"res_{solver}.csv", solver=solver, progress=False, stats=stats)
     ests = bop.load_results_csv(out)
     dets = gt_box_detections(tiny_run.data, tiny_run.split)
-    assert len(ests) == len(dets) > 0
+    assert stats["crops"] == len(dets) > 0
+    assert len(ests) == len(dets) - stats["epnp_failures"]
+    assert stats["epnp_failures"] == 0 or solver == "epnp-ransac"
     lines = out.read_text().strip().splitlines()
     assert lines[0] == bop.RESULTS_HEADER
     for line in lines[1:]:
@@ -290,6 +320,37 @@ def test_predictor_predict_is_what_predict_writes(tiny_run, tmp_path):
         assert np.allclose(p.R, r.R, atol=1e-12) and np.allclose(p.t_mm, r.t_mm, atol=1e-9)
     with pytest.raises(ValueError, match="does not know objects \\[977\\]"):
         predictor.predict(image, K, [bop.Detection(scene_id, im_id, 977, np.array([1.0, 1, 9, 9]))])
+
+
+def test_epnp_failures_get_no_estimate_and_the_rest_keep_their_order(tiny_run, monkeypatch):
+    """A crop where EPnP-RANSAC fails gets no estimate (BOP scores a miss), never another
+    solver's pose; the others keep their detection's order, ids and score."""
+    import symnet.infer as infer
+
+    ds = bop.BopDataset(tiny_run.data)
+    dets = infer.gt_box_detections(tiny_run.data, tiny_run.split)
+    scene_id, im_id = dets[0].scene_id, dets[0].im_id
+    im_dets = [d for d in dets if (d.scene_id, d.im_id) == (scene_id, im_id)]
+    assert len(im_dets) >= 2
+    im_dets = [bop.Detection(d.scene_id, d.im_id, d.obj_id, d.bbox_xywh, score=0.5 + 0.1 * k)
+               for k, d in enumerate(im_dets)]
+    image = bop.load_image(ds.rgb_path(tiny_run.split, scene_id, im_id))
+    K = ds.scene_camera(tiny_run.split, scene_id)[im_id]["cam_K"]
+    calls = iter(range(100))
+    R_ok, t_ok = random_rotation(np.random.default_rng(3)), np.array([1.0, 2.0, 700.0])
+
+    def every_other(p2, p3, K, reproj_error_px=3.0):
+        k = next(calls)
+        return (True, R_ok, t_ok + k, 50) if k % 2 == 0 else (False, np.eye(3), np.zeros(3), 0)
+
+    monkeypatch.setattr(infer, "solve_epnp_ransac", every_other)
+    predictor = infer.Predictor.from_checkpoint(tiny_run.ckpt, "cpu", solver="epnp-ransac")
+    res = predictor.predict_image(image, K, im_dets)
+    kept = im_dets[::2]
+    assert res.epnp_failures == len(im_dets) - len(kept)
+    assert [(e.obj_id, e.score) for e in res.estimates] == [(d.obj_id, d.score) for d in kept]
+    for k, e in enumerate(res.estimates):
+        assert np.allclose(e.R, R_ok) and np.allclose(e.t_mm, t_ok + 2 * k)
 
 
 def test_cli_predict_own_images_with_boxes_or_detections(tiny_run, tmp_path, capsys):

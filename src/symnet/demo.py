@@ -404,8 +404,8 @@ def run_demo(out_dir: str | Path = "demo_out", minutes: float | None = None, see
                                         f"{_f(named_scores[-1][1]['bop19_average_recall'])}",
         "pose time per image (CPR)": f"{pred_stats['cpr']['pose_s'] / max(pred_stats['cpr']['images'], 1):.3f} s "
                                      f"({pred_stats['cpr']['crops']} crops in {pred_stats['cpr']['images']} images)",
-        **({"EPnP-RANSAC failures (CPR pose kept, score x 1e-3)":
-            f"{pred_stats['epnp-ransac']['fallbacks']} of {pred_stats['epnp-ransac']['crops']} crops"}
+        **({"EPnP-RANSAC failures (no pose, scored as misses)":
+            f"{pred_stats['epnp-ransac']['epnp_failures']} of {pred_stats['epnp-ransac']['crops']} crops"}
            if "epnp-ransac" in pred_stats else {}),
         "total time": f"{(time.perf_counter() - t0) / 60:.1f} min",
     }

@@ -17,8 +17,10 @@ network as one batch, and the pose comes from one of two solvers:
   set, ``code_main_points``, or every member of the set) in original image pixels, solved
   with OpenCV ``solvePnPRansac(..., SOLVEPNP_EPNP)`` (inlier threshold: two output-map pixels
   in image pixels, at least 3 px) and refined with Levenberg-Marquardt on the inliers. A crop where PnP fails (too few correspondences, no consensus, a pose behind
-  the camera) keeps the CPR pose with its score multiplied by :data:`FALLBACK_SCORE_FACTOR`
-  (so the evaluation ranks it last) and is counted in the summary printed at the end.
+  the camera) gets no estimate, which the BOP evaluation scores as a miss, and is counted in
+  the summary printed at the end. (It used to keep the CPR pose at a thousandth of its score;
+  with GT boxes a target has no other estimate, so the EPnP-RANSAC figures then carried CPR's
+  poses for 5-16% of the crops: BENCHMARKS.md "EPnP-RANSAC's figures carried CPR's poses".)
 
 GT boxes (``gt_boxes=True``): every GT instance of the target objects (from
 ``test_targets_bop19.json`` when the dataset has one, else every instance) with a non-empty
@@ -48,7 +50,6 @@ from symnet import bop
 from symnet.bop import BopFormatError
 from symnet.geometry import crop_image, crop_to_image_px, dzi_box
 
-FALLBACK_SCORE_FACTOR = 1e-3  # EPnP failure: the CPR pose, ranked below every PnP pose
 SOLVERS = ("cpr", "epnp-ransac")
 EPNP_REPROJ_MAP_PX = 2.0  # RANSAC inlier threshold in output-map pixels (scaled to image px)
 EPNP_MIN_REPROJ_PX = 3.0
@@ -224,6 +225,10 @@ def solve_epnp_ransac(pts_2d: np.ndarray, pts_3d: np.ndarray, K: np.ndarray,
 
     pts_2d (N, 2) image px, pts_3d (N, 3) model mm, K (3, 3). Returns ``(ok, R (3,3), t_mm (3,),
     n_inliers)``; ``ok`` is False with too few points, no consensus, or a pose behind the camera.
+    The inliers are counted again, over all points, at the pose OpenCV returns: its last step
+    refits EPnP to the whole consensus set, which on near-degenerate sets (the coarse codes' few
+    cell centres) can land 1e7-1e59 mm away with its inliers 30-4,000 px off; such a pose has no
+    consensus and fails (BENCHMARKS.md "EPnP-RANSAC's figures carried CPR's poses").
     """
     import cv2
 
@@ -242,7 +247,9 @@ def solve_epnp_ransac(pts_2d: np.ndarray, pts_3d: np.ndarray, K: np.ndarray,
         return False, eye, zero, 0
     if not ok or inliers is None or len(inliers) < min_points:
         return False, eye, zero, 0 if inliers is None else len(inliers)
-    inl = inliers.reshape(-1)
+    inl = np.flatnonzero(_reprojection_error_px(obj, img, Kd, rvec, tvec) <= reproj_error_px)
+    if len(inl) < min_points:
+        return False, eye, zero, len(inl)
     if refine:
         rvec, tvec = cv2.solvePnPRefineLM(obj[inl], img[inl], Kd, None, rvec, tvec)
     R, _ = cv2.Rodrigues(rvec)
@@ -250,6 +257,22 @@ def solve_epnp_ransac(pts_2d: np.ndarray, pts_3d: np.ndarray, K: np.ndarray,
     if not (np.all(np.isfinite(R)) and np.all(np.isfinite(t))) or t[2] <= 0:
         return False, eye, zero, len(inl)
     return True, R, t, len(inl)
+
+
+def _reprojection_error_px(obj: np.ndarray, img: np.ndarray, K: np.ndarray, rvec: np.ndarray,
+                           tvec: np.ndarray) -> np.ndarray:
+    """(N,) image distance in px between ``img`` (N, 1, 2) and ``obj`` (N, 1, 3) mm projected at
+    the pose ``rvec``, ``tvec`` (OpenCV's, mm) through ``K``; inf where a point is not in front
+    of the camera or the projection is not finite."""
+    import cv2
+
+    R, _ = cv2.Rodrigues(rvec)
+    cam = obj.reshape(-1, 3) @ R.T + np.asarray(tvec, np.float64).reshape(1, 3)
+    with np.errstate(all="ignore"):
+        uvw = cam @ K.T
+        uv = uvw[:, :2] / uvw[:, 2:3]
+        err = np.linalg.norm(uv - img.reshape(-1, 2), axis=1)
+    return np.where((cam[:, 2] > 0) & np.isfinite(err), err, np.inf)
 
 
 # --------------------------------------------------------------------------------------
@@ -290,10 +313,10 @@ def _check_solver(solver: str, batch: int) -> None:
 @dataclass
 class ImagePrediction:
     """What :meth:`Predictor.predict_image` returns for one image: one estimate per detection
-    (same order), the number of EPnP failures that kept the CPR pose, and the pose time (s)."""
+    (same order) but those where EPnP-RANSAC failed, their number, and the pose time (s)."""
 
     estimates: list[bop.PoseEstimate]
-    fallbacks: int
+    epnp_failures: int
     pose_s: float
 
 
@@ -379,13 +402,12 @@ class Predictor:
         oi = torch.tensor([self._obj_index[d.obj_id] for d in chunk], dtype=torch.int64, device=dev)
         return boxes, self.model(x, oi, centers, sizes, Ks)
 
-    def _epnp_poses(self, pred: dict, boxes: list, K: np.ndarray, chunk: list[bop.Detection],
-                    R_cpr: np.ndarray, t_cpr: np.ndarray) -> tuple[list, int]:
-        """EPnP-RANSAC poses of one batch; a crop where it fails keeps the CPR pose (score x
-        FALLBACK_SCORE_FACTOR). Returns ``([(R, t, score)], number of fallbacks)``."""
+    def _epnp_poses(self, pred: dict, boxes: list, K: np.ndarray,
+                    chunk: list[bop.Detection]) -> list[tuple[np.ndarray, np.ndarray] | None]:
+        """EPnP-RANSAC poses ``(R, t_mm)`` of one batch, None where it fails."""
         mask = (pred["mask_visib_logits"][:, 0] > 0).cpu().numpy()
         codes = decode_code_bits(torch.sigmoid(pred["code_logits"]))
-        poses, n_fallback = [], 0
+        poses = []
         for i, d in enumerate(chunk):
             p2, p3 = correspondences_from_maps(mask[i], codes[i], self._lookups[d.obj_id],
                                                boxes[i][0], boxes[i][1], members=self.members)
@@ -393,15 +415,11 @@ class Predictor:
             # box_size / S_out image pixels), at least EPNP_MIN_REPROJ_PX
             reproj = max(EPNP_MIN_REPROJ_PX, EPNP_REPROJ_MAP_PX * boxes[i][1] / mask.shape[-1])
             ok, R, t, _ = solve_epnp_ransac(p2, p3, K, reproj_error_px=reproj)
-            if ok:
-                poses.append((R, t, d.score))
-            else:
-                n_fallback += 1
-                poses.append((R_cpr[i], t_cpr[i], d.score * FALLBACK_SCORE_FACTOR))
-        return poses, n_fallback
+            poses.append((R, t) if ok else None)
+        return poses
 
     def predict_image(self, image: np.ndarray, K: np.ndarray, detections: list[bop.Detection]) -> ImagePrediction:
-        """:meth:`predict` with the number of EPnP fallbacks and the pose time."""
+        """:meth:`predict` with the number of EPnP failures and the pose time."""
         _check_image_input(image, K, detections)
         unknown = sorted({d.obj_id for d in detections if d.obj_id not in self._obj_index})
         if unknown:
@@ -411,31 +429,29 @@ class Predictor:
         if self.device.type == "cuda":
             torch.cuda.synchronize(self.device)
         t0 = time.perf_counter()
-        poses: list[tuple[np.ndarray, np.ndarray, float]] = []
-        n_fallback = 0
+        poses: list[tuple[np.ndarray, np.ndarray] | None] = []
         with torch.inference_mode():
             for b0 in range(0, len(detections), self.batch):
                 chunk = detections[b0:b0 + self.batch]
                 boxes, pred = self._network(image, K, chunk)
-                R_cpr = pred["R"].double().cpu().numpy()
-                t_cpr = pred["t_mm"].double().cpu().numpy()
                 if self.solver == "cpr":
-                    poses += [(R_cpr[i], t_cpr[i], d.score) for i, d in enumerate(chunk)]
-                    continue
-                epnp, n = self._epnp_poses(pred, boxes, K, chunk, R_cpr, t_cpr)
-                poses += epnp
-                n_fallback += n
+                    R_cpr = pred["R"].double().cpu().numpy()
+                    t_cpr = pred["t_mm"].double().cpu().numpy()
+                    poses += list(zip(R_cpr, t_cpr))
+                else:
+                    poses += self._epnp_poses(pred, boxes, K, chunk)
         if self.device.type == "cuda":
             torch.cuda.synchronize(self.device)
         pose_s = time.perf_counter() - t0
         im_time = (max(d.time_s for d in detections) + pose_s) if detections else pose_s
-        ests = [bop.PoseEstimate(d.scene_id, d.im_id, d.obj_id, float(score), R, t, im_time)
-                for d, (R, t, score) in zip(detections, poses)]
-        return ImagePrediction(ests, n_fallback, pose_s)
+        ests = [bop.PoseEstimate(d.scene_id, d.im_id, d.obj_id, float(d.score), pose[0], pose[1], im_time)
+                for d, pose in zip(detections, poses) if pose is not None]
+        return ImagePrediction(ests, sum(pose is None for pose in poses), pose_s)
 
     def predict(self, image: np.ndarray, K: np.ndarray, detections: list[bop.Detection]) -> list[bop.PoseEstimate]:
         """Poses of the ``detections`` of one image, one :class:`~symnet.bop.PoseEstimate` each (same
-        order, ids and score from the detection; time = the image's detector time + pose time).
+        order, ids and score from the detection; time = the image's detector time + pose time),
+        but none for a detection where ``epnp-ransac`` fails (the BOP evaluation counts a miss).
 
         image (H, W, 3) uint8 RGB; K (3, 3) its intrinsics; every detection (box [x, y, w, h] px) is
         cropped to the training's zoomed-in box and all crops go through the network in batches of
@@ -450,14 +466,14 @@ def _run(predictor: Predictor, items, n_images: int, out: str | Path, progress: 
     from tqdm import tqdm
 
     estimates: list[bop.PoseEstimate] = []
-    n_fallback = n_crops = 0
+    n_failed = n_crops = 0
     pose_s_total = 0.0
     bar = tqdm(items, total=n_images, unit="img", desc=f"predict ({predictor.solver})",
                disable=not progress, mininterval=1.0, file=sys.stderr)
     for im_dets, load_image, K in bar:
         res = predictor.predict_image(load_image(), K, im_dets)
         estimates += res.estimates
-        n_fallback += res.fallbacks
+        n_failed += res.epnp_failures
         pose_s_total += res.pose_s
         n_crops += len(im_dets)
     bar.close()
@@ -465,10 +481,10 @@ def _run(predictor: Predictor, items, n_images: int, out: str | Path, progress: 
     out.parent.mkdir(parents=True, exist_ok=True)
     bop.save_results_csv(out, estimates)
     if stats is not None:
-        stats.update(images=n_images, crops=n_crops, fallbacks=n_fallback, pose_s=pose_s_total)
+        stats.update(images=n_images, crops=n_crops, epnp_failures=n_failed, pose_s=pose_s_total)
     if predictor.solver == "epnp-ransac":
-        print(f"epnp-ransac: {n_fallback} of {n_crops} crops fell back to the CPR pose "
-              f"(score x {FALLBACK_SCORE_FACTOR:g})", file=sys.stderr)
+        print(f"epnp-ransac: no pose for {n_failed} of {n_crops} crops (too few correspondences "
+              f"or inliers, or behind the camera); BOP scores them as misses", file=sys.stderr)
     return out
 
 
@@ -493,7 +509,7 @@ def predict(checkpoint: str | Path, dataset_dir: str | Path, split: str | None =
     its code tables when not the checkpoint's nor ``DATASET/<scheme>``). The checkpoint is
     loaded once (:class:`Predictor`) and called image by image.
     Returns the path of the CSV written; ``stats`` (a dict, if given) receives ``images``,
-    ``crops``, ``fallbacks`` (EPnP failures given the CPR pose), ``pose_s`` (summed pose time).
+    ``crops``, ``epnp_failures`` (crops given no pose), ``pose_s`` (summed pose time).
     """
     _check_args(solver, batch, int(detections is not None) + int(bool(gt_boxes)),
                 "detections=FILE or gt_boxes=True")
@@ -651,4 +667,4 @@ def predict_images(checkpoint: str | Path, images_dir: str | Path, camera: str |
 
 __all__ = ["predict", "predict_images", "Predictor", "ImagePrediction", "gt_box_detections", "load_camera",
            "list_images", "load_boxes", "decode_code_bits", "code_lookup", "CodeLookup",
-           "correspondences_from_maps", "solve_epnp_ransac", "FALLBACK_SCORE_FACTOR"]
+           "correspondences_from_maps", "solve_epnp_ransac"]
