@@ -265,6 +265,26 @@ def test_cli_predict_empty_detections_is_one_clear_line(tiny_run, tmp_path, caps
     assert rc == 2 and "empty" in err and "Traceback" not in err
 
 
+def test_cli_predict_box_seed_seeds_the_box_noise(tiny_run, tmp_path, capsys):
+    """--box-seed: the same seed gives the same jittered boxes (and poses), another seed others;
+    without --box-noise it is refused, not ignored."""
+    from symnet.cli import main
+
+    base = ["predict", str(tiny_run.ckpt), "--dataset", str(tiny_run.data), "--split", tiny_run.split, "--gt-boxes"]
+    rows = {}
+    for name, extra in (("a", ["--box-seed", "3"]), ("b", ["--box-seed", "3"]), ("c", ["--box-seed", "4"]),
+                        ("d", [])):
+        out = tmp_path / f"{name}.csv"
+        assert main(base + ["--box-noise", "0.2", *extra, "--out", str(out)]) == 0
+        rows[name] = bop.load_results_csv(out)
+    t = {k: np.stack([e.t_mm for e in v]) for k, v in rows.items()}
+    assert np.array_equal(t["a"], t["b"]) and not np.allclose(t["a"], t["c"]) and not np.allclose(t["c"], t["d"])
+    capsys.readouterr()
+    assert main(base + ["--box-seed", "3", "--out", str(tmp_path / "e.csv")]) == 2
+    assert "--box-seed seeds the jitter of --box-noise" in capsys.readouterr().err
+    assert not (tmp_path / "e.csv").exists()
+
+
 def test_epnp_ransac_with_symcode_of_the_asymmetric_builtin_object(rng):
     """SymCode of the notched L-block (no symmetry: a one-to-one code) -> GT code map at a crop
     -> code_main_points correspondences -> EPnP-RANSAC: the GT pose within 1.5 deg / 3 mm

@@ -74,6 +74,8 @@ def cmd_train(a: argparse.Namespace) -> None:
 def cmd_predict(a: argparse.Namespace) -> None:
     from symnet.infer import predict, predict_images
 
+    if a.box_seed is not None and not a.box_noise:
+        raise ValueError("--box-seed seeds the jitter of --box-noise: give --box-noise F (> 0) with it")
     if a.images is not None:
         if a.camera is None or a.gt_boxes or a.split is not None or a.box_noise:
             raise ValueError("--images needs --camera K.json and --detections or --boxes "
@@ -86,8 +88,8 @@ def cmd_predict(a: argparse.Namespace) -> None:
             raise ValueError("--boxes and --camera are for --images DIR; with --dataset give "
                              "--detections or --gt-boxes")
         out = predict(a.checkpoint, dataset_dir=a.dataset, split=a.split, detections=a.detections,
-                      gt_boxes=a.gt_boxes, box_noise=a.box_noise, out=a.out, solver=a.solver,
-                      batch=a.batch, device=a.device, code_dir=a.code_dir)
+                      gt_boxes=a.gt_boxes, box_noise=a.box_noise, box_seed=a.box_seed or 0, out=a.out,
+                      solver=a.solver, batch=a.batch, device=a.device, code_dir=a.code_dir)
     print(f"results written to {out}")
 
 
@@ -191,6 +193,7 @@ def build_parser() -> argparse.ArgumentParser:
     g.add_argument("--boxes", type=Path,
                    help='with --images: {"NAME.png": [{"obj_id", "bbox": [x, y, w, h], "score"}]}')
     s.add_argument("--box-noise", type=float, default=0.0)
+    s.add_argument("--box-seed", type=int, default=None, help="seed of --box-noise's jitter (default 0)")
     s.add_argument("--code-dir", type=Path, default=None,
                    help="code tables for --solver epnp-ransac (default: the checkpoint's)")
     s.add_argument("--out", type=Path, required=True)
