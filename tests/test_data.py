@@ -466,6 +466,21 @@ def test_val_crops_gt_boxes_or_seeded_jitter_within_its_bounds(synth_ds):
         build_val_crops(synth_ds, cfg, progress=False, box_jitter=(1.5, 0.0))
 
 
+def test_val_crops_do_not_follow_the_training_visibility_filter(synth_ds):
+    """Runs that train with another data.visib_fract_min are validated on the same crops: those of
+    BOP 2019's targets (visible fraction >= VAL_VISIB_FRACT_MIN), low-visibility ones included."""
+    from symnet.data import VAL_VISIB_FRACT_MIN, build_val_crops
+
+    cfg = replace(_cfg(), train={"val_split": "train_pbr", "val_crops": 100000})
+    base = build_val_crops(synth_ds, replace(cfg, data={"visib_fract_min": VAL_VISIB_FRACT_MIN}), progress=False)
+    strict = build_val_crops(synth_ds, replace(cfg, data={"visib_fract_min": 0.9}), progress=False)
+    assert len(strict) == len(base) > 0
+    assert all(torch.equal(a["t_mm"], b["t_mm"]) and torch.equal(a["image"], b["image"]) for a, b in zip(base, strict))
+    trained = build_train_data(synth_ds, replace(cfg, data={"split": "train_pbr", "visib_fract_min": 0.9}),
+                               progress=False).dataset.index
+    assert len(trained.obj_id) < len(base)  # the training's own filter leaves some of them out
+
+
 def test_val_crops_take_the_given_code_tables(synth_ds, tmp_path):
     """Validation on another dataset scores against the training code book (``code_dir``):
     a ZebraPose code book of the same objects gives other bits for the same crops."""

@@ -921,11 +921,18 @@ def build_train_data(dataset_dir: str | os.PathLike, cfg: Config, *, progress: b
                      scheme=d.scheme, bits=table_bits, label_cache=cache_dir)
 
 
+# the visible fraction of BOP 2019's test targets (bop_toolkit's visib_gt_min): the validation crops
+# keep to it whatever data.visib_fract_min the training draws with, so that runs with another training
+# filter are scored on the same crops
+VAL_VISIB_FRACT_MIN = 0.1
+
+
 def build_val_crops(dataset_dir: str | os.PathLike, cfg: Config, *, progress: bool = True,
                     box_jitter: tuple[float, float] = (0.0, 0.0),
                     code_dir: str | os.PathLike | None = None) -> list[dict]:
     """Fixed validation samples: ``cfg.train.val_crops`` instances of ``cfg.train.val_split`` (a
-    seeded draw without repeats; all of them when the split has fewer), each cropped at its GT
+    seeded draw without repeats; all of them when the split has fewer) with a visible fraction of at
+    least :data:`VAL_VISIB_FRACT_MIN` (not ``data.visib_fract_min``), each cropped at its GT
     visible box padded by ``data.dzi_pad`` with no augmentation, labels rendered at the GT pose.
     ``box_jitter`` (scale, shift): the boxes are jittered as ``geometry.dzi_box`` does in training,
     seeded by ``train.seed`` (a detector's imprecise boxes); default (0, 0), the GT boxes. Returns
@@ -940,6 +947,7 @@ def build_val_crops(dataset_dir: str | os.PathLike, cfg: Config, *, progress: bo
     if not (0.0 <= scale < 1.0 and 0.0 <= shift):
         raise ValueError(f"box_jitter: expected (scale in [0, 1), shift >= 0), got {box_jitter}")
     vcfg = replace(cfg, data={"split": cfg.train.val_split, "dzi_scale": scale, "dzi_shift": shift,
+                              "visib_fract_min": VAL_VISIB_FRACT_MIN,
                               "color_aug": False, "occlusion_aug": 0.0, "background_aug": False,
                               "plain_background_p": 0.0,
                               "label_source": "auto" if d.label_source == "cache" else d.label_source,
@@ -952,7 +960,7 @@ def build_val_crops(dataset_dir: str | os.PathLike, cfg: Config, *, progress: bo
     return [data.dataset[i] for i in range(n)]
 
 
-__all__ = ["TrainData", "TrainDataset", "build_train_data", "build_val_crops", "make_sample",
+__all__ = ["TrainData", "TrainDataset", "build_train_data", "build_val_crops", "VAL_VISIB_FRACT_MIN", "make_sample",
            "code_centre_lut", "code_prefix_centres", "build_index", "nearest_crop", "Labels", "LabelSource", "RenderSource",
            "CacheSource", "PreRenderedSource", "BaseCrop", "disk_label_source", "Crop", "Augmentation",
            "ReplaceBackground", "PlainBackground", "Occlude", "ColorJitter", "RandomApply", "build_augmentations",
