@@ -20,7 +20,7 @@ network as one batch, and the pose comes from one of two solvers:
   the camera) gets no estimate, which the BOP evaluation scores as a miss, and is counted in
   the summary printed at the end. (It used to keep the CPR pose at a thousandth of its score;
   with GT boxes a target has no other estimate, so the EPnP-RANSAC figures then carried CPR's
-  poses for 5-16% of the crops: BENCHMARKS.md "EPnP-RANSAC's figures carried CPR's poses".)
+  poses for 2-8% of the crops: BENCHMARKS.md "EPnP-RANSAC's figures carried CPR's poses".)
 
 GT boxes (``gt_boxes=True``): every GT instance of the target objects (from
 ``test_targets_bop19.json`` when the dataset has one, else every instance) with a non-empty
