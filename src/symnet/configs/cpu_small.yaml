@@ -60,7 +60,12 @@ model:
 data:
   scheme: symcode
   split: train_pbr
-  visib_fract_min: 0.1
+  # train on instances with at least 30% of their surface visible (validation keeps BOP's targets, 10%):
+  # below that most of the amodal mask and codes are guesses of what is hidden, and at this budget they
+  # cost the visible codes. Issue-9 runs VF (3,000 steps, two seeds, fresh sets 4242 / 777): CPR AR
+  # +0.046 / +0.041 / +0.055 / +0.034, bit 1 -0.028, amodal IoU -0.010; with color_aug off (VFCOL, below)
+  # +0.053 to +0.064 on all four. tless_pbr keeps 0.1 (not measured at GPU budgets).
+  visib_fract_min: 0.3
   # DZI jitter +-10% (GDR-Net and tless_pbr: 25%). Issue-9 runs D0/D0m (demo schedule, three
   # seeds, three fresh test sets): at GT boxes ADD(-S) +0.02 / +0.04 / +0.015, IoU +0.01 on each;
   # on boxes jittered 10% ADD(-S) 0 / +0.04 / -0.07; jittered 25% -0.035 / -0.044 / -0.025
@@ -74,7 +79,12 @@ data:
   # -0.010 / +0.073 at GT boxes; with boxes jittered 10%: rotation -10.4 / -21.7 deg, ADD(-S)
   # +0.080 / +0.044. tless_pbr keeps 1.5 (not measured at GPU budgets or with a detector's boxes).
   dzi_pad: 1.2
-  color_aug: true
+  # no colour augmentation: the demo's test images come from the same renderer, and at this budget its
+  # brightness / contrast / saturation jitter hides the shading the codes are read from. Issue-9 runs COL
+  # (as VF above): CPR AR +0.021 / +0.028 / +0.039 / +0.046, bit 1 -0.019; with VF (VFCOL) +0.060 on
+  # average, and in the demo (three seeds, demo split and fresh sets) see BENCHMARKS.md "The demo with
+  # VFCOL". For real photos turn it back on (data.color_aug=true; tless_pbr has it).
+  color_aug: false
   occlusion_aug: 0.0
   num_workers: 0
   label_source: auto
