@@ -48,7 +48,7 @@ import torch
 
 from symnet import bop
 from symnet.bop import BopFormatError
-from symnet.geometry import crop_image, crop_to_image_px, dzi_box
+from symnet.geometry import crop_image, crop_to_image_px, dzi_box, project_points, transform_points
 
 SOLVERS = ("cpr", "epnp-ransac")
 EPNP_REPROJ_MAP_PX = 2.0  # RANSAC inlier threshold in output-map pixels (scaled to image px)
@@ -266,12 +266,9 @@ def _reprojection_error_px(obj: np.ndarray, img: np.ndarray, K: np.ndarray, rvec
     of the camera or the projection is not finite."""
     import cv2
 
-    R, _ = cv2.Rodrigues(rvec)
-    cam = obj.reshape(-1, 3) @ R.T + np.asarray(tvec, np.float64).reshape(1, 3)
+    cam = transform_points(obj.reshape(-1, 3), cv2.Rodrigues(rvec)[0], np.asarray(tvec, np.float64).reshape(3))
     with np.errstate(all="ignore"):
-        uvw = cam @ K.T
-        uv = uvw[:, :2] / uvw[:, 2:3]
-        err = np.linalg.norm(uv - img.reshape(-1, 2), axis=1)
+        err = np.linalg.norm(project_points(cam, K) - img.reshape(-1, 2), axis=1)
     return np.where((cam[:, 2] > 0) & np.isfinite(err), err, np.inf)
 
 
