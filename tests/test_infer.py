@@ -466,6 +466,11 @@ def test_boxes_files_and_image_inputs_are_checked(tmp_path):
             _check_image_input(img, K_FULL, [det])
     with pytest.raises(ValueError, match=r"K: expected a \(3, 3\) camera matrix"):
         _check_image_input(image, K_FULL.reshape(-1), [det])
+    K_hd = K_FULL.copy()
+    K_hd[0, 2], K_hd[1, 2] = 960.0, 540.0  # a 1920x1080 calibration on a 720x540 frame
+    with pytest.raises(ValueError, match=r"K \(scene 0, image 0\): principal point \(960, 540\) px lies "
+                                         r"outside the 720x540 image"):
+        _check_image_input(image, K_hd, [det])
     outside = bop.Detection(0, 0, 1, np.array([5000.0, 5000.0, 100.0, 100.0]), 1.0, 0.0)
     with pytest.raises(ValueError, match=r"detection 0 .*lies outside the 720x540 image"):
         _check_image_input(image, K_FULL, [outside])

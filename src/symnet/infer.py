@@ -551,8 +551,8 @@ IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg", ".bmp", ".tif", ".tiff")
 
 
 def _check_image_input(image: np.ndarray, K: np.ndarray, detections: list[bop.Detection]) -> None:
-    """ValueError unless image is (H, W, 3) uint8, K a pinhole (3, 3) (:func:`symnet.bop.check_camera_K`),
-    and every detection's box [x, y, w, h] (px) finite, of positive size, overlapping the image, its
+    """ValueError unless image is (H, W, 3) uint8, K a pinhole (3, 3) (:func:`symnet.bop.check_camera_K`)
+    whose principal point lies inside the image, and every detection's box [x, y, w, h] (px) finite, of positive size, overlapping the image, its
     score finite."""
     if not (isinstance(image, np.ndarray) and image.dtype == np.uint8 and image.ndim == 3 and image.shape[2] == 3):
         got = f"{image.dtype} {image.shape}" if isinstance(image, np.ndarray) else type(image).__name__
@@ -561,6 +561,13 @@ def _check_image_input(image: np.ndarray, K: np.ndarray, detections: list[bop.De
         raise ValueError(f"K: expected a (3, 3) camera matrix, got shape {np.shape(K)}")
     bop.check_camera_K("K", "argument", K)
     h, w = image.shape[:2]
+    cx, cy = float(K[0][2]), float(K[1][2])
+    if not (0.0 < cx < w and 0.0 < cy < h):
+        # a K made for another resolution (a 1920x1080 calibration on 640x480 frames): every pose would
+        # be off by the scale, with no error anywhere else
+        ids = f" (scene {detections[0].scene_id}, image {detections[0].im_id})" if detections else ""
+        raise ValueError(f"K{ids}: principal point ({cx:g}, {cy:g}) px lies outside the {w}x{h} image; "
+                         "expected the intrinsics of this image's resolution")
     for i, d in enumerate(detections):
         x, y, bw, bh = (float(v) for v in d.bbox_xywh)
         where = f"detection {i} (scene {d.scene_id}, image {d.im_id}, obj {d.obj_id})"
