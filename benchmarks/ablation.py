@@ -96,6 +96,7 @@ def run_ablation(out: Path, budget: Budget, models_dir: Path, obj_ids: list[int]
     (default ``[seed]``); ``variants``: names of :data:`VARIANTS` (default all)."""
     seeds = [seed] if seeds is None else list(seeds)
     variants = list(VARIANTS) if variants is None else list(variants)
+    from symnet import bop
     from symnet.encoding import encode_dataset
     from symnet.eval import evaluate
     from symnet.infer import predict
@@ -148,9 +149,15 @@ def run_ablation(out: Path, budget: Budget, models_dir: Path, obj_ids: list[int]
                 if scores_path.is_file() and scores_path.stat().st_mtime >= ckpt.stat().st_mtime:
                     scores = json.loads(scores_path.read_text())
                 else:
+                    stats: dict = {}
                     predict(ckpt, dataset, split="test", gt_boxes=True, out=csv_path, solver=solver,
-                            batch=32, device=budget.device, progress=False)
+                            batch=32, device=budget.device, progress=False, stats=stats)
                     scores = evaluate(csv_path, dataset, split="test", out=scores_path, progress=False)
+                    # EPnP-RANSAC's crops without a pose are BOP misses; their share tells its AR apart
+                    # from its accuracy where it does solve
+                    scores["no_pose_share"] = stats["epnp_failures"] / max(stats["crops"], 1)
+                    with bop.atomic_write(scores_path) as f:
+                        json.dump(scores, f, indent=2)
                 results[name][solver].append(scores)
                 _log(f"{tag} + {solver}: AR {_f(scores['bop19_average_recall'])}", t0)
     timings["total_s"] = time.perf_counter() - t0
@@ -185,8 +192,9 @@ def _sym_type(scores: dict, obj_id: int) -> str:
 
 
 def format_seed_table(results: dict[str, dict[str, list[dict]]]) -> str:
-    """Mean ± std over training seeds: AR, ADD(-S) < 0.1 d by symmetry type."""
-    head = "| codes | solver | seeds | AR | ADD(-S) | ADD(-S) none | ADD(-S) cont. | ADD(-S) discr. |"
+    """Mean ± std over training seeds: AR, ADD(-S) < 0.1 d by symmetry type, the share of crops given
+    no pose (EPnP-RANSAC's failures, BOP misses; n/a in scores made before it was recorded)."""
+    head = "| codes | solver | seeds | AR | ADD(-S) | ADD(-S) none | ADD(-S) cont. | ADD(-S) discr. | no pose |"
     lines = [head, "|" + "|".join(["---"] * (head.count("|") - 1)) + "|"]
     for name, by_solver in results.items():
         for solver, runs in by_solver.items():
@@ -194,7 +202,7 @@ def format_seed_table(results: dict[str, dict[str, list[dict]]]) -> str:
             lines.append(f"| {name} | {solver} | {len(runs)} | {_mean_std([r['bop19_average_recall'] for r in runs])} | "
                          f"{_mean_std([_adds(r).get('recall') for r in runs])} | "
                          + " | ".join(_mean_std([b.get(t) for b in by]) for t in ("none", "continuous", "discrete"))
-                         + " |")
+                         + f" | {_mean_std([r.get('no_pose_share') for r in runs])} |")
     return "\n".join(lines)
 
 

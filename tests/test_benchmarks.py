@@ -75,6 +75,8 @@ def test_ablation_smoke_then_more_seeds_re_use_the_runs(tless_models_dir, tmp_pa
     assert [(r[1].strip(), r[2].strip(), r[3].strip()) for r in rows] == [("SymCode", "cpr", "2"),
                                                                           ("SymCode", "epnp-ransac", "2")]
     assert all(re.fullmatch(r" \d\.\d{3} ± \d\.\d{3} ", r[4]) for r in rows)
+    # the share of crops given no pose: CPR always gives one, EPnP-RANSAC's failures are a share
+    assert rows[0][9].strip() == "0.000 ± 0.000" and re.fullmatch(r" [01]\.\d{3} ± \d\.\d{3} ", rows[1][9])
     assert (abl / "run_SymCode_s0").is_dir() and (abl / "run_SymCode_s1").is_dir()
     assert {p: p.stat().st_mtime_ns for p in one_seed} == one_seed  # seed 0 re-used, not made again
     assert re.search(r"^\| codes \| solver \| obj 1 \(continuous\) \| obj 5 \(discrete\) \| obj 18 \(none\) \|$",
