@@ -438,6 +438,38 @@ def test_validation_rows_land_in_metrics_csv(tmp_path):
     assert float(val_rows[-1]["val_t_z_err_med_diam"]) == pytest.approx(a["t_z_err_med_diam"], abs=1e-6)
 
 
+def test_metrics_rows_give_the_gradient_norm_before_clipping(tmp_path):
+    """grad_norm is the total gradient norm of the step before clipping (a hook's own sum of squares
+    over the parameters' gradients where the clip does not bite), grad_clipped the share of steps
+    whose norm exceeded optim.grad_clip; both empty without clipping."""
+    import csv
+
+    from symnet.train import Hook
+
+    class GradNorm(Hook):
+        def __init__(self):
+            self.norms = []
+
+        def after_step(self, state):
+            grads = [p.grad.detach().double().pow(2).sum() for p in state.model.parameters() if p.grad is not None]
+            self.norms.append(float(torch.stack(grads).sum().sqrt()))
+
+    def rows(clip: float, name: str, hook: Hook | None = None) -> list[dict]:
+        cfg = replace(tiny_config(3, log_every=1), optim={"grad_clip": clip})
+        fit(tiny_data(8), cfg, tmp_path / name, hooks=[hook] if hook else None)
+        return list(csv.DictReader(open(tmp_path / name / "metrics.csv")))
+
+    loose = GradNorm()
+    free = rows(1e9, "loose", loose)
+    assert [float(r["grad_norm"]) for r in free] == pytest.approx(loose.norms, rel=1e-4)
+    assert all(float(r["grad_clipped"]) == 0.0 for r in free)
+    tight = GradNorm()
+    clipped = rows(1e-3, "tight", tight)
+    assert all(float(r["grad_clipped"]) == 1.0 and float(r["grad_norm"]) > 1e-2 for r in clipped)
+    assert tight.norms == pytest.approx([1e-3] * 3, rel=1e-3)  # what the optimiser got: the clipped norm
+    assert all(r["grad_norm"] == "" and r["grad_clipped"] == "" for r in rows(0.0, "off"))
+
+
 def test_validation_translation_errors_are_medians_in_diameters():
     """A model whose translation is one fixed point: validate's depth and lateral errors are the
     medians over the crops of |t_z - t_z_gt| and |t_xy - t_xy_gt|, in object diameters."""

@@ -296,7 +296,7 @@ def metric_fields(bits: int) -> tuple[str, ...]:
            "t_xy_err_med_diam", "t_z_err_med_diam", "adds_recall", "adds_recall_none",
            "adds_recall_discrete", "adds_recall_continuous"]
     return ("step", "epoch", *METRIC_KEYS, "train_amodal_iou", *(f"train_{c}" for c in bit_cols), "lr",
-            "samples_per_s", "elapsed_s", *(f"val_{c}" for c in val))
+            "grad_norm", "grad_clipped", "samples_per_s", "elapsed_s", *(f"val_{c}" for c in val))
 
 
 class _Metrics:
@@ -383,6 +383,7 @@ class LoopState:
     stop: str | None = None
     ema_model: SymNet | None = None
     schedule_anchor: tuple[int, float] | None = None  # the cosine's last refit (schedule_progress)
+    grad_norm: torch.Tensor | None = None  # the last step's total gradient norm before clipping (None: no clip)
 
     @property
     def eval_model(self) -> SymNet:
@@ -628,14 +629,17 @@ def mask_iou(logits: torch.Tensor, target: torch.Tensor) -> torch.Tensor:
 
 class MetricsHook(Hook):
     """Rank 0: a ``metrics.csv`` row every ``every`` steps (mean loss terms, training-batch
-    amodal IoU and per-bit errors in the GT amodal mask, lr, samples/s) and whenever a hook put
+    amodal IoU and per-bit errors in the GT amodal mask, lr, the mean gradient norm before clipping
+    and the share of steps clipped (empty without ``optim.grad_clip``; steps whose norm is not
+    finite, fp16 overflows that the scaler skips, are left out), samples/s) and whenever a hook put
     values into ``state.extra`` (validation); TensorBoard scalars too when asked; progress bar."""
 
     def __init__(self, run_dir: Path, every: int, bits: int, tensorboard: bool):
         self.run_dir, self.every, self.bits, self.tensorboard = run_dir, max(1, int(every)), int(bits), tensorboard
 
     def before_train(self, state: LoopState) -> None:
-        self.acc = torch.zeros(len(METRIC_KEYS) + 1 + self.bits, device=state.device)
+        # loss terms, IoU, bit errors, then grad norm (finite steps), clipped, finite (counts)
+        self.acc = torch.zeros(len(METRIC_KEYS) + 1 + self.bits + 3, device=state.device)
         self.n, self.t_log, self.t0 = 0, time.monotonic(), time.monotonic()
         self.metrics = _Metrics(self.run_dir, state.start, self.tensorboard, self.bits) if state.dinfo.main else None
         self.bar = None
@@ -650,8 +654,14 @@ class MetricsHook(Hook):
         with torch.no_grad():
             iou = mask_iou(out["mask_amodal_logits"], b["mask_amodal"]).mean()
             errs = batch_bit_errors(out["code_logits"], b["code_bits"], b["mask_amodal"])
+            grad = torch.zeros(3, device=state.device)
+            if state.grad_norm is not None:
+                norm = state.grad_norm.detach().float().to(state.device)
+                finite = torch.isfinite(norm)
+                grad = torch.stack([torch.where(finite, norm, 0.0), (finite & (norm > state.cfg.optim.grad_clip)).float(),
+                                    finite.float()])
         self.acc += torch.cat([torch.stack([state.losses[k].detach().float() for k in METRIC_KEYS]),
-                               iou.reshape(1), errs.float()])
+                               iou.reshape(1), errs.float(), grad])
         self.n += 1
         if self.bar is not None:
             if self.bar.total != state.total:  # a hook refitted the horizon (ScheduleToBudgetHook)
@@ -669,10 +679,12 @@ class MetricsHook(Hook):
         sps = self.n * int(state.cfg.train.batch_size) * state.dinfo.world / max(now - self.t_log, 1e-9)
         if state.dinfo.main and self.n > 0:
             v = vals.tolist()
+            *v, norm_sum, clipped, finite = v
+            grad = {"grad_norm": norm_sum / finite, "grad_clipped": clipped / finite} if finite > 0 else {}
             row = {"step": state.step, "epoch": (state.step - 1) // state.steps_per_epoch,
                    **dict(zip(METRIC_KEYS, v)), "train_amodal_iou": v[len(METRIC_KEYS)],
                    **{f"train_bit_err_{i + 1}": e for i, e in enumerate(v[len(METRIC_KEYS) + 1:])},
-                   "lr": state.scheduler.get_last_lr()[0], "samples_per_s": round(sps, 2),
+                   "lr": state.scheduler.get_last_lr()[0], **grad, "samples_per_s": round(sps, 2),
                    "elapsed_s": round(now - self.t0, 1), **state.extra}
             self.metrics.write(row)
             post = {"loss": f"{row['loss']:.4f}", "bit1": f"{row['train_bit_err_1']:.2f}"}
@@ -974,7 +986,7 @@ def fit(data, cfg: Config, out_dir: str | os.PathLike, resume: bool = False, *,
         state.scaler.scale(state.losses["loss"]).backward()
         if cfg.optim.grad_clip and cfg.optim.grad_clip > 0:
             state.scaler.unscale_(state.optimizer)
-            torch.nn.utils.clip_grad_norm_(state.model.parameters(), cfg.optim.grad_clip)
+            state.grad_norm = torch.nn.utils.clip_grad_norm_(state.model.parameters(), cfg.optim.grad_clip)
         state.scaler.step(state.optimizer)
         state.scaler.update()
         state.scheduler.step()
