@@ -84,7 +84,8 @@ data:
   # (as VF above): CPR AR +0.021 / +0.028 / +0.039 / +0.046, bit 1 -0.019; with VF (VFCOL) +0.060 on
   # average; in the timed demo (three seeds; demo split, fresh 4242, fresh 777) +0.013 to +0.040 on all
   # nine, means 0.284 / 0.345 / 0.319 against 0.253 / 0.314 / 0.296 (BENCHMARKS.md "The demo with VFCOL").
-  # For real photos turn it back on (data.color_aug=true; tless_pbr has it).
+  # For real photos turn it back on (data.color_aug=true; tless_pbr has it): half its ranges (COLM,
+  # the README's example) were even with none in the demo (two seeds: CPR AR -0.003 on average).
   color_aug: false
   occlusion_aug: 0.0
   num_workers: 0
