@@ -552,8 +552,8 @@ IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg", ".bmp", ".tif", ".tiff")
 
 def _check_image_input(image: np.ndarray, K: np.ndarray, detections: list[bop.Detection]) -> None:
     """ValueError unless image is (H, W, 3) uint8, K a pinhole (3, 3) (:func:`symnet.bop.check_camera_K`)
-    whose principal point lies inside the image, and every detection's box [x, y, w, h] (px) finite, of positive size, overlapping the image, its
-    score finite."""
+    whose principal point lies inside the image, and every detection's box [x, y, w, h] (px) finite, of
+    positive size, overlapping the image, its score finite."""
     if not (isinstance(image, np.ndarray) and image.dtype == np.uint8 and image.ndim == 3 and image.shape[2] == 3):
         got = f"{image.dtype} {image.shape}" if isinstance(image, np.ndarray) else type(image).__name__
         raise ValueError(f"image: expected an (H, W, 3) uint8 RGB array (symnet.bop.load_image), got {got}")
