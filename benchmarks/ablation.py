@@ -152,12 +152,13 @@ def run_ablation(out: Path, budget: Budget, models_dir: Path, obj_ids: list[int]
                     stats: dict = {}
                     predict(ckpt, dataset, split="test", gt_boxes=True, out=csv_path, solver=solver,
                             batch=32, device=budget.device, progress=False, stats=stats)
-                    scores = evaluate(csv_path, dataset, split="test", out=scores_path, progress=False)
+                    scores = evaluate(csv_path, dataset, split="test", progress=False)
                     # EPnP-RANSAC's crops without a pose are BOP misses; their share tells its AR apart
                     # from its accuracy where it does solve
                     scores["no_pose_share"] = stats["epnp_failures"] / max(stats["crops"], 1)
                     with bop.atomic_write(scores_path) as f:
                         json.dump(scores, f, indent=2)
+                        f.write("\n")
                 results[name][solver].append(scores)
                 _log(f"{tag} + {solver}: AR {_f(scores['bop19_average_recall'])}", t0)
     timings["total_s"] = time.perf_counter() - t0

@@ -656,7 +656,7 @@ class MetricsHook(Hook):
             errs = batch_bit_errors(out["code_logits"], b["code_bits"], b["mask_amodal"])
             grad = torch.zeros(3, device=state.device)
             if state.grad_norm is not None:
-                norm = state.grad_norm.detach().float().to(state.device)
+                norm = state.grad_norm.detach().float()
                 finite = torch.isfinite(norm)
                 grad = torch.stack([torch.where(finite, norm, 0.0), (finite & (norm > state.cfg.optim.grad_clip)).float(),
                                     finite.float()])
