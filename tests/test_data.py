@@ -498,3 +498,39 @@ def test_val_crops_take_the_given_code_tables(synth_ds, tmp_path):
     assert any(not torch.equal(a["code_bits"], b["code_bits"]) for a, b in zip(own, other))
     with pytest.raises(FileNotFoundError, match="missing_tables"):
         build_val_crops(synth_ds, cfg, progress=False, code_dir=tmp_path / "missing_tables")
+
+
+def test_soft_code_targets_are_the_sub_pixel_bit_fractions(synth_ds):
+    """data.code_supersample = k: ``code_soft`` is, per output pixel, the share of its k x k
+    sub-pixels (labels of the same box rendered k times finer) whose bit is 1; it is in [0, 1],
+    equals the hard bits wherever the sub-pixels agree, differs only near the bits' boundaries,
+    and the validation crops keep the hard labels."""
+    from symnet.data import build_val_crops, code_bit_planes
+
+    k = 2
+    ds = build_train_data(synth_ds, _cfg(code_supersample=k), progress=False).dataset
+    hard_ds = build_train_data(synth_ds, _cfg(), progress=False).dataset
+    s, s_hard = ds[3], hard_ds[3]
+    assert torch.equal(s["code_bits"], s_hard["code_bits"]) and torch.equal(s["image"], s_hard["image"])
+    soft = s["code_soft"].numpy()
+    assert soft.shape == (BITS, S_OUT, S_OUT) and soft.min() >= 0.0 and soft.max() <= 1.0
+    row = int(ds.sample_rows[3])
+    fine = ds.source.labels(row, s["box_center"].numpy().astype(np.float64), float(s["box_size"]), k * S_OUT,
+                            ds.index.R[row], ds.index.t_mm[row], False).code
+    planes = code_bit_planes(fine, ds.table_bits, BITS).reshape(BITS, S_OUT, k, S_OUT, k)
+    has = (fine >= 0).reshape(S_OUT, k, S_OUT, k)
+    full = has.all(axis=(1, 3))
+    expected = planes.sum(axis=(2, 4)) / k**2
+    np.testing.assert_allclose(soft[:, full], expected[:, full], atol=1e-6)
+    hard = s["code_bits"].numpy()
+    mixed = (soft > 0) & (soft < 1)
+    assert mixed[0].any() and mixed.mean() < 0.5  # soft on boundaries only
+    agree = (planes.min(axis=(2, 4)) == planes.max(axis=(2, 4))) & full
+    np.testing.assert_array_equal(soft[agree], hard[agree])
+    # pre-rendered crops give the same kind of target
+    pre = build_train_data(synth_ds, _cfg(code_supersample=k, pre_render=4), progress=False).dataset[0]["code_soft"]
+    assert pre.shape == (BITS, S_OUT, S_OUT) and ((pre > 0) & (pre < 1)).any()
+    cfg = replace(_cfg(code_supersample=k), train={"val_split": "train_pbr", "val_crops": 3})
+    assert all("code_soft" not in c for c in build_val_crops(synth_ds, cfg, progress=False))
+    with pytest.raises(ValueError, match="code_supersample"):
+        build_train_data(synth_ds, _cfg(code_supersample=0), progress=False)

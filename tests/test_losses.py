@@ -360,3 +360,21 @@ def _part_codes(table) -> np.ndarray:
     from symnet.model.losses import hidden_part_tables
 
     return hidden_part_tables([table], 4, 0.1)[1][0].numpy()
+
+
+def test_code_loss_takes_the_soft_target_when_the_batch_has_one():
+    """``code_soft`` (data.code_supersample) replaces the hard bits as the code term's target: BCE
+    is minimal where the probabilities equal it, and its value is the masked mean of BCE(p, y)."""
+    R = torch.eye(3)[None].repeat(2, 1, 1)
+    out, batch = _batch_out(R, R)
+    g = torch.Generator().manual_seed(1)
+    soft = torch.rand(batch["code_bits"].shape, generator=g)
+    loss = _loss(LossConfig(pm_points=256, code_loss="bce"))
+    out["code_logits"] = torch.logit(soft)
+    at_soft = loss(out, dict(batch, code_soft=soft))["code"]
+    m = batch["mask_amodal"][:, None]
+    entropy = -(soft * soft.log() + (1 - soft) * (1 - soft).log())
+    assert at_soft == pytest.approx(float((entropy * m).sum() / (m.sum() * soft.shape[1])), rel=1e-5)
+    assert loss(out, batch)["code"] > at_soft + 0.1  # the same logits against the hard bits
+    out["code_logits"] = torch.logit(soft * 0.8 + 0.1)
+    assert loss(out, dict(batch, code_soft=soft))["code"] > at_soft

@@ -743,3 +743,25 @@ def test_cpr_xyz_run_holds_the_code_centres_of_its_tables(tmp_path):
     assert torch.equal(read_checkpoint(tmp_path / "run" / "checkpoints" / "last.pt")["model"]["code_centres"], want)
     model, _ = load_checkpoint(tmp_path / "run" / "checkpoints" / "last.pt")
     assert torch.equal(model.code_centres, want)
+
+
+def test_cpr_lr_scale_gives_cpr_its_own_learning_rate_through_the_schedule():
+    """optim.cpr_lr_scale: CPR's parameters form their own group at lr * scale, every other
+    parameter keeps lr, each parameter is in exactly one group, and the schedule scales both."""
+    from symnet.model import build_model
+    from symnet.train import _optimizer, lr_lambda_factory
+
+    cfg = replace(tiny_config(1), optim={"lr": 2e-3, "cpr_lr_scale": 3.0, "warmup_steps": 0})
+    model = build_model(cfg.model, [1])
+    opt = _optimizer(cfg, model)
+    groups = opt.param_groups
+    assert [g["lr"] for g in groups] == pytest.approx([2e-3, 6e-3])
+    assert {id(p) for p in groups[1]["params"]} == {id(p) for p in model.cpr.parameters()}
+    ids = [id(p) for g in groups for p in g["params"]]
+    assert sorted(ids) == sorted(id(p) for p in model.parameters())
+    sched = torch.optim.lr_scheduler.LambdaLR(opt, lr_lambda_factory(0, 10, "cosine"))
+    for _ in range(5):
+        opt.step()
+        sched.step()
+    assert groups[1]["lr"] == pytest.approx(3.0 * groups[0]["lr"]) and groups[0]["lr"] < 2e-3
+    assert len(_optimizer(replace(cfg, optim={"cpr_lr_scale": 1.0}), model).param_groups) == 1

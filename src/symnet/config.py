@@ -111,6 +111,10 @@ class DataConfig(_Section):
     num_workers: int = 0
     label_source: Literal["auto", "cache", "render"] = "auto"  # auto: the cache if present, else render
     pre_render: int = 0  # >0: pre-render this many samples into memory before training (CPU)
+    # k > 1: the code loss's target is, per output pixel, the fraction of its k x k sub-pixels whose bit
+    # is 1 (soft on the bits' boundaries, where one nearest sample decides the hard label), as deep
+    # supervision's coarse targets are; 1 = the hard label of the pixel centre. Validation keeps 1
+    code_supersample: int = 1
     label_mode: Literal["canonical", "vertex"] = "canonical"  # canonical: codes of canonicalised surface points; vertex: largest barycentric weight
     image_cache_mb: int = 256  # decoded training images kept per process (not pre-rendered)
     # colour augmentation (color_aug): each step's probability and range, applied in this order
@@ -180,6 +184,7 @@ class OptimConfig(_Section):
     warmup_steps: int = 100
     schedule: Literal["cosine", "constant"] = "cosine"
     grad_clip: float = 10.0
+    cpr_lr_scale: float = 1.0  # CPR's learning rate is lr times this (the pose head's own pace)
 
 
 @dataclass
@@ -371,7 +376,8 @@ def validate_config(cfg: Config, source: str = "config") -> None:
     check_probability("loss.cpr_gt_maps_end", cfg.loss.cpr_gt_maps_end, source)
     check_non_negative("loss.cpr_gt_maps_blur", cfg.loss.cpr_gt_maps_blur, source)
     check_non_negative("loss.hidden_part_px", cfg.loss.hidden_part_px, source)
-    for key in ("train.batch_size", "train.max_steps", "optim.lr", "data.dzi_pad", "loss.pm_points"):
+    for key in ("train.batch_size", "train.max_steps", "optim.lr", "data.dzi_pad", "loss.pm_points",
+                "data.code_supersample", "optim.cpr_lr_scale"):
         sec, name = key.split(".")
         check_positive(key, getattr(getattr(cfg, sec), name), source)
     if cfg.train.max_minutes is not None:  # 0: stop after the first step (a smoke run)
@@ -394,6 +400,10 @@ def validate_config(cfg: Config, source: str = "config") -> None:
     if cfg.loss.code_loss == "ce" and cfg.loss.bit_weighting:
         raise ValueError(f"{source}: loss.bit_weighting weighs bits, and loss.code_loss = 'ce' has one term over "
                          f"the cells: use code_loss 'bce' or 'l1' with it, or bit_weighting false")
+    if cfg.data.code_supersample != 1 and cfg.loss.code_loss == "ce":
+        raise ValueError(f"{source}: data.code_supersample = {cfg.data.code_supersample} gives soft bit targets, "
+                         f"and loss.code_loss = 'ce' needs one code cell per pixel: use code_loss 'bce' or 'l1' "
+                         f"with it, or code_supersample 1")
     if m.code_cells and m.bits > MAX_CODE_CELL_BITS:
         raise ValueError(f"{source}: model.code_cells needs model.bits <= {MAX_CODE_CELL_BITS} (2^bits cell logits per pixel), "
                          f"got {m.bits}")

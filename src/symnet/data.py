@@ -190,9 +190,35 @@ def procedural_background(size: int, rng: np.random.Generator) -> np.ndarray:
 # Sample
 
 
+def code_bit_planes(code: np.ndarray, table_bits: int, bits: int) -> np.ndarray:
+    """(bits, H, W) int32 {0, 1}: the first ``bits`` (coarsest first) of each pixel's code; code (H, W)
+    int with ``table_bits`` bits, -1 = no code (all bits 0 there)."""
+    # codes have at most 20 bits: int32 arithmetic is exact and half the memory traffic
+    prefix = (np.where(code >= 0, code, 0) >> (table_bits - bits)).astype(np.int32)
+    shifts = np.arange(bits - 1, -1, -1, dtype=np.int32)
+    return (prefix[None] >> shifts[:, None, None]) & 1
+
+
+def soft_code_bits(code_fine: np.ndarray, code_bits: np.ndarray, table_bits: int) -> np.ndarray:
+    """(d, S, S) float32: per output pixel, the fraction of its k x k sub-pixels with a code whose bit
+    is 1 (k = fine size / S); ``code_bits`` (d, S, S) where no sub-pixel has a code.
+
+    code_fine (kS, kS) int (-1 = no code), the same box sampled k times finer than ``code_bits``
+    (:func:`symnet.geometry.nearest_crop`: output pixel u holds fine pixels k u .. k u + k - 1)."""
+    d, s = code_bits.shape[0], code_bits.shape[-1]
+    k = code_fine.shape[-1] // s
+    if code_fine.shape != (k * s, k * s) or k < 1:
+        raise ValueError(f"code_fine: expected a multiple of {s} px square, got shape {code_fine.shape}")
+    has = (code_fine >= 0).reshape(s, k, s, k).sum(axis=(1, 3))
+    ones = code_bit_planes(code_fine, table_bits, d).reshape(d, s, k, s, k).sum(axis=(2, 4))
+    soft = ones / np.maximum(has, 1)[None]
+    return np.where(has[None] > 0, soft, code_bits).astype(np.float32)
+
+
 def make_sample(img: np.ndarray, code: np.ndarray, amodal: np.ndarray, visib: np.ndarray, R: np.ndarray,
                 t_mm: np.ndarray, K: np.ndarray, center: np.ndarray, side: float, obj_index: int, obj_id: int,
-                table_bits: int, bits: int, xyz_lut: tuple[np.ndarray, np.ndarray] | None = None) -> dict:
+                table_bits: int, bits: int, xyz_lut: tuple[np.ndarray, np.ndarray] | None = None,
+                code_fine: np.ndarray | None = None) -> dict:
     """The training sample dict (docs/interfaces.md "A training sample") of one crop.
 
     img (S_in, S_in, 3) float32 [0, 1]; code (S_out, S_out) int (-1 = no code) with
@@ -200,12 +226,11 @@ def make_sample(img: np.ndarray, code: np.ndarray, amodal: np.ndarray, visib: np
     visib (S_out, S_out) bool; R (3, 3), t_mm (3,) the GT pose; K (3, 3) full-image
     intrinsics; (center (2,) px, side px) the square box in the full image. ``xyz_lut``
     (:func:`code_centre_lut` of the object's table) adds ``code_xyz`` (3, S_out, S_out): the
-    centre of each pixel's code cell, 0 where there is no code."""
+    centre of each pixel's code cell, 0 where there is no code. ``code_fine`` (k S_out, k S_out), the
+    same box's codes k times finer (``data.code_supersample``), adds ``code_soft`` (bits, S_out, S_out)
+    float: :func:`soft_code_bits`, the code loss's target."""
     has = code >= 0
-    # codes have at most 20 bits: int32 arithmetic is exact and half the memory traffic
-    prefix = (np.where(has, code, 0) >> (table_bits - bits)).astype(np.int32)
-    shifts = np.arange(bits - 1, -1, -1, dtype=np.int32)
-    code_bits = (prefix[None] >> shifts[:, None, None]) & 1  # 0 where there is no code (prefix 0)
+    code_bits = code_bit_planes(code, table_bits, bits)
     K_t = torch.as_tensor(K, dtype=torch.float32)
     t_t = torch.as_tensor(t_mm, dtype=torch.float32)
     c_t = torch.as_tensor(center, dtype=torch.float32)
@@ -222,6 +247,8 @@ def make_sample(img: np.ndarray, code: np.ndarray, amodal: np.ndarray, visib: np
         "R_allo": torch.as_tensor(geometry.ego_to_allo_np(R, t_mm), dtype=torch.float32),
         "t_mm": t_t, "site": site, "box_center": c_t, "box_size": s_t, "K": K_t,
     }
+    if code_fine is not None:
+        sample["code_soft"] = torch.from_numpy(soft_code_bits(code_fine, code_bits, table_bits))
     if xyz_lut is not None:
         values, centres = xyz_lut
         idx = np.clip(np.searchsorted(values, np.where(has, code, 0)), 0, len(values) - 1)
@@ -800,9 +827,12 @@ class TrainDataset(torch.utils.data.Dataset):
         for augment in self.augmentations:
             crop = augment(crop, rng, self)
         oid = int(self.index.obj_id[row])
+        k = int(d.code_supersample)
+        # the same box k times finer (augmentations change the image and the visible mask, not the codes)
+        fine = self.source.labels(row, center, side, k * self.s_out, R, t, mapped).code if k > 1 else None
         return make_sample(crop.image, crop.labels.code, crop.labels.amodal, crop.labels.visib, R, t,
                            self.index.K[row], center, side, int(self.index.obj_index[row]), oid, self.table_bits,
-                           self.bits, self._xyz_luts.get(oid))
+                           self.bits, self._xyz_luts.get(oid), code_fine=fine)
 
     # ---- pre-render ------------------------------------------------------------------------
 
@@ -949,7 +979,7 @@ def build_val_crops(dataset_dir: str | os.PathLike, cfg: Config, *, progress: bo
     vcfg = replace(cfg, data={"split": cfg.train.val_split, "dzi_scale": scale, "dzi_shift": shift,
                               "visib_fract_min": VAL_VISIB_FRACT_MIN,
                               "color_aug": False, "occlusion_aug": 0.0, "background_aug": False,
-                              "plain_background_p": 0.0,
+                              "plain_background_p": 0.0, "code_supersample": 1,
                               "label_source": "auto" if d.label_source == "cache" else d.label_source,
                               "pre_render": 0, **({"code_dir": str(code_dir)} if code_dir is not None else {})})
     data = build_train_data(dataset_dir, vcfg, progress=progress)

@@ -269,12 +269,22 @@ def lr_lambda_factory(warmup: int, total: int, schedule: str, anchor: tuple[int,
     return f
 
 
-def _optimizer(cfg: Config, params) -> torch.optim.Optimizer:
+def param_groups(model: torch.nn.Module, lr: float, cpr_lr_scale: float) -> list[dict]:
+    """The optimiser's parameter groups: CPR's parameters at ``lr * cpr_lr_scale``, the rest at ``lr``
+    (one group when the scale is 1). The LR schedule multiplies each group's own LR."""
+    if cpr_lr_scale == 1.0:
+        return [{"params": list(model.parameters()), "lr": lr}]
+    cpr = {id(p) for p in model.cpr.parameters()}
+    rest = [p for p in model.parameters() if id(p) not in cpr]
+    return [{"params": rest, "lr": lr}, {"params": list(model.cpr.parameters()), "lr": lr * cpr_lr_scale}]
+
+
+def _optimizer(cfg: Config, model: torch.nn.Module) -> torch.optim.Optimizer:
     o = cfg.optim  # o.optimizer is one of config's Literal values: the config checked it when built
+    params = param_groups(model, o.lr, o.cpr_lr_scale)
     if o.optimizer == "sgd":
         return torch.optim.SGD(params, lr=o.lr, momentum=0.9, weight_decay=o.weight_decay)
     cls = {"adamw": torch.optim.AdamW, "adam": torch.optim.Adam}[o.optimizer]
-    params = list(params)
     try:
         # the fused kernel: the same update in one pass, 2.4 ms against 8 ms a step for cpu_small on 2 cores
         # (BENCHMARKS "Training"); a torch without it for the parameters' device (CPU before 2.4) raises
@@ -889,7 +899,7 @@ def _build_state(data, cfg: Config, run_dir: Path, dinfo: DistInfo, device: torc
     random.seed(seed)
     model = build_training_model(cfg, data).to(device)
     loss_fn = build_training_loss(cfg, data, model.z_scale).to(device)
-    optimizer = _optimizer(cfg, model.parameters())
+    optimizer = _optimizer(cfg, model)
     total = int(cfg.train.max_steps)
     # a run whose horizon was refitted after its warm-up goes on from the refit's anchor (checkpoints
     # before the key existed, and runs never refitted, hold none)

@@ -277,6 +277,7 @@ class SymNetLoss(nn.Module):
 
         logits = out["code_logits"].float()
         bits = batch["code_bits"].float()
+        target = batch["code_soft"].float() if "code_soft" in batch else bits  # data.code_supersample
         p_code = torch.sigmoid(logits)
         m = {"amodal": amo, "visible": vis, "predicted": (p_vis.detach() > 0.5).float()}[c.code_mask]
         if c.code_loss == "ce":
@@ -286,9 +287,9 @@ class SymNetLoss(nn.Module):
             l_code = (ce[:, None] * m).sum() / (m.sum().clamp_min(1.0) * bits.shape[1])
         else:
             if c.code_loss == "l1":
-                per_px = (p_code - bits).abs()
+                per_px = (p_code - target).abs()
             else:
-                per_px = nn.functional.binary_cross_entropy_with_logits(logits, bits, reduction="none")
+                per_px = nn.functional.binary_cross_entropy_with_logits(logits, target, reduction="none")
             per_bit = (per_px * m).sum(dim=(0, 2, 3)) / m.sum().clamp_min(1.0)  # (d,)
             if c.bit_weighting:
                 per_bit = per_bit * bit_weights(p_code, bits, m, c.bit_weight_sigma)
