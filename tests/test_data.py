@@ -534,3 +534,46 @@ def test_soft_code_targets_are_the_sub_pixel_bit_fractions(synth_ds):
     assert all("code_soft" not in c for c in build_val_crops(synth_ds, cfg, progress=False))
     with pytest.raises(ValueError, match="code_supersample"):
         build_train_data(synth_ds, _cfg(code_supersample=0), progress=False)
+
+
+def test_soft_masks_are_the_sub_pixel_mask_shares(synth_ds):
+    """data.mask_supersample = k: ``mask_amodal_soft`` / ``mask_visib_soft`` are, per output pixel, the
+    share of its k x k sub-pixels inside each mask; in [0, 1], equal to the hard masks wherever the
+    sub-pixels agree, an occluder's cover removes visible share, CPR's teacher maps read them, and the
+    validation crops keep the hard masks."""
+    from torch.utils.data import default_collate
+
+    from symnet.data import build_val_crops
+    from symnet.model.net import gt_cpr_maps
+
+    k = 3
+    ds = build_train_data(synth_ds, _cfg(mask_supersample=k, occlusion_aug=1.0), progress=False).dataset
+    hard_ds = build_train_data(synth_ds, _cfg(occlusion_aug=1.0), progress=False).dataset
+    n_lost = 0
+    for i in range(4):
+        s, s_hard = ds[i], hard_ds[i]
+        assert torch.equal(s["mask_visib"], s_hard["mask_visib"]) and torch.equal(s["image"], s_hard["image"])
+        row = int(ds.sample_rows[i])
+        fine = ds.source.labels(row, s["box_center"].numpy().astype(np.float64), float(s["box_size"]), k * S_OUT,
+                                ds.index.R[row], ds.index.t_mm[row], False)
+        amodal = fine.amodal.reshape(S_OUT, k, S_OUT, k)
+        visib = fine.visib.reshape(S_OUT, k, S_OUT, k)
+        amo, vis = s["mask_amodal_soft"].numpy(), s["mask_visib_soft"].numpy()
+        assert amo.shape == vis.shape == (S_OUT, S_OUT) and amo.dtype == np.float32
+        np.testing.assert_allclose(amo, amodal.mean(axis=(1, 3)), atol=1e-6)
+        assert ((amo > 0) & (amo < 1)).any()  # sub-pixel extent on the silhouette
+        agree = amodal.min(axis=(1, 3)) == amodal.max(axis=(1, 3))
+        np.testing.assert_array_equal(amo[agree], s["mask_amodal"].numpy()[agree])
+        assert (vis <= visib.mean(axis=(1, 3)) + 1e-6).all()  # the cover only takes visible share away
+        # the occluder's cover: the hard visible mask lost pixels, and so did the soft one, there
+        lost = (visib.mean(axis=(1, 3)) == 1) & (s["mask_visib"].numpy() == 0)
+        n_lost += int(lost.sum())
+        assert vis[lost].sum() <= 0.5 * lost.sum()
+        batch = default_collate([s])
+        maps = gt_cpr_maps(batch)
+        assert torch.equal(maps[0, 0], s["mask_visib_soft"]) and torch.equal(maps[0, 1], s["mask_amodal_soft"])
+    assert n_lost > 0  # the occluders did cover visible pixels
+    cfg = replace(_cfg(mask_supersample=k), train={"val_split": "train_pbr", "val_crops": 3})
+    assert all("mask_visib_soft" not in c for c in build_val_crops(synth_ds, cfg, progress=False))
+    with pytest.raises(ValueError, match="mask_supersample"):
+        build_train_data(synth_ds, _cfg(mask_supersample=0), progress=False)

@@ -378,3 +378,21 @@ def test_code_loss_takes_the_soft_target_when_the_batch_has_one():
     assert loss(out, batch)["code"] > at_soft + 0.1  # the same logits against the hard bits
     out["code_logits"] = torch.logit(soft * 0.8 + 0.1)
     assert loss(out, dict(batch, code_soft=soft))["code"] > at_soft
+
+
+def test_mask_loss_takes_the_soft_masks_when_the_batch_has_them():
+    """``mask_visib_soft`` / ``mask_amodal_soft`` (data.mask_supersample) replace the hard masks as the
+    mask term's targets (BCE minimal at them, its value their mean entropy), while the code term keeps
+    the hard amodal mask as its region."""
+    R = torch.eye(3)[None].repeat(2, 1, 1)
+    out, batch = _batch_out(R, R)
+    g = torch.Generator().manual_seed(2)
+    vis, amo = (torch.rand(batch["mask_amodal"].shape, generator=g).clamp(0.02, 0.98) for _ in range(2))
+    soft = dict(batch, mask_visib_soft=vis, mask_amodal_soft=amo)
+    loss = _loss(LossConfig(pm_points=256, mask_loss="bce"))
+    out["mask_visib_logits"], out["mask_amodal_logits"] = torch.logit(vis)[:, None], torch.logit(amo)[:, None]
+    at_soft = loss(out, soft)
+    entropy = sum(float(-(p * p.log() + (1 - p) * (1 - p).log()).mean()) for p in (vis, amo))
+    assert at_soft["mask"] == pytest.approx(entropy, rel=1e-5)
+    assert loss(out, batch)["mask"] > at_soft["mask"] + 0.1  # the same logits against the hard masks
+    assert at_soft["code"] == pytest.approx(float(loss(out, batch)["code"]))

@@ -115,6 +115,10 @@ class DataConfig(_Section):
     # is 1 (soft on the bits' boundaries, where one nearest sample decides the hard label), as deep
     # supervision's coarse targets are; 1 = the hard label of the pixel centre. Validation keeps 1
     code_supersample: int = 1
+    # k > 1: the mask targets (mask loss and CPR's teacher maps, loss.cpr_gt_maps) are, per output pixel,
+    # the share of its k x k sub-pixels inside the mask: the object's extent to a fraction of a pixel,
+    # which CPR's depth reads; 1 = the hard mask of the pixel centre. Validation keeps 1
+    mask_supersample: int = 1
     label_mode: Literal["canonical", "vertex"] = "canonical"  # canonical: codes of canonicalised surface points; vertex: largest barycentric weight
     image_cache_mb: int = 256  # decoded training images kept per process (not pre-rendered)
     # colour augmentation (color_aug): each step's probability and range, applied in this order
@@ -377,7 +381,7 @@ def validate_config(cfg: Config, source: str = "config") -> None:
     check_non_negative("loss.cpr_gt_maps_blur", cfg.loss.cpr_gt_maps_blur, source)
     check_non_negative("loss.hidden_part_px", cfg.loss.hidden_part_px, source)
     for key in ("train.batch_size", "train.max_steps", "optim.lr", "data.dzi_pad", "loss.pm_points",
-                "data.code_supersample", "optim.cpr_lr_scale"):
+                "data.code_supersample", "data.mask_supersample", "optim.cpr_lr_scale"):
         sec, name = key.split(".")
         check_positive(key, getattr(getattr(cfg, sec), name), source)
     if cfg.train.max_minutes is not None:  # 0: stop after the first step (a smoke run)

@@ -215,6 +215,27 @@ def soft_code_bits(code_fine: np.ndarray, code_bits: np.ndarray, table_bits: int
     return np.where(has[None] > 0, soft, code_bits).astype(np.float32)
 
 
+def soft_masks(fine: Labels, cover: np.ndarray | None, s_out: int) -> dict[str, torch.Tensor]:
+    """``mask_visib_soft``, ``mask_amodal_soft`` (S, S) float32 [0, 1]: per output pixel the share of its
+    k x k sub-pixels inside each mask, from labels ``fine`` of the same box at k S px (k = fine size / S);
+    ``cover`` (S_in, S_in) bool, pixels an occluder was pasted over (:class:`Occlude`), leaves the visible
+    mask."""
+    import cv2
+
+    n = fine.amodal.shape[-1]
+    k = n // s_out
+    if fine.amodal.shape != (k * s_out, k * s_out) or k < 1:
+        raise ValueError(f"fine labels: expected a multiple of {s_out} px square, got shape {fine.amodal.shape}")
+    visib = fine.visib
+    if cover is not None:
+        visib = visib & ~(cv2.resize(cover.astype(np.float32), (n, n), interpolation=cv2.INTER_AREA) > 0.5)
+
+    def pool(m: np.ndarray) -> torch.Tensor:
+        return torch.from_numpy(m.reshape(s_out, k, s_out, k).mean(axis=(1, 3), dtype=np.float32))
+
+    return {"mask_visib_soft": pool(visib), "mask_amodal_soft": pool(fine.amodal)}
+
+
 def make_sample(img: np.ndarray, code: np.ndarray, amodal: np.ndarray, visib: np.ndarray, R: np.ndarray,
                 t_mm: np.ndarray, K: np.ndarray, center: np.ndarray, side: float, obj_index: int, obj_id: int,
                 table_bits: int, bits: int, xyz_lut: tuple[np.ndarray, np.ndarray] | None = None,
@@ -648,6 +669,7 @@ class Crop:
     side: float
     image: np.ndarray
     labels: Labels
+    cover: np.ndarray | None = None  # (S_in, S_in) bool: pixels an occluder was pasted over (Occlude)
 
 
 class Augmentation(Protocol):
@@ -717,6 +739,7 @@ class Occlude:
             cover_out = cv2.resize(cover.astype(np.float32), (data.s_out, data.s_out),
                                    interpolation=cv2.INTER_AREA) > 0.5
             crop.labels = Labels(crop.labels.code, crop.labels.amodal, crop.labels.visib & ~cover_out)
+            crop.cover = cover if crop.cover is None else crop.cover | cover
         return crop
 
     def paste(self, img: np.ndarray, side: float, rng: np.random.Generator, data: TrainDataset) -> np.ndarray:
@@ -827,12 +850,15 @@ class TrainDataset(torch.utils.data.Dataset):
         for augment in self.augmentations:
             crop = augment(crop, rng, self)
         oid = int(self.index.obj_id[row])
-        k = int(d.code_supersample)
-        # the same box k times finer (augmentations change the image and the visible mask, not the codes)
-        fine = self.source.labels(row, center, side, k * self.s_out, R, t, mapped).code if k > 1 else None
-        return make_sample(crop.image, crop.labels.code, crop.labels.amodal, crop.labels.visib, R, t,
-                           self.index.K[row], center, side, int(self.index.obj_index[row]), oid, self.table_bits,
-                           self.bits, self._xyz_luts.get(oid), code_fine=fine)
+        fine = {k: self.source.labels(row, center, side, k * self.s_out, R, t, mapped)
+                for k in {int(d.code_supersample), int(d.mask_supersample)} if k > 1}
+        sample = make_sample(crop.image, crop.labels.code, crop.labels.amodal, crop.labels.visib, R, t,
+                             self.index.K[row], center, side, int(self.index.obj_index[row]), oid, self.table_bits,
+                             self.bits, self._xyz_luts.get(oid),
+                             code_fine=fine[d.code_supersample].code if d.code_supersample > 1 else None)
+        if d.mask_supersample > 1:
+            sample.update(soft_masks(fine[d.mask_supersample], crop.cover, self.s_out))
+        return sample
 
     # ---- pre-render ------------------------------------------------------------------------
 
@@ -979,7 +1005,7 @@ def build_val_crops(dataset_dir: str | os.PathLike, cfg: Config, *, progress: bo
     vcfg = replace(cfg, data={"split": cfg.train.val_split, "dzi_scale": scale, "dzi_shift": shift,
                               "visib_fract_min": VAL_VISIB_FRACT_MIN,
                               "color_aug": False, "occlusion_aug": 0.0, "background_aug": False,
-                              "plain_background_p": 0.0, "code_supersample": 1,
+                              "plain_background_p": 0.0, "code_supersample": 1, "mask_supersample": 1,
                               "label_source": "auto" if d.label_source == "cache" else d.label_source,
                               "pre_render": 0, **({"code_dir": str(code_dir)} if code_dir is not None else {})})
     data = build_train_data(dataset_dir, vcfg, progress=progress)

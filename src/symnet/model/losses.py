@@ -267,13 +267,16 @@ class SymNetLoss(nn.Module):
         c = self.cfg
         vis = batch["mask_visib"].unsqueeze(1).float()
         amo = batch["mask_amodal"].unsqueeze(1).float()
+        # data.mask_supersample: the masks' targets are sub-pixel shares (the code terms keep the hard masks)
+        vis_t = batch["mask_visib_soft"].unsqueeze(1).float() if "mask_visib_soft" in batch else vis
+        amo_t = batch["mask_amodal_soft"].unsqueeze(1).float() if "mask_amodal_soft" in batch else amo
         p_vis = torch.sigmoid(out["mask_visib_logits"].float())
         p_amo = torch.sigmoid(out["mask_amodal_logits"].float())
         if c.mask_loss == "l1":
-            l_mask = (p_vis - vis).abs().mean() + (p_amo - amo).abs().mean()
+            l_mask = (p_vis - vis_t).abs().mean() + (p_amo - amo_t).abs().mean()
         else:
             bce = nn.functional.binary_cross_entropy_with_logits
-            l_mask = bce(out["mask_visib_logits"].float(), vis) + bce(out["mask_amodal_logits"].float(), amo)
+            l_mask = bce(out["mask_visib_logits"].float(), vis_t) + bce(out["mask_amodal_logits"].float(), amo_t)
 
         logits = out["code_logits"].float()
         bits = batch["code_bits"].float()

@@ -591,9 +591,11 @@ class SymNet(nn.Module):
 
 def gt_cpr_maps(batch: dict) -> torch.Tensor:
     """(B, 2 + d, So, So) float32: a collated batch's GT in the layout of the maps CPR reads
-    (visible mask, amodal mask, code bits 0/1; bits are 0 where there is no code)."""
-    return torch.cat([batch["mask_visib"][:, None].float(), batch["mask_amodal"][:, None].float(),
-                      batch["code_bits"].float()], dim=1)
+    (visible mask, amodal mask, code bits 0/1; bits are 0 where there is no code). The masks are the
+    sub-pixel shares ``mask_*_soft`` where the batch has them (``data.mask_supersample``)."""
+    vis = batch.get("mask_visib_soft", batch["mask_visib"])
+    amo = batch.get("mask_amodal_soft", batch["mask_amodal"])
+    return torch.cat([vis[:, None].float(), amo[:, None].float(), batch["code_bits"].float()], dim=1)
 
 
 def blur_maps(maps: torch.Tensor, sigma_px: float) -> torch.Tensor:
