@@ -269,17 +269,21 @@ def lr_lambda_factory(warmup: int, total: int, schedule: str, anchor: tuple[int,
     return f
 
 
-def param_groups(model: torch.nn.Module, lr: float, cpr_lr_scale: float) -> list[dict]:
+def param_groups(model, lr: float, cpr_lr_scale: float) -> list[dict]:
     """The optimiser's parameter groups: CPR's parameters at ``lr * cpr_lr_scale``, the rest at ``lr``
-    (one group when the scale is 1). The LR schedule multiplies each group's own LR."""
+    (one group when the scale is 1). The LR schedule multiplies each group's own LR. ``model``: a
+    :class:`SymNet`, or any module or iterable of parameters when the scale is 1."""
     if cpr_lr_scale == 1.0:
-        return [{"params": list(model.parameters()), "lr": lr}]
+        return [{"params": list(model.parameters() if isinstance(model, torch.nn.Module) else model), "lr": lr}]
+    if not hasattr(model, "cpr"):
+        raise ValueError(f"optim.cpr_lr_scale = {cpr_lr_scale}: needs the SymNet (its .cpr), got {type(model).__name__}")
     cpr = {id(p) for p in model.cpr.parameters()}
     rest = [p for p in model.parameters() if id(p) not in cpr]
     return [{"params": rest, "lr": lr}, {"params": list(model.cpr.parameters()), "lr": lr * cpr_lr_scale}]
 
 
-def _optimizer(cfg: Config, model: torch.nn.Module) -> torch.optim.Optimizer:
+def _optimizer(cfg: Config, model) -> torch.optim.Optimizer:
+    """The run's optimiser over ``model`` (a module, or its parameters: :func:`param_groups`)."""
     o = cfg.optim  # o.optimizer is one of config's Literal values: the config checked it when built
     params = param_groups(model, o.lr, o.cpr_lr_scale)
     if o.optimizer == "sgd":

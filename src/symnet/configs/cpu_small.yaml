@@ -1,6 +1,6 @@
 # cpu_small: a SymNet that learns in minutes on 2 CPU cores (the demo's config).
-# ResNet-18 at half width truncated after layer3 (stride 16, 128 channels), 64x64 input, 32x32 output, d = 4
-# bits. Why these: a prototype on this machine ran ~110 samples/s with this shape at full width
+# ResNet-18 at half width truncated after layer3 (stride 16, 128 channels), 128x128 input, 32x32 output, d = 4
+# bits. Why these: a prototype on this machine ran ~110 samples/s with a 64x64 input at full width
 # (channels_last, batch 32, Adam 1e-3) and in 12 minutes learned only the first 3-4 code bits;
 # 32x32 output keeps the decoder and the CPR cheap (CPR sees 4x4x64 after its three stride-2
 # convs). Needs SymCode tables with >= 4 bits (`symnet encode --bits 4` or more: the codes are
@@ -18,7 +18,13 @@ model:
   # At the demo's 2 threads the gain shrinks (1.3x the steps: the data path is the same cost).
   backbone_width: 32
   dilated: false
-  input_size: 64
+  # the crop at 128 px (output still 32x32, stride 4): the encoder's stride-16 map is 8x8 instead of 4x4.
+  # Issue-9 runs I128 (3,000 steps, two seeds, fresh sets 4242 / 777): bits 1-3 -0.030 to -0.050 on all
+  # twelve, rotation -7 to -13 deg, CPR AR +0.035 on average, at 2.2x a step; in the timed demo (two seeds;
+  # demo split, 4242, 777; 5,400-6,100 steps against 8,900-11,600 at 64 px): bits 1-3 -0.011 to -0.023 on all
+  # twelve fresh-set cells, CPR AR -0.017 / -0.005 / +0.030 and -0.006 / +0.019 / -0.002 (even), EPnP-RANSAC
+  # +0.006 (BENCHMARKS.md "The demo with a 128-px input"). 64 px gives twice the steps for the same AR.
+  input_size: 128
   output_size: 32
   decoder_channels: 64
   # issue-9 runs T4 (10 minutes, two seeds, two fresh test sets): bits 1-3 -0.008 / -0.021 / -0.002
