@@ -199,18 +199,24 @@ def code_bit_planes(code: np.ndarray, table_bits: int, bits: int) -> np.ndarray:
     return (prefix[None] >> shifts[:, None, None]) & 1
 
 
+def sub_pixel_sums(fine: np.ndarray, s: int, what: str) -> np.ndarray:
+    """(..., S, S) int: the sums of ``fine`` (..., k S, k S) over each output pixel's k x k sub-pixels
+    (output pixel u holds fine pixels k u .. k u + k - 1, :func:`symnet.geometry.nearest_crop`)."""
+    k = fine.shape[-1] // s
+    if k < 1 or fine.shape[-2:] != (k * s, k * s):
+        raise ValueError(f"{what}: expected a multiple of {s} px square, got shape {fine.shape}")
+    return fine.reshape(*fine.shape[:-2], s, k, s, k).sum(axis=(-3, -1))
+
+
 def soft_code_bits(code_fine: np.ndarray, code_bits: np.ndarray, table_bits: int) -> np.ndarray:
     """(d, S, S) float32: per output pixel, the fraction of its k x k sub-pixels with a code whose bit
     is 1 (k = fine size / S); ``code_bits`` (d, S, S) where no sub-pixel has a code.
 
     code_fine (kS, kS) int (-1 = no code), the same box sampled k times finer than ``code_bits``
-    (:func:`symnet.geometry.nearest_crop`: output pixel u holds fine pixels k u .. k u + k - 1)."""
+    (:func:`sub_pixel_sums`)."""
     d, s = code_bits.shape[0], code_bits.shape[-1]
-    k = code_fine.shape[-1] // s
-    if code_fine.shape != (k * s, k * s) or k < 1:
-        raise ValueError(f"code_fine: expected a multiple of {s} px square, got shape {code_fine.shape}")
-    has = (code_fine >= 0).reshape(s, k, s, k).sum(axis=(1, 3))
-    ones = code_bit_planes(code_fine, table_bits, d).reshape(d, s, k, s, k).sum(axis=(2, 4))
+    has = sub_pixel_sums(code_fine >= 0, s, "code_fine")
+    ones = sub_pixel_sums(code_bit_planes(code_fine, table_bits, d), s, "code_fine")
     soft = ones / np.maximum(has, 1)[None]
     return np.where(has[None] > 0, soft, code_bits).astype(np.float32)
 
@@ -223,17 +229,14 @@ def soft_masks(fine: Labels, cover: np.ndarray | None, s_out: int) -> dict[str, 
     import cv2
 
     n = fine.amodal.shape[-1]
-    k = n // s_out
-    if fine.amodal.shape != (k * s_out, k * s_out) or k < 1:
-        raise ValueError(f"fine labels: expected a multiple of {s_out} px square, got shape {fine.amodal.shape}")
     visib = fine.visib
     if cover is not None:
         visib = visib & ~(cv2.resize(cover.astype(np.float32), (n, n), interpolation=cv2.INTER_AREA) > 0.5)
 
-    def pool(m: np.ndarray) -> torch.Tensor:
-        return torch.from_numpy(m.reshape(s_out, k, s_out, k).mean(axis=(1, 3), dtype=np.float32))
+    def share(m: np.ndarray) -> torch.Tensor:
+        return torch.from_numpy((sub_pixel_sums(m, s_out, "fine labels") / (n // s_out) ** 2).astype(np.float32))
 
-    return {"mask_visib_soft": pool(visib), "mask_amodal_soft": pool(fine.amodal)}
+    return {"mask_visib_soft": share(visib), "mask_amodal_soft": share(fine.amodal)}
 
 
 def make_sample(img: np.ndarray, code: np.ndarray, amodal: np.ndarray, visib: np.ndarray, R: np.ndarray,
