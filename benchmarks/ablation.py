@@ -62,8 +62,8 @@ BUDGETS = {
                     extra=("train.batch_size=4", "train.log_every=1", "data.pre_render=0",
                            "train.ckpt_every=1000"),
                     min_vertices=6000),
-    # 2-core CPU: trainings of 2,500 steps (~6 min each at cpu_small's width 32, at most 14) plus
-    # data, predictions and evaluation; three seeds of two schemes fit in ~45 min. 4 bits:
+    # 2-core CPU: trainings of 2,500 steps (6.5-8 min each at cpu_small's 128-px input, at most 14) plus
+    # data, predictions and evaluation; three seeds of two schemes took 47 min (2026-12-25). 4 bits:
     # cpu_small's (at this budget bits 4-8 stay at 0.44-0.49, issue-9 runs T4); the runs recorded
     # in BENCHMARKS.md before 2026-12-19 used 8
     # The schedule spans the 2,500 steps (train.schedule_span=steps), 14 minutes being only a safety stop:
