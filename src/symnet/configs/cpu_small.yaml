@@ -23,7 +23,9 @@ model:
   # twelve, rotation -7 to -13 deg, CPR AR +0.035 on average, at 2.2x a step; in the timed demo (two seeds;
   # demo split, 4242, 777; 5,400-6,100 steps against 8,900-11,600 at 64 px): bits 1-3 -0.011 to -0.023 on all
   # twelve fresh-set cells, CPR AR -0.017 / -0.005 / +0.030 and -0.006 / +0.019 / -0.002 (even), EPnP-RANSAC
-  # +0.006 (BENCHMARKS.md "The demo with a 128-px input"). 64 px gives twice the steps for the same AR.
+  # +0.006 (BENCHMARKS.md "The demo with a 128-px input"). A third seed: bits better on 8 of 9 cells, CPR AR
+  # -0.023 / -0.023 / -0.031 with 49% of the steps (mean over three seeds -0.006). 64 px gives twice the steps
+  # for the same AR.
   input_size: 128
   output_size: 32
   decoder_channels: 64
