@@ -118,7 +118,8 @@ loss:
   # sets); 0.8: rotation -30 / -8 deg, ADD(-S) +0.066 / +0.020 (two seeds); 1.0 (never the predicted
   # maps) collapses: ADD(-S) 0.000 / 0.010, CPR then misreads the soft predicted maps of a test crop.
   # A schedule 1.0 -> 0.5 instead (loss.cpr_gt_maps_end, runs TFS, two seeds): rotation +4.7 / +5.1 deg,
-  # ADD(-S) -0.005 / -0.010, so constant it stays.
+  # ADD(-S) -0.005 / -0.010, so constant it stays. With the 128-px input (runs TF05 / TF09, 3,000 steps, two
+  # seeds, two fresh sets): 0.5 rotation +5.6 deg, CPR AR -0.005; 0.9 CPR AR +0.008, worse on two of four: 0.8 stays.
   cpr_gt_maps: 0.8
   # a crop of the mixture object (obj 4: a cylinder whose knob alone breaks the body's turns and flip)
   # that shows fewer than 4 GT pixels of the knob's own codes takes the body's symmetries in the pose
