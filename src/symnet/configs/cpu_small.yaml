@@ -72,7 +72,8 @@ data:
   # below that most of the amodal mask and codes are guesses of what is hidden, and at this budget they
   # cost the visible codes. Issue-9 runs VF (3,000 steps, two seeds, fresh sets 4242 / 777): CPR AR
   # +0.046 / +0.041 / +0.055 / +0.034, bit 1 -0.028, amodal IoU -0.010; with color_aug off (VFCOL, below)
-  # +0.053 to +0.064 on all four. tless_pbr keeps 0.1 (not measured at GPU budgets).
+  # +0.053 to +0.064 on all four. At 128 px, 0.2 (runs VF02): CPR AR +0.002, bits worse on 11 of 12, so 0.3 stays.
+  # tless_pbr keeps 0.1 (not measured at GPU budgets).
   visib_fract_min: 0.3
   # DZI jitter +-10% (GDR-Net and tless_pbr: 25%). Issue-9 runs D0/D0m (demo schedule, three
   # seeds, three fresh test sets): at GT boxes ADD(-S) +0.02 / +0.04 / +0.015, IoU +0.01 on each;
