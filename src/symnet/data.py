@@ -229,14 +229,15 @@ def soft_masks(fine: Labels, cover: np.ndarray | None, s_out: int) -> dict[str, 
     import cv2
 
     n = fine.amodal.shape[-1]
-    visib = fine.visib
-    if cover is not None:
-        visib = visib & ~(cv2.resize(cover.astype(np.float32), (n, n), interpolation=cv2.INTER_AREA) > 0.5)
 
     def share(m: np.ndarray) -> torch.Tensor:
         return torch.from_numpy((sub_pixel_sums(m, s_out, "fine labels") / (n // s_out) ** 2).astype(np.float32))
 
-    return {"mask_visib_soft": share(visib), "mask_amodal_soft": share(fine.amodal)}
+    amodal = share(fine.amodal)  # first: its shape check names the labels before the cover is resized to them
+    visib = fine.visib
+    if cover is not None:
+        visib = visib & ~(cv2.resize(cover.astype(np.float32), (n, n), interpolation=cv2.INTER_AREA) > 0.5)
+    return {"mask_visib_soft": share(visib), "mask_amodal_soft": amodal}
 
 
 def make_sample(img: np.ndarray, code: np.ndarray, amodal: np.ndarray, visib: np.ndarray, R: np.ndarray,

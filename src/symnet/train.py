@@ -38,6 +38,7 @@ import os
 import random
 import sys
 import time
+from collections.abc import Iterable
 from dataclasses import dataclass, field, fields
 from pathlib import Path
 from typing import Any
@@ -269,7 +270,7 @@ def lr_lambda_factory(warmup: int, total: int, schedule: str, anchor: tuple[int,
     return f
 
 
-def param_groups(model, lr: float, cpr_lr_scale: float) -> list[dict]:
+def param_groups(model: torch.nn.Module | Iterable[torch.nn.Parameter], lr: float, cpr_lr_scale: float) -> list[dict]:
     """The optimiser's parameter groups: CPR's parameters at ``lr * cpr_lr_scale``, the rest at ``lr``
     (one group when the scale is 1). The LR schedule multiplies each group's own LR. ``model``: a
     :class:`SymNet`, or any module or iterable of parameters when the scale is 1."""
@@ -282,7 +283,7 @@ def param_groups(model, lr: float, cpr_lr_scale: float) -> list[dict]:
     return [{"params": rest, "lr": lr}, {"params": list(model.cpr.parameters()), "lr": lr * cpr_lr_scale}]
 
 
-def _optimizer(cfg: Config, model) -> torch.optim.Optimizer:
+def _optimizer(cfg: Config, model: torch.nn.Module | Iterable[torch.nn.Parameter]) -> torch.optim.Optimizer:
     """The run's optimiser over ``model`` (a module, or its parameters: :func:`param_groups`)."""
     o = cfg.optim  # o.optimizer is one of config's Literal values: the config checked it when built
     params = param_groups(model, o.lr, o.cpr_lr_scale)
