@@ -90,7 +90,16 @@ def _loss_tables(cfg, n_obj: int):
     two = torch.stack([torch.eye(3), torch.diag(torch.tensor([-1.0, -1.0, 1.0]))])
     sym = [cont] + [two] * (n_obj - 1)
     pts = [torch.randn(cfg.loss.pm_points, 3) * 30 for _ in range(n_obj)]
-    return sym, pts, [100.0] * n_obj
+    hidden = None
+    if cfg.loss.hidden_part_px > 0:
+        # as `hidden_part_tables` gives them: the last object a mixture (a 2-fold body whose
+        # breaking part carries an eighth of the codes), the others none, so the step pays for
+        # the hidden-part test as training does
+        bodies = [None] * (n_obj - 1) + [(two, torch.zeros(2, 3))]
+        part_codes = torch.zeros(n_obj, 2 ** cfg.model.bits, dtype=torch.bool)
+        part_codes[-1, : max(1, 2 ** cfg.model.bits // 8)] = True
+        hidden = (bodies, part_codes)
+    return sym, pts, [100.0] * n_obj, hidden
 
 
 def bench_steps(name: str, b: int, steps: int, device: torch.device, precision: str, n_obj: int = 3,
@@ -98,8 +107,8 @@ def bench_steps(name: str, b: int, steps: int, device: torch.device, precision: 
     cfg = _config(name, smoke)
     torch.manual_seed(0)
     model = build_model(cfg.model, list(range(1, n_obj + 1))).to(device).train()
-    sym, pts, ext = _loss_tables(cfg, n_obj)
-    loss_fn = SymNetLoss(cfg.loss, sym, pts, ext, model.z_scale).to(device)
+    sym, pts, ext, hidden = _loss_tables(cfg, n_obj)
+    loss_fn = SymNetLoss(cfg.loss, sym, pts, ext, model.z_scale, hidden_parts=hidden).to(device)
     opt = _optimizer(cfg, model.parameters())  # the training loop's optimiser (fused where torch has it)
     batch = _batch(cfg, b, n_obj, device)
     amp = {"bf16": torch.bfloat16, "fp16": torch.float16}.get(precision)

@@ -40,6 +40,15 @@ def test_speed_corrupted_maps_flip_bits_at_the_given_rates():
     assert ransac_iterations(80, 100) == 12  # log(0.01) / log(1 - 0.8^5) = 11.6
 
 
+def test_train_throughput_smoke():
+    # both configs as shipped: the step builds its loss as training does (e.g. cpu_small's hidden-part
+    # tables), so a new default that needs more of the loss cannot leave the benchmark broken
+    out = _run(["benchmarks/train.py", "--smoke", "--threads", "1"])
+    lines = [ln for ln in out.strip().splitlines() if "full/bare cost" in ln]
+    assert [ln.split()[0] for ln in lines] == ["cpu_small", "paper"], out
+    assert all(re.search(r"full step +\d+\.\d samples/s, full/bare cost \d+\.\d\dx", ln) for ln in lines), out
+
+
 def test_eval_memory_smoke():
     out = _run(["benchmarks/eval_memory.py", "--smoke"])
     lines = out.strip().splitlines()
