@@ -290,6 +290,20 @@ def test_deep_weight_adds_the_deep_term_to_the_loss():
     assert float(deep["loss"]) == pytest.approx(float(plain["loss"]) + 2.0 * float(deep["deep"]), rel=1e-6)
 
 
+def test_relative_depth_loss_is_the_mean_relative_depth_error_whatever_the_box_side():
+    R = torch.eye(3)[None].repeat(4, 1, 1)
+    out, batch = _batch_out(R, R)
+    rel_err = torch.tensor([0.02, -0.05, 0.10, 0.0])
+    for side in (1.0, 0.4):  # SITE's z is t_z * s / f: a smaller (occluded) box, the same depth error
+        batch["site"] = torch.tensor([[0.01, -0.02, 700.0 * side]]).repeat(4, 1)
+        out["site"] = batch["site"].clone()
+        out["site"][:, 2] *= 1 + rel_err
+        site = _loss()(out, batch)["trans"]
+        rel = _loss(LossConfig(pm_points=256, depth_loss="relative"))(out, batch)["trans"]
+        assert float(rel) == pytest.approx(float(rel_err.abs().mean()) / 3, rel=1e-5)
+        assert float(site) == pytest.approx(float((700.0 * side * rel_err).abs().mean()) / 1000.0 / 3, rel=1e-5)
+
+
 def test_table_length_mismatch_is_an_error():
     with pytest.raises(ValueError, match="one entry per object"):
         SymNetLoss(LossConfig(), [torch.eye(3)[None]], [], [1.0], 1.0)

@@ -153,6 +153,10 @@ class LossConfig(_Section):
     bit_weight_sigma: float = 3.0  # sigma of the weights exp(sigma * min(H, 0.5 - H)); ZebraPose's code uses 3
     rot_weight: float = 1.0
     trans_weight: float = 1.0
+    # the depth term of the SITE loss. site: the paper, |dz| in SITE's unit (z = t_z * s / f), which weighs
+    # a crop's depth error by its box side s, so occluded crops (smaller visible boxes) count less;
+    # relative: |dz| / z, the relative depth error t_z / t_z,gt - 1, alike for every crop (not in the paper)
+    depth_loss: Literal["site", "relative"] = "site"
     pm_weight: float = 1.0  # symmetry-aware point matching (ADD-S style)
     pm_points: int = 512
     # auxiliary (not in the paper): L1 between model.xyz_head's maps and the centre of each pixel's
