@@ -302,6 +302,12 @@ def test_relative_depth_loss_is_the_mean_relative_depth_error_whatever_the_box_s
         rel = _loss(LossConfig(pm_points=256, depth_loss="relative"))(out, batch)["trans"]
         assert float(rel) == pytest.approx(float(rel_err.abs().mean()) / 3, rel=1e-5)
         assert float(site) == pytest.approx(float((700.0 * side * rel_err).abs().mean()) / 1000.0 / 3, rel=1e-5)
+        # depth_weight scales the depth term alone, beside the centre terms
+        out["site"][:, 0] += 0.03
+        for form in ("site", "relative"):
+            one, two = (_loss(LossConfig(pm_points=256, depth_loss=form, depth_weight=w))(out, batch)["trans"]
+                        for w in (1.0, 2.0))
+            assert float(two - one) == pytest.approx(float(one) - 0.03 / 3, rel=1e-5)
 
 
 def test_table_length_mismatch_is_an_error():

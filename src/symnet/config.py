@@ -157,6 +157,10 @@ class LossConfig(_Section):
     # a crop's depth error by its box side s, so occluded crops (smaller visible boxes) count less;
     # relative: |dz| / z, the relative depth error t_z / t_z,gt - 1, alike for every crop (not in the paper)
     depth_loss: Literal["site", "relative"] = "site"
+    # the depth term's weight beside the two centre terms inside the translation loss (GDR-Net weighs
+    # its centre and z losses apart); with depth_loss relative, ~1.6 gives the built-in scenes' depth
+    # term the mean weight SITE's unit gives it (t_z s / f / 64 mm averages 1.64 over the demo's crops)
+    depth_weight: float = 1.0
     pm_weight: float = 1.0  # symmetry-aware point matching (ADD-S style)
     pm_points: int = 512
     # auxiliary (not in the paper): L1 between model.xyz_head's maps and the centre of each pixel's
@@ -391,7 +395,7 @@ def validate_config(cfg: Config, source: str = "config") -> None:
     if cfg.train.max_minutes is not None:  # 0: stop after the first step (a smoke run)
         check_non_negative("train.max_minutes", cfg.train.max_minutes, source)
     for key in ("data.dzi_scale", "data.dzi_shift", "data.num_workers", "optim.weight_decay", "optim.warmup_steps",
-                "optim.grad_clip", "train.log_every", "train.ckpt_every", "train.val_every"):
+                "optim.grad_clip", "train.log_every", "train.ckpt_every", "train.val_every", "loss.depth_weight"):
         sec, name = key.split(".")
         check_non_negative(key, getattr(getattr(cfg, sec), name), source)
     d = cfg.train.ema_decay

@@ -305,9 +305,10 @@ class SymNetLoss(nn.Module):
         l_rot = (out["r6d"] - matrix_to_rot6d(R_target)).abs().mean()
         site_t = batch["site"].float()
         site_p = out["site"]
-        scale = site_p.new_tensor([1.0, 1.0, 1.0 / self.z_scale]).expand_as(site_p)
+        w_z = float(self.cfg.depth_weight)
+        scale = site_p.new_tensor([1.0, 1.0, w_z / self.z_scale]).expand_as(site_p)
         if self.cfg.depth_loss == "relative":  # |t_z / t_z,gt - 1|: SITE's z is t_z times s / f
-            scale = torch.cat([scale[:, :2], 1.0 / site_t[:, 2:].clamp_min(1e-6)], dim=1)
+            scale = torch.cat([scale[:, :2], w_z / site_t[:, 2:].clamp_min(1e-6)], dim=1)
         l_trans = ((site_p - site_t) * scale).abs().mean()
         l_pm = self.point_matching(R_allo_pred, R_allo_gt, rows).mean()
 
