@@ -36,7 +36,7 @@ def test_every_str_field_is_enumerated_or_declared_free_form():
 def test_choices_are_the_literal_annotations():
     """One home for the allowed values: CHOICES is read off the Literal annotations."""
     literal = {k: typing.get_args(h) for k, h in _field_hints().items() if typing.get_origin(h) is typing.Literal}
-    assert C.CHOICES == literal and len(literal) == 16  # 12 before train.schedule_span, 13 before model.norm, 14 before loss.mask_loss, 15 before loss.depth_loss
+    assert C.CHOICES == literal and len(literal) == 17  # 12 before train.schedule_span, 13 before model.norm, 14 before loss.mask_loss, 15 before loss.depth_loss, 16 before loss.cpr_gt_maps_region
     assert literal["train.schedule_span"] == ("steps", "minutes")
     assert literal["loss.mask_loss"] == ("l1", "bce")
 

@@ -239,6 +239,14 @@ def test_teacher_maps_replace_cprs_input_only_for_the_chosen_samples():
         assert torch.allclose(mixed[key][0], on_gt[key][0], atol=1e-5), key  # sample 0 reads the GT
         assert torch.allclose(mixed[key][1], plain[key][1], atol=1e-5), key  # sample 1 its predictions
     assert not torch.allclose(plain["r6d"][0], on_gt["r6d"][0], atol=1e-3)
+    # per-pixel use (loss.cpr_gt_maps_region): CPR reads the GT where use, its prediction elsewhere
+    use = torch.rand(gt.shape, generator=g) > 0.5
+    with torch.no_grad():
+        pixelwise = model(img, obj, c, s, K, teacher_maps=(gt, use))
+        pred = torch.sigmoid(torch.cat([plain["mask_visib_logits"], plain["mask_amodal_logits"], plain["code_logits"]], 1))
+        on_mix = model.pose_from_maps(torch.where(use, gt, pred), obj, c, s, K)
+    for key in ("r6d", "site", "R", "t_mm"):
+        assert torch.allclose(pixelwise[key], on_mix[key], atol=1e-5), key
 
 
 @pytest.mark.parametrize("detach", [False, True])

@@ -327,6 +327,23 @@ def test_cpr_teacher_maps_blur_the_gt_maps_and_check_the_sigma():
         validate_config(load_config("cpu_small", ["loss.cpr_gt_maps_blur=-0.2"]))
 
 
+def test_cpr_teacher_maps_of_the_visible_region_keep_the_prediction_where_the_image_shows_nothing():
+    g = torch.Generator().manual_seed(1)
+    b, so, d = 64, 6, 3
+    batch = {"obj_index": torch.zeros(b, dtype=torch.int64), "mask_visib": (torch.rand(b, so, so, generator=g) > 0.4).float(),
+             "mask_amodal": torch.ones(b, so, so), "code_bits": (torch.rand(b, d, so, so, generator=g) > 0.5).float()}
+    maps, per_sample = cpr_teacher_maps(batch, 0.5, seed=0, step=7, rank=0)
+    maps_v, use = cpr_teacher_maps(batch, 0.5, seed=0, step=7, rank=0, region="visible")
+    assert torch.equal(maps, maps_v) and use.shape == (b, 2 + d, so, so) and use.dtype == torch.bool
+    shown = batch["mask_visib"] > 0.5
+    for i in range(b):  # the same samples are chosen; in them the visible mask and the shown pixels' bits
+        assert torch.equal(use[i, 0], per_sample[i].expand(so, so)) and not use[i, 1].any()
+        for k in range(d):
+            assert torch.equal(use[i, 2 + k], shown[i] & per_sample[i])
+    with pytest.raises(ValueError, match="loss.cpr_gt_maps_region: expected 'all' or 'visible', got 'amodal'"):
+        cpr_teacher_maps(batch, 0.5, seed=0, step=7, rank=0, region="amodal")
+
+
 def test_cpr_teacher_probability_is_linear_from_start_to_end():
     assert cpr_teacher_probability(0.8, None, step=500, total=1000) == 0.8
     ps = [cpr_teacher_probability(1.0, 0.5, s, 101) for s in range(101)]

@@ -181,6 +181,11 @@ class LossConfig(_Section):
     # the predicted maps' instead of binary; 0 = the GT maps as they are. Issue-9 run BL07 (cpu_small,
     # sigma 0.7, two seeds): the median depth error +0.05 / +0.07 diameters, ADD(-S) -0.015 / -0.044
     cpr_gt_maps_blur: float = 0.0
+    # which GT maps a teacher-forced sample's CPR reads. all: every map; visible: the visible mask and
+    # the code bits inside the GT visible mask, with the predicted amodal mask and the predicted bits of
+    # the pixels the image does not show, so that CPR learns to read the hidden extent as a network
+    # predicts it (at test CPR's depth on occluded crops follows the amodal mask it is given)
+    cpr_gt_maps_region: Literal["all", "visible"] = "all"
     sym_disc_step: float = 0.05  # discretisation of continuous symmetries for the losses (rad)
     # not in the paper; 0 = off: a mixture object's crop whose GT visible mask shows fewer than this many
     # pixels of the codes only its symmetry-breaking parts carry takes its body's symmetries (parts

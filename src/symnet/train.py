@@ -601,19 +601,31 @@ def cpr_teacher_probability(p_start: float, p_end: float | None, step: int, tota
     return p_start + (p_end - p_start) * min(step / max(total - 1, 1), 1.0)
 
 
-def cpr_teacher_maps(batch: dict, p: float, seed: int, step: int, rank: int, blur_sigma_px: float = 0.0
-                     ) -> tuple[torch.Tensor, torch.Tensor] | None:
+def cpr_teacher_maps(batch: dict, p: float, seed: int, step: int, rank: int, blur_sigma_px: float = 0.0,
+                     region: str = "all") -> tuple[torch.Tensor, torch.Tensor] | None:
     """``loss.cpr_gt_maps`` = ``p``: SymNet's ``teacher_maps`` for a training batch (the GT maps,
     blurred by ``blur_sigma_px`` output pixels (``loss.cpr_gt_maps_blur``, :func:`blur_maps`), and
     which samples' CPR reads them, each with probability p), or None when p is 0. The draw
-    depends only on (seed, step, rank), so a resumed run draws the same."""
+    depends only on (seed, step, rank), so a resumed run draws the same.
+
+    ``region`` (``loss.cpr_gt_maps_region``): ``all``, use (B,) bool, a chosen sample's CPR reads
+    every GT map; ``visible``, use (B, 2 + d, So, So) bool, it reads the GT visible mask and the GT
+    code bits inside the GT visible mask, and keeps the predicted amodal mask and the predicted bits
+    of the hidden and outside pixels (what the image does not show)."""
     check_probability("loss.cpr_gt_maps", p)
     check_non_negative("loss.cpr_gt_maps_blur", blur_sigma_px)
+    if region not in ("all", "visible"):
+        raise ValueError(f"loss.cpr_gt_maps_region: expected 'all' or 'visible', got {region!r}")
     if p == 0:
         return None
     g = torch.Generator().manual_seed(int(np.random.SeedSequence([seed, step, rank, 4099]).generate_state(1)[0]))
-    use = torch.rand(batch["obj_index"].shape[0], generator=g) < p
-    return blur_maps(gt_cpr_maps(batch), blur_sigma_px), use.to(batch["obj_index"].device)
+    use = (torch.rand(batch["obj_index"].shape[0], generator=g) < p).to(batch["obj_index"].device)
+    maps = blur_maps(gt_cpr_maps(batch), blur_sigma_px)
+    if region == "visible":
+        shown = batch["mask_visib"][:, None] > 0.5
+        use = torch.cat([use[:, None, None, None].expand_as(shown), torch.zeros_like(shown),
+                         (use[:, None, None, None] & shown).expand(-1, maps.shape[1] - 2, -1, -1)], dim=1)
+    return maps, use
 
 
 def bit_error_counts(code_logits: torch.Tensor, code_bits: torch.Tensor, mask: torch.Tensor
@@ -993,7 +1005,7 @@ def fit(data, cfg: Config, out_dir: str | os.PathLike, resume: bool = False, *,
             p_teacher = cpr_teacher_probability(cfg.loss.cpr_gt_maps, cfg.loss.cpr_gt_maps_end, state.step, state.total)
             state.out = net(b["image"], b["obj_index"], b["box_center"], b["box_size"], b["K"],
                             teacher_maps=cpr_teacher_maps(b, p_teacher, cfg.train.seed, state.step, dinfo.rank,
-                                                         cfg.loss.cpr_gt_maps_blur))
+                                                         cfg.loss.cpr_gt_maps_blur, cfg.loss.cpr_gt_maps_region))
         state.losses = loss_fn(state.out, b)
         for h in all_hooks:
             h.after_loss(state)

@@ -564,7 +564,8 @@ class SymNet(nn.Module):
         t_z * box_size / f in mm, ``geometry.site_encode``), ``R`` (B,3,3) egocentric, ``t_mm`` (B,3), all float32.
 
         ``teacher_maps`` (training with ``loss.cpr_gt_maps``): ``(maps (B, 2 + d, So, So), use (B,)
-        bool)``; CPR reads ``maps`` (:func:`gt_cpr_maps`) instead of the predicted maps where ``use``.
+        or (B, 2 + d, So, So) bool)``; CPR reads ``maps`` (:func:`gt_cpr_maps`) instead of the
+        predicted maps where ``use``: whole samples, or single map pixels (``loss.cpr_gt_maps_region``).
         """
         if self.cfg.channels_last and image.device.type in ("cpu", "cuda"):
             image = image.contiguous(memory_format=torch.channels_last)
@@ -575,7 +576,7 @@ class SymNet(nn.Module):
             maps = maps.detach()
         if teacher_maps is not None:
             gt, use = teacher_maps
-            maps = torch.where(use[:, None, None, None], gt.to(maps.dtype), maps)
+            maps = torch.where(use if use.dim() == 4 else use[:, None, None, None], gt.to(maps.dtype), maps)
         pose = self.pose_from_maps(maps, obj_index, box_center, box_size, K)
         dense = dense.float()
         out = {"mask_visib_logits": dense[:, 0:1], "mask_amodal_logits": dense[:, 1:2],
