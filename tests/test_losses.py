@@ -290,6 +290,24 @@ def test_deep_weight_adds_the_deep_term_to_the_loss():
     assert float(deep["loss"]) == pytest.approx(float(plain["loss"]) + 2.0 * float(deep["deep"]), rel=1e-6)
 
 
+@pytest.mark.parametrize("kind", ["l1", "bce"])
+def test_hidden_amodal_weight_weighs_only_the_amodal_terms_hidden_pixels(kind):
+    R = torch.eye(3)[None].repeat(2, 1, 1)
+    out, batch = _batch_out(R, R)
+    g = torch.Generator().manual_seed(5)
+    amodal = torch.ones_like(batch["mask_visib"])
+    batch = {**batch, "mask_amodal": amodal}
+    hidden = (amodal * (1 - batch["mask_visib"]))[:, None]
+    logits = torch.randn(out["mask_amodal_logits"].shape, generator=g)
+    out = {**out, "mask_amodal_logits": logits}
+    p, t = torch.sigmoid(logits), amodal[:, None]
+    per_px = (p - t).abs() if kind == "l1" else torch.nn.functional.binary_cross_entropy_with_logits(logits, t, reduction="none")
+    vis_term = float(_loss(LossConfig(pm_points=256, mask_loss=kind))({**out, "mask_amodal_logits": torch.full_like(logits, 20.0)}, batch)["mask"])
+    for w in (1.0, 4.0):
+        got = float(_loss(LossConfig(pm_points=256, mask_loss=kind, hidden_amodal_weight=w))(out, batch)["mask"])
+        assert got == pytest.approx(vis_term + float((per_px * (1 + (w - 1) * hidden)).mean()), abs=1e-5), (kind, w)
+
+
 def test_relative_depth_loss_is_the_mean_relative_depth_error_whatever_the_box_side():
     R = torch.eye(3)[None].repeat(4, 1, 1)
     out, batch = _batch_out(R, R)

@@ -146,6 +146,9 @@ class LossConfig(_Section):
     # Issue-9 run MBCE (cpu_small, two seeds): bce takes the decoder from the codes, bits 1-3 +0.03 to
     # +0.07, ADD(-S) -0.05 / -0.08 (BENCHMARKS.md)
     mask_loss: Literal["l1", "bce"] = "l1"
+    # the weight of the hidden pixels (GT amodal, not GT visible) in the amodal mask's term, the others 1
+    # (not in the paper): CPR's depth on occluded crops follows the hidden extent the amodal mask gives it
+    hidden_amodal_weight: float = 1.0
     code_weight: float = 1.0
     code_loss: Literal["l1", "bce", "ce"] = "l1"  # l1: the paper; ce: cross-entropy over the cells (model.code_cells)
     code_mask: Literal["amodal", "visible", "predicted"] = "amodal"
@@ -400,7 +403,8 @@ def validate_config(cfg: Config, source: str = "config") -> None:
     if cfg.train.max_minutes is not None:  # 0: stop after the first step (a smoke run)
         check_non_negative("train.max_minutes", cfg.train.max_minutes, source)
     for key in ("data.dzi_scale", "data.dzi_shift", "data.num_workers", "optim.weight_decay", "optim.warmup_steps",
-                "optim.grad_clip", "train.log_every", "train.ckpt_every", "train.val_every", "loss.depth_weight"):
+                "optim.grad_clip", "train.log_every", "train.ckpt_every", "train.val_every", "loss.depth_weight",
+                "loss.hidden_amodal_weight"):
         sec, name = key.split(".")
         check_non_negative(key, getattr(getattr(cfg, sec), name), source)
     d = cfg.train.ema_decay

@@ -272,11 +272,14 @@ class SymNetLoss(nn.Module):
         amo_t = batch["mask_amodal_soft"].unsqueeze(1).float() if "mask_amodal_soft" in batch else amo
         p_vis = torch.sigmoid(out["mask_visib_logits"].float())
         p_amo = torch.sigmoid(out["mask_amodal_logits"].float())
+        # loss.hidden_amodal_weight: the amodal term's weight on the GT hidden pixels (amodal, not visible)
+        w_amo = 1.0 + (c.hidden_amodal_weight - 1.0) * (amo * (1.0 - vis)) if c.hidden_amodal_weight != 1.0 else None
         if c.mask_loss == "l1":
-            l_mask = (p_vis - vis_t).abs().mean() + (p_amo - amo_t).abs().mean()
+            err_amo = (p_amo - amo_t).abs()
+            l_mask = (p_vis - vis_t).abs().mean() + (err_amo if w_amo is None else err_amo * w_amo).mean()
         else:
             bce = nn.functional.binary_cross_entropy_with_logits
-            l_mask = bce(out["mask_visib_logits"].float(), vis_t) + bce(out["mask_amodal_logits"].float(), amo_t)
+            l_mask = bce(out["mask_visib_logits"].float(), vis_t) + bce(out["mask_amodal_logits"].float(), amo_t, weight=w_amo)
 
         logits = out["code_logits"].float()
         bits = batch["code_bits"].float()
