@@ -122,6 +122,13 @@ loss:
   # ADD(-S) -0.005 / -0.010, so constant it stays. With the 128-px input (runs TF05 / TF09, 3,000 steps, two
   # seeds, two fresh sets): 0.5 rotation +5.6 deg, CPR AR -0.005; 0.9 CPR AR +0.008, worse on two of four: 0.8 stays.
   cpr_gt_maps: 0.8
+  # teacher forcing of what the image shows only: the GT visible mask and visible bits, the predicted amodal mask
+  # and hidden bits. CPR reads an occluded crop's depth from the amodal mask, and taught on GT ones it misread the
+  # predicted ones (|dz| 1.2 d below visible fraction 0.5). Issue-9 runs TVIS (3,000 steps, four seeds, fresh sets
+  # 4242 / 777): CPR AR +0.018 on average (six of eight higher), rotation -2.0 deg, ADD(-S) even (-0.006); in the
+  # timed demo (seed 0, against today's run of the old default) CPR AR +0.005 / +0.000 / +0.015, EPnP-RANSAC
+  # -0.042 / -0.002 / -0.008 (BENCHMARKS.md "TVIS in the timed demo"). tless_pbr keeps all (not measured at GPU budgets).
+  cpr_gt_maps_region: visible
   # a crop of the mixture object (obj 4: a cylinder whose knob alone breaks the body's turns and flip)
   # that shows fewer than 4 GT pixels of the knob's own codes takes the body's symmetries in the pose
   # losses. With the annotation's alone CPR hedged between the poses such a crop cannot tell apart: its
