@@ -455,6 +455,27 @@ def test_validation_rows_land_in_metrics_csv(tmp_path):
     assert float(val_rows[-1]["val_t_z_err_med_diam"]) == pytest.approx(a["t_z_err_med_diam"], abs=1e-6)
 
 
+def test_a_run_stopped_on_a_logged_step_still_writes_its_final_validation(tmp_path):
+    """A stop (time budget, a refitted horizon) on a step whose row was already written: the end-of-run
+    validation gets a row of its own instead of being dropped with no training step to average."""
+    import csv
+
+    from symnet.train import Hook
+
+    class StopAt(Hook):
+        def after_step(self, state):
+            if state.step == 4:
+                state.stop = "stopped at step 4"
+
+    data = tiny_data(8)
+    val = [data.dataset.samples[i] for i in range(6)]
+    fit(data, tiny_config(10, val_every=100, log_every=2, ckpt_every=100), tmp_path, val_crops=val, hooks=[StopAt()])
+    rows = list(csv.DictReader(open(tmp_path / "metrics.csv")))
+    assert [int(r["step"]) for r in rows] == [2, 4, 4]
+    assert rows[1]["val_bit_err_1"] == "" and rows[1]["train_bit_err_1"] != ""
+    assert 0.0 <= float(rows[2]["val_bit_err_1"]) <= 1.0 and rows[2]["train_bit_err_1"] == "" and rows[2]["loss"] == ""
+
+
 def test_metrics_rows_give_the_gradient_norm_before_clipping(tmp_path):
     """grad_norm is the total gradient norm of the step before clipping (a hook's own sum of squares
     over the parameters' gradients where the clip does not bite), grad_clipped the share of steps

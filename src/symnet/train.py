@@ -4,7 +4,9 @@
 [key=value ...]`` calls :func:`train`. A run folder holds
 
 - ``config.yaml``: the full resolved config (every value, defaults included);
-- ``metrics.csv``: one row every ``train.log_every`` steps (losses, lr, samples/s), plus
+- ``metrics.csv``: one row every ``train.log_every`` steps (losses, lr, samples/s; validation rows with
+  ``val_*`` columns, and the end-of-run validation of a run stopped on a logged step in a row of its own
+  whose training columns are empty), plus
   TensorBoard events in ``tb/`` when ``train.metrics=tensorboard`` and tensorboard is installed;
 - ``checkpoints/step_XXXXXXX.pt`` every ``train.ckpt_every`` steps and at the end, and
   ``last.pt``, written atomically (temp file + rename), loadable with
@@ -699,25 +701,28 @@ class MetricsHook(Hook):
 
     def flush(self, state: LoopState) -> None:
         vals = self.acc / max(self.n, 1)
-        if state.dinfo.world > 1:
+        if state.dinfo.world > 1 and self.n > 0:  # n is the same on every rank: all of them reduce, or none
             dist.all_reduce(vals)
             vals /= state.dinfo.world
         now = time.monotonic()
         sps = self.n * int(state.cfg.train.batch_size) * state.dinfo.world / max(now - self.t_log, 1e-9)
-        if state.dinfo.main and self.n > 0:
-            v = vals.tolist()
-            *v, norm_sum, clipped, finite = v
-            grad = {"grad_norm": norm_sum / finite, "grad_clipped": clipped / finite} if finite > 0 else {}
+        # a row with no step since the last one still carries what hooks added (the end-of-run validation
+        # of a run whose last step was already logged); its training columns stay empty
+        if state.dinfo.main and (self.n > 0 or state.extra):
             row = {"step": state.step, "epoch": (state.step - 1) // state.steps_per_epoch,
-                   **dict(zip(METRIC_KEYS, v)), "train_amodal_iou": v[len(METRIC_KEYS)],
-                   **{f"train_bit_err_{i + 1}": e for i, e in enumerate(v[len(METRIC_KEYS) + 1:])},
-                   "lr": state.scheduler.get_last_lr()[0], **grad, "samples_per_s": round(sps, 2),
-                   "elapsed_s": round(now - self.t0, 1), **state.extra}
+                   "lr": state.scheduler.get_last_lr()[0], "elapsed_s": round(now - self.t0, 1), **state.extra}
+            post = {}
+            if self.n > 0:
+                *v, norm_sum, clipped, finite = vals.tolist()
+                grad = {"grad_norm": norm_sum / finite, "grad_clipped": clipped / finite} if finite > 0 else {}
+                row.update({**dict(zip(METRIC_KEYS, v)), "train_amodal_iou": v[len(METRIC_KEYS)],
+                            **{f"train_bit_err_{i + 1}": e for i, e in enumerate(v[len(METRIC_KEYS) + 1:])},
+                            **grad, "samples_per_s": round(sps, 2)})
+                post = {"loss": f"{row['loss']:.4f}", "bit1": f"{row['train_bit_err_1']:.2f}", "sps": f"{sps:.1f}"}
             self.metrics.write(row)
-            post = {"loss": f"{row['loss']:.4f}", "bit1": f"{row['train_bit_err_1']:.2f}"}
             if "val_bit_err_1" in state.extra:
                 post["val_bit1"] = f"{state.extra['val_bit_err_1']:.2f}"
-            self.bar.set_postfix(**post, sps=f"{sps:.1f}")
+            self.bar.set_postfix(**post)
         state.extra = {}
         self.acc.zero_()
         self.t_log, self.n = now, 0
