@@ -340,7 +340,7 @@ def test_cpr_teacher_maps_of_the_visible_region_keep_the_prediction_where_the_im
         assert torch.equal(use[i, 0], per_sample[i].expand(so, so)) and not use[i, 1].any()
         for k in range(d):
             assert torch.equal(use[i, 2 + k], shown[i] & per_sample[i])
-    with pytest.raises(ValueError, match="loss.cpr_gt_maps_region: expected 'all' or 'visible', got 'amodal'"):
+    with pytest.raises(ValueError, match="cpr_teacher_maps: loss.cpr_gt_maps_region='amodal' is not an allowed value; allowed: all, visible"):
         cpr_teacher_maps(batch, 0.5, seed=0, step=7, rank=0, region="amodal")
 
 

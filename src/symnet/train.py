@@ -616,8 +616,7 @@ def cpr_teacher_maps(batch: dict, p: float, seed: int, step: int, rank: int, blu
     of the hidden and outside pixels (what the image does not show)."""
     check_probability("loss.cpr_gt_maps", p)
     check_non_negative("loss.cpr_gt_maps_blur", blur_sigma_px)
-    if region not in ("all", "visible"):
-        raise ValueError(f"loss.cpr_gt_maps_region: expected 'all' or 'visible', got {region!r}")
+    check_choice("loss.cpr_gt_maps_region", region, "cpr_teacher_maps")
     if p == 0:
         return None
     g = torch.Generator().manual_seed(int(np.random.SeedSequence([seed, step, rank, 4099]).generate_state(1)[0]))
