@@ -1,9 +1,10 @@
 """Subprocess entry for the train tests: trains a tiny SymNet on analytic crops.
 
 usage: python _train_script.py OUT_DIR STEPS [--resume] [--delay S] [--dump-rank-weights]
-[--kill-after-step N] (under torchrun for DDP). One thread per process, so runs are
+[--kill-after-step N] [--val-every N] (under torchrun for DDP). One thread per process, so runs are
 bit-reproducible. ``--kill-after-step N``: the process SIGKILLs itself once step N is done and
-every hook has seen it -- a kill at a known instant instead of a timed one.
+every hook has seen it -- a kill at a known instant instead of a timed one. ``--val-every N``:
+validation on six of the training crops every N steps.
 """
 
 from __future__ import annotations
@@ -55,7 +56,12 @@ def main() -> None:
     delay = float(sys.argv[sys.argv.index("--delay") + 1]) if "--delay" in sys.argv else 0.0
     hooks = [KillAfterStep(int(sys.argv[sys.argv.index("--kill-after-step") + 1]))] \
         if "--kill-after-step" in sys.argv else []
-    res = fit(tiny_data(delay_s=delay), tiny_config(steps), out, resume="--resume" in sys.argv, hooks=hooks)
+    data = tiny_data(delay_s=delay)
+    train, val = {}, None
+    if "--val-every" in sys.argv:
+        train = {"val_every": int(sys.argv[sys.argv.index("--val-every") + 1])}
+        val = [data.dataset.samples[i] for i in range(6)]
+    res = fit(data, tiny_config(steps, **train), out, resume="--resume" in sys.argv, hooks=hooks, val_crops=val)
     if "--dump-rank-weights" in sys.argv:
         import os
 

@@ -256,6 +256,25 @@ def test_torchrun_two_processes_keep_identical_weights(tmp_path):
     assert (tmp_path / "metrics.csv").read_text().count("\n") == 1 + 3
 
 
+def test_torchrun_validation_between_logged_steps_keeps_the_ranks_in_step(tmp_path):
+    """Only rank 0 validates; a validation on a step that is not logged (val_every 3, log_every 2) gets
+    a row of its own, and no rank enters the metrics reduction alone (it hung or crossed the gradient
+    all-reduce before)."""
+    import csv
+
+    torchrun = VENV_BIN / "torchrun"
+    if not torchrun.exists():
+        pytest.skip("torchrun not installed beside the interpreter")
+    r = subprocess.run([str(torchrun), "--standalone", "--nproc_per_node", "2", str(SCRIPT), str(tmp_path), "6",
+                        "--val-every", "3"], env=_env(), capture_output=True, text=True, timeout=120)
+    assert r.returncode == 0, r.stderr[-3000:]
+    rows = list(csv.DictReader(open(tmp_path / "metrics.csv")))
+    assert [int(r["step"]) for r in rows] == [2, 3, 4, 6]
+    assert rows[1]["train_bit_err_1"] == "" and 0.0 <= float(rows[1]["val_bit_err_1"]) <= 1.0
+    assert all(0.0 <= float(r["train_bit_err_1"]) <= 1.0 for r in (rows[0], rows[2], rows[3]))
+    assert rows[3]["val_bit_err_1"] != ""
+
+
 def test_max_minutes_stops_on_wall_time(tmp_path):
     res = fit(tiny_data(8), tiny_config(1000, max_minutes=0.0, ckpt_every=100), tmp_path)
     assert res.stopped_on_time and res.step == 1
@@ -441,13 +460,14 @@ def test_validation_rows_land_in_metrics_csv(tmp_path):
     val_rows = [r for r in rows if r["val_bit_err_1"]]
     assert [int(r["step"]) for r in val_rows] == [3, 6]
     assert [int(r["step"]) for r in rows] == [2, 3, 4, 6]  # log rows plus the validation step 3
+    assert rows[1]["train_bit_err_1"] == "" and rows[1]["loss"] == ""  # a validation-only row between logs
     for r in val_rows:
         for k in ("val_amodal_iou", "val_bit_err_8", "val_bit_err_1_visib", "val_adds_recall"):
             assert 0.0 <= float(r[k]) <= 1.0, k
         assert 0.0 <= float(r["val_rot_err_med_deg"]) <= 180.0
         assert r["val_adds_recall_discrete"] != "" or r["val_adds_recall_none"] != "" or \
             r["val_adds_recall_continuous"] != ""
-    assert all(0.0 <= float(r["train_bit_err_1"]) <= 1.0 for r in rows)
+    assert all(0.0 <= float(r["train_bit_err_1"]) <= 1.0 for r in rows if int(r["step"]) != 3)
     # the last row's figures are those of the returned model, and validation is repeatable
     a = validate(res.model, val, data.objects, data.obj_ids)
     assert a == validate(res.model, val, data.objects, data.obj_ids)

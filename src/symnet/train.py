@@ -695,23 +695,39 @@ class MetricsHook(Hook):
             if self.bar.total != state.total:  # a hook refitted the horizon (ScheduleToBudgetHook)
                 self.bar.total = state.total
             self.bar.update(1)
-        if state.step % self.every == 0 or state.step == state.total or state.extra:
+        # the decision to reduce must be the same on every rank: only rank 0 validates, so a validation
+        # between logged steps gets a row of its own (no collective) and the training figures wait
+        if state.step % self.every == 0 or state.step == state.total:
             self.flush(state)
+        elif state.extra:
+            self.write_row(state, None, 0.0)
 
     def flush(self, state: LoopState) -> None:
-        vals = self.acc / max(self.n, 1)
-        if state.dinfo.world > 1 and self.n > 0:  # n is the same on every rank: all of them reduce, or none
-            dist.all_reduce(vals)
-            vals /= state.dinfo.world
+        """The training figures averaged since the last flush (all ranks reduce, or none: ``n`` is the
+        same on every rank) and what hooks put into ``state.extra``, as one row."""
+        vals = None
+        if self.n > 0:
+            vals = self.acc / self.n
+            if state.dinfo.world > 1:
+                dist.all_reduce(vals)
+                vals /= state.dinfo.world
         now = time.monotonic()
         sps = self.n * int(state.cfg.train.batch_size) * state.dinfo.world / max(now - self.t_log, 1e-9)
-        # a row with no step since the last one still carries what hooks added (the end-of-run validation
-        # of a run whose last step was already logged); its training columns stay empty
-        if state.dinfo.main and (self.n > 0 or state.extra):
+        self.write_row(state, vals, sps)
+        self.acc.zero_()
+        self.t_log, self.n = now, 0
+
+    def write_row(self, state: LoopState, vals: torch.Tensor | None, sps: float) -> None:
+        """Rank 0: a ``metrics.csv`` row of ``state.extra`` and, unless ``vals`` is None, the training
+        figures; a row without either is not written. ``state.extra`` is emptied on every rank."""
+        # a row without training figures carries what hooks added (a validation between logged steps, or
+        # the end-of-run one of a run whose last step was already logged); its training columns stay empty
+        if state.dinfo.main and (vals is not None or state.extra):
             row = {"step": state.step, "epoch": (state.step - 1) // state.steps_per_epoch,
-                   "lr": state.scheduler.get_last_lr()[0], "elapsed_s": round(now - self.t0, 1), **state.extra}
+                   "lr": state.scheduler.get_last_lr()[0], "elapsed_s": round(time.monotonic() - self.t0, 1),
+                   **state.extra}
             post = {}
-            if self.n > 0:
+            if vals is not None:
                 *v, norm_sum, clipped, finite = vals.tolist()
                 grad = {"grad_norm": norm_sum / finite, "grad_clipped": clipped / finite} if finite > 0 else {}
                 row.update({**dict(zip(METRIC_KEYS, v)), "train_amodal_iou": v[len(METRIC_KEYS)],
@@ -721,10 +737,9 @@ class MetricsHook(Hook):
             self.metrics.write(row)
             if "val_bit_err_1" in state.extra:
                 post["val_bit1"] = f"{state.extra['val_bit_err_1']:.2f}"
-            self.bar.set_postfix(**post)
+            if post:
+                self.bar.set_postfix(**post)
         state.extra = {}
-        self.acc.zero_()
-        self.t_log, self.n = now, 0
 
     def after_train(self, state: LoopState) -> None:
         if self.n > 0 or state.extra:
