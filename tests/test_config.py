@@ -182,6 +182,8 @@ def test_a_key_given_twice_in_a_config_file_is_an_error(tmp_path):
     ("train.max_minutes=-1", "train.max_minutes must be a finite number >= 0"),
     ("data.dzi_scale=-1", "data.dzi_scale must be a finite number >= 0"),
     ("loss.hidden_part_px=-2", "loss.hidden_part_px must be a finite number >= 0"),
+    ("model.cpr_strides=0", r"model.cpr_strides must be 1, 2 or 3 .*got 0"),
+    ("model.cpr_strides=4", r"model.cpr_strides must be 1, 2 or 3 .*got 4"),
 ])
 def test_numeric_options_out_of_range_are_refused_by_key(override, message):
     with pytest.raises(ValueError, match="overrides: " + message):

@@ -49,7 +49,7 @@ def _inputs(b: int, s: int, seed: int = 0):
     {"backbone_width": 16}, {"backbone": "resnet50", "backbone_layers": 3, "backbone_width": 8},
     {"cpr_amodal_depth": True, "cpr_mask_moments": True},
     {"code_cells": True}, {"code_cells": True, "obj_conditioning": "embedding", "deep_heads": True},
-    {"cpr_split_fc": True},
+    {"cpr_split_fc": True}, {"cpr_strides": 2}, {"cpr_strides": 1, "output_size": 16},
 ])
 def test_shapes_and_gradients_of_every_output(kw):
     torch.manual_seed(0)
@@ -615,3 +615,23 @@ def test_cpr_split_fc_gives_the_site_head_its_own_trunk():
     assert cpr.fc[0].weight.grad.abs().sum() > 0
     # off: one trunk serves both heads, as the paper's CPR
     assert CPR(7, 32, 3, channels=32, fc=64).fc_site is None
+
+
+@pytest.mark.parametrize("map_size", [32, 30])
+def test_cpr_strides_set_the_map_side_its_fc_layers_read(map_size):
+    """strides=k: the first k convolutions halve the map (rounding up), the others keep it, and the first
+    FC layer reads channels * side^2 + the object embedding."""
+    from symnet.model.net import OBJ_EMBED_DIM
+
+    for strides in (1, 2, 3):
+        cpr = CPR(7, map_size, 3, channels=32, fc=64, strides=strides)
+        side = map_size
+        for _ in range(strides):
+            side = (side + 1) // 2
+        feats = cpr.convs(torch.rand(2, 7, map_size, map_size))
+        assert tuple(feats.shape) == (2, 32, side, side)
+        assert cpr.fc[0].in_features == 32 * side * side + OBJ_EMBED_DIM
+        assert [m.stride for m in cpr.convs if isinstance(m, torch.nn.Conv2d)] == \
+            [(2, 2)] * strides + [(1, 1)] * (3 - strides)
+    with pytest.raises(ValueError, match="strides must be 1, 2 or 3"):
+        CPR(7, map_size, 3, strides=0)

@@ -78,6 +78,9 @@ class ModelConfig(_Section):
     # heavier translation loss (issue-9 runs TW3) moved the depth but cost the rotation through the shared trunk
     # (issue-9 runs SPL, SPLTW3: with loss.trans_weight 3 ADD(-S) +0.032 on all six columns; cpu_small's default)
     cpr_split_fc: bool = False
+    # how many of CPR's three convolutions have stride 2 (the paper: 3, so a 32x32 map reaches the FC layers as
+    # 4x4); 2 leaves the last one at stride 1 (8x8 into the FC layers: 4x their input), 1 the last two
+    cpr_strides: int = 3
     decoder_coords: bool = False  # CoordConv: crop pixel coordinates appended to every decoder fuse input
     channels_last: bool = True
     norm: Literal["batch", "group"] = "batch"  # encoder/decoder normalisation; group: GroupNorm (small per-GPU batches)
@@ -391,6 +394,9 @@ def validate_config(cfg: Config, source: str = "config") -> None:
     if m.input_size % 32 or m.output_size <= 0 or m.input_size % m.output_size:
         raise ValueError(f"{source}: model.input_size must be a multiple of 32 and of model.output_size "
                          f"(got {m.input_size}, {m.output_size})")
+    if not 1 <= m.cpr_strides <= 3:
+        raise ValueError(f"{source}: model.cpr_strides must be 1, 2 or 3 (CPR's stride-2 convolutions of three), "
+                         f"got {m.cpr_strides}")
     check_probability("data.plain_background_p", cfg.data.plain_background_p, source)
     check_probability("loss.cpr_gt_maps", cfg.loss.cpr_gt_maps, source)
     check_probability("loss.cpr_gt_maps_end", cfg.loss.cpr_gt_maps_end, source)

@@ -344,7 +344,8 @@ def pixel_coords(like: torch.Tensor) -> torch.Tensor:
 class CPR(nn.Module):
     """Correspondence-based Pose Regression, as the paper states it.
 
-    Three 3x3 stride-2 convolutions (``channels``), each followed by GroupNorm and ReLU; the
+    Three 3x3 convolutions (``channels``; the first ``strides`` of them stride 2, the paper's 3, the
+    others stride 1), each followed by GroupNorm and ReLU; the
     flattened features (plus an object embedding) go through two fully connected layers, then
     two parallel FC heads: ``r6d`` (6, allocentric) and ``site_raw`` (3: dx, dy, z / z_scale).
     ``n_global`` > 0: a vector of that many per-sample numbers joins the FC input too.
@@ -356,18 +357,20 @@ class CPR(nn.Module):
     """
 
     def __init__(self, in_channels: int, map_size: int, n_objects: int, channels: int = 128,
-                 fc: int = 256, n_global: int = 0, split_fc: bool = False):
+                 fc: int = 256, n_global: int = 0, split_fc: bool = False, strides: int = 3):
         super().__init__()
+        if not 1 <= strides <= 3:
+            raise ValueError(f"CPR: strides must be 1, 2 or 3, got {strides}")
         groups = 32 if channels % 32 == 0 else 1
         convs = []
         cin = in_channels
-        for _ in range(3):
-            convs += [nn.Conv2d(cin, channels, 3, stride=2, padding=1, bias=False),
+        for i in range(3):
+            convs += [nn.Conv2d(cin, channels, 3, stride=2 if i < strides else 1, padding=1, bias=False),
                       nn.GroupNorm(groups, channels), nn.ReLU(inplace=True)]
             cin = channels
         self.convs = nn.Sequential(*convs)
         side = map_size
-        for _ in range(3):
+        for _ in range(strides):
             side = (side + 1) // 2
         self.obj_embed = nn.Embedding(n_objects, OBJ_EMBED_DIM)
         self.n_global = n_global
@@ -455,7 +458,8 @@ class SymNet(nn.Module):
             # each object's 2^d code-cell centres (:meth:`set_code_centres`); saved in checkpoints
             self.register_buffer("code_centres", torch.zeros(self.n_objects, 2 ** cfg.bits, 3))
         self.cpr = CPR(cpr_in, cfg.output_size, self.n_objects, cfg.cpr_channels, cfg.cpr_fc,
-                       n_global=2 * MASK_MOMENTS if cfg.cpr_mask_moments else 0, split_fc=cfg.cpr_split_fc)
+                       n_global=2 * MASK_MOMENTS if cfg.cpr_mask_moments else 0, split_fc=cfg.cpr_split_fc,
+                       strides=cfg.cpr_strides)
         self.z_scale = SITE_Z_UNIT_MM
 
     # -- pieces, usable alone (the benchmarks time them) --------------------------------
