@@ -79,7 +79,9 @@ class ModelConfig(_Section):
     # (issue-9 runs SPL, SPLTW3: with loss.trans_weight 3 ADD(-S) +0.032 on all six columns; cpu_small's default)
     cpr_split_fc: bool = False
     # how many of CPR's three convolutions have stride 2 (the paper: 3, so a 32x32 map reaches the FC layers as
-    # 4x4); 2 leaves the last one at stride 1 (8x8 into the FC layers: 4x their input), 1 the last two
+    # 4x4); 2 leaves the last one at stride 1 (8x8 into the FC layers: 4x their input), 1 the last two.
+    # Issue-9 runs CS2 (cpu_small, 3,000 steps, two seeds, fresh sets 4242 / 777): CPR AR -0.013 on average,
+    # rotation +4.1 deg (worse on three of four): not a winner, 3 stays
     cpr_strides: int = 3
     decoder_coords: bool = False  # CoordConv: crop pixel coordinates appended to every decoder fuse input
     channels_last: bool = True
