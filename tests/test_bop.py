@@ -380,3 +380,56 @@ def test_models_info_misspelt_symmetry_keys_are_refused(tmp_path):
         (tmp_path / "models_info.json").write_text(json.dumps({"1": info}))
         with pytest.raises(BopFormatError, match=r"models_info.json: object 1: .*" + message):
             bop.load_models_info(tmp_path / "models_info.json")
+
+
+_R9, _K9 = [1, 0, 0, 0, 1, 0, 0, 0, 1], [1000, 0, 320, 0, 1000, 240, 0, 0, 1]
+
+
+@pytest.mark.parametrize("name, content, message", [
+    # an obj_id of 27.9 was read as 27, None or "abc" raised a bare TypeError / ValueError
+    ("scene_gt.json", {"0": [{"obj_id": 27.9, "cam_R_m2c": _R9, "cam_t_m2c": [0, 0, 700]}]},
+     r"image 0, instance 0: 'obj_id' must be an integer, got 27.9"),
+    ("scene_gt.json", {"0": [{"obj_id": None, "cam_R_m2c": _R9, "cam_t_m2c": [0, 0, 700]}]},
+     r"image 0, instance 0: 'obj_id' must be an integer, got None"),
+    # a depth_scale of -0.1, 0 or NaN was kept (negative or NaN depths in VSD); None raised TypeError
+    ("scene_camera.json", {"0": {"cam_K": _K9, "depth_scale": -0.1}}, r"image 0: 'depth_scale' must be > 0"),
+    ("scene_camera.json", {"0": {"cam_K": _K9, "depth_scale": None}}, r"image 0: 'depth_scale' must be a finite number"),
+    # visib_fract None, out of [0, 1], bad boxes and counts were kept, to fail later without the file
+    ("scene_gt_info.json", {"0": [{"visib_fract": None}]}, r"image 0, instance 0: 'visib_fract' must be a finite number"),
+    ("scene_gt_info.json", {"0": [{"visib_fract": 2.0}]}, r"image 0, instance 0: 'visib_fract' must be in \[0, 1\]"),
+    ("scene_gt_info.json", {"0": [{"visib_fract": 0.5, "bbox_visib": [1, 2]}]},
+     r"image 0, instance 0: bbox_visib \[x, y, w, h\] must be 4 finite numbers, got 2"),
+    ("scene_gt_info.json", {"0": [{"visib_fract": 0.5, "px_count_all": "x"}]},
+     r"image 0, instance 0: 'px_count_all' must be an integer"),
+])
+def test_scene_file_fields_of_the_wrong_type_are_named(tmp_path, name, content, message):
+    loader = {"scene_gt.json": bop.load_scene_gt, "scene_camera.json": bop.load_scene_camera,
+              "scene_gt_info.json": bop.load_scene_gt_info}[name]
+    (tmp_path / name).write_text(json.dumps(content))
+    with pytest.raises(BopFormatError, match=rf"{name}: {message}"):
+        loader(tmp_path / name)
+
+
+def test_repeated_json_keys_and_targets_are_refused(tmp_path):
+    """json keeps the last of two equal keys, so a scene_gt.json image given twice lost its first
+    entry without a word; a target given twice counted its instances twice in every recall."""
+    p = tmp_path / "scene_gt.json"
+    gt = json.dumps([{"obj_id": 1, "cam_R_m2c": _R9, "cam_t_m2c": [0, 0, 700]}])
+    p.write_text(f'{{"0": {gt}, "1": {gt}, "0": []}}')
+    with pytest.raises(BopFormatError, match=r"scene_gt.json: key '0' given twice"):
+        bop.load_scene_gt(p)
+    p = tmp_path / "test_targets_bop19.json"
+    target = {"scene_id": 1, "im_id": 0, "obj_id": 4, "inst_count": 1}
+    p.write_text(json.dumps([target, {**target, "obj_id": 6}, target]))
+    with pytest.raises(BopFormatError, match=r"test_targets_bop19.json: target 2: scene 1, image 0, object 4 "
+                                             r"is already target 0"):
+        bop.load_test_targets(p)
+
+
+@pytest.mark.parametrize("key, value", [("symmetries_discrete", None), ("symmetries_continuous", 5),
+                                        ("symmetries_continuous", {"axis": [0, 0, 1], "offset": [0, 0, 0]})])
+def test_models_info_symmetries_that_are_not_lists_are_named(tmp_path, key, value):
+    """null or a number raised a bare TypeError; one symmetry without its list was read as its keys."""
+    (tmp_path / "models_info.json").write_text(json.dumps({"1": {"diameter": 100.0, key: value}}))
+    with pytest.raises(BopFormatError, match=rf"models_info.json: object 1: '{key}' must be a list of symmetries"):
+        bop.load_models_info(tmp_path / "models_info.json")

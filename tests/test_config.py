@@ -62,6 +62,9 @@ def test_values_are_coerced_from_the_annotations():
                      ("model.dilated=maybe", "model.dilated: expected true/false"),
                      ("data.obj_ids=[a]", "data.obj_ids: expected a list of integers"),
                      ("data.dzi_scale=abc", "data.dzi_scale: expected a number"),
+                     ("optim.lr=true", "optim.lr: expected a number, got True"),  # was lr 1.0
+                     ("data.obj_ids=[1.5]", "data.obj_ids: expected a list of integers"),  # was [1]
+                     ("data.obj_ids=[true]", "data.obj_ids: expected a list of integers"),  # was [1]
                      ("model.bits=", r"model.bits: null is not allowed \(expected int\)"),
                      ("train.precision=", r"train.precision: null is not allowed \(expected one of fp32, bf16, fp16\)")):
         with pytest.raises(ValueError, match=msg):
@@ -184,6 +187,21 @@ def test_a_key_given_twice_in_a_config_file_is_an_error(tmp_path):
     ("loss.hidden_part_px=-2", "loss.hidden_part_px must be a finite number >= 0"),
     ("model.cpr_strides=0", r"model.cpr_strides must be 1, 2 or 3 .*got 0"),
     ("model.cpr_strides=4", r"model.cpr_strides must be 1, 2 or 3 .*got 4"),
+    # each of these was accepted: a negative or NaN loss weight trained on, a probability of 5 acted as 1,
+    # a visibility floor of 2 left no sample, a zero width built an empty layer
+    ("loss.rot_weight=-1", "loss.rot_weight must be a finite number >= 0"),
+    ("loss.mask_weight=nan", "loss.mask_weight must be a finite number >= 0"),
+    ("loss.code_weight=inf", "loss.code_weight must be a finite number >= 0"),
+    ("data.visib_fract_min=2", r"data.visib_fract_min must be a probability in \[0, 1\]"),
+    ("data.aug_brightness_p=5", r"data.aug_brightness_p must be a probability in \[0, 1\]"),
+    ("data.occlusion_aug=-0.1", r"data.occlusion_aug must be a probability in \[0, 1\]"),
+    ("loss.sym_disc_step=0", "loss.sym_disc_step must be a finite number > 0"),
+    ("model.decoder_channels=0", "model.decoder_channels must be a finite number > 0"),
+    ("model.input_size=0", "model.input_size must be a finite number > 0"),
+    ("train.val_crops=-5", "train.val_crops must be a finite number >= 0"),
+    ("data.pre_render=-3", "data.pre_render must be a finite number >= 0"),
+    ("data.aug_noise_std=-1", "data.aug_noise_std must be a finite number >= 0"),
+    ("data.aug_blur_sigma_max=0.1", r"data.aug_blur_sigma_max must be >= data.aug_blur_sigma_min"),
 ])
 def test_numeric_options_out_of_range_are_refused_by_key(override, message):
     with pytest.raises(ValueError, match="overrides: " + message):

@@ -505,3 +505,24 @@ def test_inconsistent_time_per_image_is_an_error(bop_fixture_dir, tmp_path):
     csv.write_text("\n".join(lines) + "\n")
     with pytest.raises(bop.BopFormatError, match="time differs"):
         ev.evaluate(csv, bop_fixture_dir / "tless", progress=False)
+
+
+def test_a_camera_without_depth_scale_is_named_when_vsd_reads_the_depth(bop_fixture_dir, tmp_path):
+    """A scene_camera.json entry without depth_scale was read at 1.0 (T-LESS's is 0.1: VSD's depths 10x off)."""
+    src = bop_fixture_dir / "tless"
+    split = bop.BopDataset(src).find_split("test")
+    ds = tmp_path / "tless"
+    ds.mkdir()
+    for name in ("models_eval", "test_targets_bop19.json"):
+        (ds / name).symlink_to(src / name)
+    for scene_src in (src / split).iterdir():
+        scene = ds / split / scene_src.name
+        scene.mkdir(parents=True)
+        for entry in scene_src.iterdir():
+            if entry.name != "scene_camera.json":
+                (scene / entry.name).symlink_to(entry)
+        cams = json.loads((scene_src / "scene_camera.json").read_text())
+        (scene / "scene_camera.json").write_text(json.dumps(
+            {k: {f: v for f, v in cam.items() if f != "depth_scale"} for k, cam in cams.items()}))
+    with pytest.raises(bop.BopFormatError, match=r"scene_camera.json: image \d+: no 'depth_scale' .*needs to read"):
+        ev.evaluate(_results(bop_fixture_dir, "exact"), ds, progress=False)

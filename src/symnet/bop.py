@@ -93,15 +93,32 @@ def atomic_write_bytes(path: str | os.PathLike, data: bytes) -> None:
         f.write(data)
 
 
+class _DuplicateKeyError(Exception):
+    pass
+
+
+def _unique_keys(pairs: list[tuple[str, Any]]) -> dict[str, Any]:
+    """json's object_pairs_hook: the object as a dict, refusing a repeated key (json keeps the last)."""
+    out: dict[str, Any] = {}
+    for key, value in pairs:
+        if key in out:
+            raise _DuplicateKeyError(key)
+        out[key] = value
+    return out
+
+
 def _load_json(path: Path) -> Any:
     path = Path(path)
     if not path.is_file():
         raise BopFormatError(f"{path}: file not found")
     try:
         with open(path) as f:
-            return json.load(f)
+            return json.load(f, object_pairs_hook=_unique_keys)
     except json.JSONDecodeError as e:
         raise BopFormatError(f"{path}: not valid JSON (line {e.lineno}, column {e.colno}: {e.msg})") from None
+    except _DuplicateKeyError as e:
+        raise BopFormatError(f"{path}: key {e.args[0]!r} given twice in one JSON object "
+                             "(expected each key once; a JSON reader keeps only the last)") from None
 
 
 def _float_str(x: float) -> str:
@@ -189,6 +206,10 @@ def load_models_info(path: str | os.PathLike) -> dict[int, dict]:
         if typo:  # an annotation under a misspelt key would make the object asymmetric without a word
             raise BopFormatError(f"{path}: {where}: unknown key {typo[0]!r} (symmetry annotations are "
                                  f"'symmetries_discrete' and 'symmetries_continuous')")
+        for key in ("symmetries_discrete", "symmetries_continuous"):
+            if not isinstance(info.get(key, []), list):  # null, a number or one symmetry without its list
+                raise BopFormatError(f"{path}: {where}: {key!r} must be a list of symmetries, "
+                                     f"got {type(info[key]).__name__} {info[key]!r}")
         for i, sym in enumerate(info.get("symmetries_discrete", [])):
             m = _array(path, f"{where}: symmetries_discrete[{i}]", sym, 16, "matrix").reshape(4, 4)
             _check_rigid(path, f"{where}: symmetries_discrete[{i}]", m[:3, :3])
@@ -473,7 +494,8 @@ def load_object_models(models_dir: str | os.PathLike, obj_ids: Sequence[int] | N
 
 
 def load_scene_camera(path: str | os.PathLike) -> dict[int, dict]:
-    """``{im_id: {'cam_K': (3,3) float64, 'depth_scale': float, ['cam_R_w2c' (3,3), 'cam_t_w2c' (3,)]}}``."""
+    """``{im_id: {'cam_K': (3,3) float64, 'depth_scale': float (mm per depth PNG unit; None when the entry
+    has none), ['cam_R_w2c' (3,3), 'cam_t_w2c' (3,)]}}``."""
     path = Path(path)
     raw = _load_json(path)
     if not isinstance(raw, dict):
@@ -483,7 +505,12 @@ def load_scene_camera(path: str | os.PathLike) -> dict[int, dict]:
         im_id = _int_key(path, key)
         where = f"image {key}"
         entry = {"cam_K": check_camera_K(path, where, _array(path, where, _get(path, where, cam, "cam_K"), 9, "cam_K"))}
-        entry["depth_scale"] = float(cam.get("depth_scale", 1.0))
+        # absent: None, not 1.0 (T-LESS's is 0.1: a guessed scale would put VSD's depths 10x off); the
+        # evaluation, which reads the depth, names the file when it needs one
+        entry["depth_scale"] = number_field(path, where, cam, "depth_scale", 1.0) if "depth_scale" in cam else None
+        if entry["depth_scale"] is not None and entry["depth_scale"] <= 0:
+            raise BopFormatError(f"{path}: {where}: 'depth_scale' must be > 0 (mm per depth PNG unit), "
+                                 f"got {entry['depth_scale']!r}")
         if "cam_R_w2c" in cam:
             entry["cam_R_w2c"] = _array(path, where, cam["cam_R_w2c"], 9, "cam_R_w2c").reshape(3, 3)
         if "cam_t_w2c" in cam:
@@ -495,8 +522,9 @@ def load_scene_camera(path: str | os.PathLike) -> dict[int, dict]:
 def save_scene_camera(path: str | os.PathLike, scene_camera: dict[int, dict]) -> None:
     out = {}
     for im_id, cam in sorted(scene_camera.items()):
-        e = {"cam_K": [float(x) for x in np.asarray(cam["cam_K"]).reshape(-1)],
-             "depth_scale": float(cam.get("depth_scale", 1.0))}
+        e = {"cam_K": [float(x) for x in np.asarray(cam["cam_K"]).reshape(-1)]}
+        if cam.get("depth_scale") is not None:  # an image without one is written without one
+            e["depth_scale"] = float(cam["depth_scale"])
         for k, n in (("cam_R_w2c", 9), ("cam_t_w2c", 3)):
             if k in cam:
                 e[k] = [float(x) for x in np.asarray(cam[k]).reshape(n)]
@@ -527,7 +555,7 @@ def load_scene_gt(path: str | os.PathLike) -> dict[int, list[dict]]:
         for i, gt in enumerate(gts):
             where = f"image {im_id}, instance {i}"
             lst.append({
-                "obj_id": int(_get(path, where, gt, "obj_id")),
+                "obj_id": int_field(path, where, gt, "obj_id"),
                 "cam_R_m2c": _array(path, where, _get(path, where, gt, "cam_R_m2c"), 9, "cam_R_m2c").reshape(3, 3),
                 "cam_t_m2c": _array(path, where, _get(path, where, gt, "cam_t_m2c"), 3, "cam_t_m2c"),
             })
@@ -550,13 +578,28 @@ def save_scene_gt(path: str | os.PathLike, scene_gt: dict[int, list[dict]]) -> N
 GT_INFO_KEYS = ("bbox_obj", "bbox_visib", "px_count_all", "px_count_valid", "px_count_visib", "visib_fract")
 
 
+def _check_gt_info(path: Path, where: str, inf: Any) -> None:
+    """One scene_gt_info.json entry: visib_fract a number in [0, 1], the boxes (when there) 4 numbers,
+    the px_count_* (when there) integers; else BopFormatError naming the file, entry and key."""
+    _get(path, where, inf, "visib_fract")
+    vf = number_field(path, where, inf, "visib_fract", 0.0)
+    if not 0.0 <= vf <= 1.0:
+        raise BopFormatError(f"{path}: {where}: 'visib_fract' must be in [0, 1], got {vf!r}")
+    for key in ("bbox_obj", "bbox_visib"):
+        if key in inf:
+            _array(path, where, inf[key], 4, f"{key} [x, y, w, h]")
+    for key in ("px_count_all", "px_count_valid", "px_count_visib"):
+        if key in inf:
+            int_field(path, where, inf, key)
+
+
 def load_scene_gt_info(path: str | os.PathLike) -> dict[int, list[dict]]:
     """``{im_id: [{bbox_obj [x,y,w,h], bbox_visib, px_count_all, px_count_valid, px_count_visib, visib_fract}]}``."""
     path = Path(path)
     out = {}
     for im_id, infos in _load_per_image_lists(path, "GT info entries").items():
         for i, inf in enumerate(infos):
-            _get(path, f"image {im_id}, instance {i}", inf, "visib_fract")
+            _check_gt_info(path, f"image {im_id}, instance {i}", inf)
         out[im_id] = [dict(inf) for inf in infos]
     return out
 
@@ -572,6 +615,7 @@ def load_test_targets(path: str | os.PathLike) -> list[dict]:
     if not isinstance(raw, list):
         raise BopFormatError(f"{path}: expected a JSON list of targets")
     out = []
+    seen: dict[tuple[int, int, int], int] = {}
     for i, t in enumerate(raw):
         where = f"target {i}"
         vals = {k: _get(path, where, t, k) for k in ("scene_id", "im_id", "obj_id", "inst_count")}
@@ -579,6 +623,11 @@ def load_test_targets(path: str | os.PathLike) -> list[dict]:
         if bad or vals["inst_count"] < 1:
             raise BopFormatError(f"{path}: {where}: scene_id, im_id, obj_id must be integers and inst_count an "
                                  f"integer >= 1, got {vals}")
+        key = (vals["scene_id"], vals["im_id"], vals["obj_id"])
+        if key in seen:  # counted twice, its instances would weigh double in every recall
+            raise BopFormatError(f"{path}: {where}: scene {key[0]}, image {key[1]}, object {key[2]} is already "
+                                 f"target {seen[key]}; expected one entry per (scene_id, im_id, obj_id)")
+        seen[key] = i
         out.append(vals)
     return out
 
@@ -945,7 +994,7 @@ class GtInstance:
     """One GT instance of a split: ``scene_gt.json`` + ``scene_gt_info.json`` + its camera.
 
     R (3, 3) float64 and t_mm (3,) float64: model-to-camera pose; K (3, 3) float64 and
-    depth_scale of the image; bbox_obj, bbox_visib (4,) float64 [x, y, w, h] px
+    depth_scale of the image (mm per depth PNG unit, None when scene_camera.json has none); bbox_obj, bbox_visib (4,) float64 [x, y, w, h] px
     (:data:`NO_BOX` when the entry lacks them); visib_fract and the px_count_* are None when the
     scene has no ``scene_gt_info.json`` (only with ``require_info=False``). mask_path,
     mask_visib_path: where the dataset's masks of the instance are (they may not exist).
@@ -958,7 +1007,7 @@ class GtInstance:
     R: np.ndarray
     t_mm: np.ndarray
     K: np.ndarray
-    depth_scale: float
+    depth_scale: float | None
     bbox_obj: np.ndarray
     bbox_visib: np.ndarray
     visib_fract: float | None
@@ -976,13 +1025,13 @@ class GtInstance:
 
 @dataclass(eq=False)
 class GtImage:
-    """One image of a split with GT: its camera (K (3, 3) float64, depth_scale) and its GT
+    """One image of a split with GT: its camera (K (3, 3) float64, depth_scale or None) and its GT
     instances in ``scene_gt.json`` order (``instances[i].gt_id == i``)."""
 
     scene_id: int
     im_id: int
     K: np.ndarray
-    depth_scale: float
+    depth_scale: float | None
     instances: list[GtInstance]
 
 
