@@ -451,8 +451,9 @@ def test_unknown_objects_and_images_are_reported(bop_fixture_dir, tmp_path):
     assert scores["bop19_average_recall"] == pytest.approx(1.0)
 
 
-def _dataset_without_depth(fixture: Path, root: Path) -> Path:
-    """A view of the fixture dataset with links to everything except the depth images."""
+def _fixture_view(fixture: Path, root: Path, leave_out: tuple[str, ...]) -> Path:
+    """A view of the fixture dataset under ``root``: links to every scene entry but those named in
+    ``leave_out``, which the caller may write itself."""
     src = fixture / "tless"
     split = bop.BopDataset(src).find_split("test")
     ds = root / "tless"
@@ -462,9 +463,15 @@ def _dataset_without_depth(fixture: Path, root: Path) -> Path:
     for scene_src in (src / split).iterdir():
         scene = ds / split / scene_src.name
         scene.mkdir(parents=True)
-        for name in ("scene_camera.json", "scene_gt.json", "scene_gt_info.json", "rgb"):
-            (scene / name).symlink_to(scene_src / name)
+        for entry in scene_src.iterdir():
+            if entry.name not in leave_out:
+                (scene / entry.name).symlink_to(entry)
     return ds
+
+
+def _dataset_without_depth(fixture: Path, root: Path) -> Path:
+    """The fixture dataset without its depth images (and masks)."""
+    return _fixture_view(fixture, root, ("depth", "mask", "mask_visib"))
 
 
 def test_split_without_depth_reports_mssd_mspd(bop_fixture_dir, tmp_path):
@@ -509,20 +516,10 @@ def test_inconsistent_time_per_image_is_an_error(bop_fixture_dir, tmp_path):
 
 def test_a_camera_without_depth_scale_is_named_when_vsd_reads_the_depth(bop_fixture_dir, tmp_path):
     """A scene_camera.json entry without depth_scale was read at 1.0 (T-LESS's is 0.1: VSD's depths 10x off)."""
-    src = bop_fixture_dir / "tless"
-    split = bop.BopDataset(src).find_split("test")
-    ds = tmp_path / "tless"
-    ds.mkdir()
-    for name in ("models_eval", "test_targets_bop19.json"):
-        (ds / name).symlink_to(src / name)
-    for scene_src in (src / split).iterdir():
-        scene = ds / split / scene_src.name
-        scene.mkdir(parents=True)
-        for entry in scene_src.iterdir():
-            if entry.name != "scene_camera.json":
-                (scene / entry.name).symlink_to(entry)
+    ds = _fixture_view(bop_fixture_dir, tmp_path, ("scene_camera.json",))
+    for scene_src in (bop_fixture_dir / "tless" / bop.BopDataset(ds).find_split("test")).iterdir():
         cams = json.loads((scene_src / "scene_camera.json").read_text())
-        (scene / "scene_camera.json").write_text(json.dumps(
+        (ds / scene_src.parent.name / scene_src.name / "scene_camera.json").write_text(json.dumps(
             {k: {f: v for f, v in cam.items() if f != "depth_scale"} for k, cam in cams.items()}))
     with pytest.raises(bop.BopFormatError, match=r"scene_camera.json: image \d+: no 'depth_scale' .*needs to read"):
         ev.evaluate(_results(bop_fixture_dir, "exact"), ds, progress=False)
