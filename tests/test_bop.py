@@ -391,6 +391,11 @@ _R9, _K9 = [1, 0, 0, 0, 1, 0, 0, 0, 1], [1000, 0, 320, 0, 1000, 240, 0, 0, 1]
      r"image 0, instance 0: 'obj_id' must be an integer, got 27.9"),
     ("scene_gt.json", {"0": [{"obj_id": None, "cam_R_m2c": _R9, "cam_t_m2c": [0, 0, 700]}]},
      r"image 0, instance 0: 'obj_id' must be an integer, got None"),
+    # numbers written as strings or booleans were converted ("1" -> 1.0, true -> 1.0)
+    ("scene_gt.json", {"0": [{"obj_id": 1, "cam_R_m2c": [str(v) for v in _R9], "cam_t_m2c": [0, 0, 700]}]},
+     r"image 0, instance 0: cam_R_m2c must be a list of 9 numbers"),
+    ("scene_camera.json", {"0": {"cam_K": [True, *_K9[1:]], "depth_scale": 0.1}},
+     r"image 0: cam_K must be a list of 9 numbers"),
     # a depth_scale of -0.1, 0 or NaN was kept (negative or NaN depths in VSD); None raised TypeError
     ("scene_camera.json", {"0": {"cam_K": _K9, "depth_scale": -0.1}}, r"image 0: 'depth_scale' must be > 0"),
     ("scene_camera.json", {"0": {"cam_K": _K9, "depth_scale": None}}, r"image 0: 'depth_scale' must be a finite number"),

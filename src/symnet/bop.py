@@ -159,9 +159,17 @@ def _get(path: Path, where: str, d: dict, key: str) -> Any:
     return d[key]
 
 
+def _is_number(x: Any) -> bool:
+    return isinstance(x, (int, float, np.number)) and not isinstance(x, (bool, np.bool_))
+
+
 def _array(path: Path, where: str, value: Any, size: int, name: str) -> np.ndarray:
+    """``value`` (a JSON list, possibly nested) as a flat float64 array of ``size`` finite numbers;
+    else BopFormatError. Strings and booleans are refused, not converted ("1" and true are not numbers)."""
     try:
         a = np.asarray(value, dtype=np.float64).reshape(-1)
+        if not all(_is_number(x) for x in np.asarray(value, dtype=object).reshape(-1)):
+            raise TypeError
     except (TypeError, ValueError):
         raise BopFormatError(f"{path}: {where}: {name} must be a list of {size} numbers") from None
     if a.size != size or not np.all(np.isfinite(a)):
