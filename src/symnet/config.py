@@ -157,7 +157,9 @@ class LossConfig(_Section):
     code_weight: float = 1.0
     code_loss: Literal["l1", "bce", "ce"] = "l1"  # l1: the paper; ce: cross-entropy over the cells (model.code_cells)
     code_mask: Literal["amodal", "visible", "predicted"] = "amodal"
-    bit_weighting: bool = False  # ZebraPose hierarchical per-bit weighting
+    # ZebraPose hierarchical per-bit weighting. Issue-9 runs HW2 (cpu_small, 3,000 steps, two seeds, fresh sets
+    # 4242 / 777): bit 3 -0.002 and bits 1-2 +0.001 / +0.005 on average, CPR AR +0.003: within the noise, off
+    bit_weighting: bool = False
     bit_weight_sigma: float = 3.0  # sigma of the weights exp(sigma * min(H, 0.5 - H)); ZebraPose's code uses 3
     rot_weight: float = 1.0
     trans_weight: float = 1.0
