@@ -152,7 +152,10 @@ class LossConfig(_Section):
     # +0.07, ADD(-S) -0.05 / -0.08 (BENCHMARKS.md)
     mask_loss: Literal["l1", "bce"] = "l1"
     # the weight of the hidden pixels (GT amodal, not GT visible) in the amodal mask's term, the others 1
-    # (not in the paper): CPR's depth on occluded crops follows the hidden extent the amodal mask gives it
+    # (not in the paper): CPR's depth on occluded crops follows the hidden extent the amodal mask gives it.
+    # Issue-9 runs AMW3 and AMW3+TVIS (3, cpu_small, 3,000 steps, two seeds, fresh sets 4242 / 777): amodal IoU
+    # +0.006 to +0.014, the most occluded crops' depth better, all crops' median depth worse, CPR AR -0.003 to
+    # +0.008 on average: not a winner, 1 stays
     hidden_amodal_weight: float = 1.0
     code_weight: float = 1.0
     code_loss: Literal["l1", "bce", "ce"] = "l1"  # l1: the paper; ce: cross-entropy over the cells (model.code_cells)
