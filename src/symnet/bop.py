@@ -24,6 +24,7 @@ from __future__ import annotations
 import contextlib
 import io
 import json
+import math
 import os
 import tempfile
 import warnings
@@ -163,9 +164,18 @@ def _is_number(x: Any) -> bool:
     return isinstance(x, (int, float, np.number)) and not isinstance(x, (bool, np.bool_))
 
 
+def _flat_numbers(value: Any, size: int) -> bool:
+    """Whether ``value`` is a flat JSON list of ``size`` finite numbers (no booleans): the common case,
+    checked in pure Python because the readers do it for every instance of a scene."""
+    return (type(value) is list and len(value) == size and all(type(x) in (int, float) for x in value)
+            and all(math.isfinite(x) for x in value))
+
+
 def _array(path: Path, where: str, value: Any, size: int, name: str) -> np.ndarray:
     """``value`` (a JSON list, possibly nested) as a flat float64 array of ``size`` finite numbers;
     else BopFormatError. Strings and booleans are refused, not converted ("1" and true are not numbers)."""
+    if _flat_numbers(value, size):
+        return np.array(value, dtype=np.float64)
     try:
         a = np.asarray(value, dtype=np.float64).reshape(-1)
         if not all(_is_number(x) for x in np.asarray(value, dtype=object).reshape(-1)):
@@ -594,7 +604,7 @@ def _check_gt_info(path: Path, where: str, inf: Any) -> None:
     if not 0.0 <= vf <= 1.0:
         raise BopFormatError(f"{path}: {where}: 'visib_fract' must be in [0, 1], got {vf!r}")
     for key in ("bbox_obj", "bbox_visib"):
-        if key in inf:
+        if key in inf and not _flat_numbers(inf[key], 4):
             _array(path, where, inf[key], 4, f"{key} [x, y, w, h]")
     for key in ("px_count_all", "px_count_valid", "px_count_visib"):
         if key in inf:
@@ -859,7 +869,7 @@ def int_field(path: Path, where: str, d: dict, key: str) -> int:
 def number_field(path: Path, where: str, d: dict, key: str, default: float) -> float:
     """``d.get(key, default)`` as a finite float; else BopFormatError naming the file, entry and key."""
     v = d.get(key, default)
-    if isinstance(v, bool) or not isinstance(v, (int, float)) or not np.isfinite(v):
+    if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v):
         raise BopFormatError(f"{path}: {where}: {key!r} must be a finite number, got {v!r}")
     return float(v)
 
