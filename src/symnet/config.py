@@ -172,7 +172,9 @@ class LossConfig(_Section):
     depth_loss: Literal["site", "relative"] = "site"
     # the depth term's weight beside the two centre terms inside the translation loss (GDR-Net weighs
     # its centre and z losses apart); with depth_loss relative, ~1.6 gives the built-in scenes' depth
-    # term the mean weight SITE's unit gives it (t_z s / f / 64 mm averages 1.64 over the demo's crops)
+    # term the mean weight SITE's unit gives it (t_z s / f / 64 mm averages 1.64 over the demo's crops).
+    # Issue-9 runs DW2 (2 with site, cpu_small, 3,000 steps, two seeds, fresh sets 4242 / 777): depth better on
+    # all four (-0.016 d), ADD(-S) +0.016, but rotation +3.3 deg and CPR AR -0.002: a trade, not confirmed, 1 stays
     depth_weight: float = 1.0
     pm_weight: float = 1.0  # symmetry-aware point matching (ADD-S style)
     pm_points: int = 512
