@@ -398,6 +398,22 @@ def check_section(section: Any, source: str = "config") -> None:
             check_choice(f"{sec}.{name}", getattr(section, name), source)
 
 
+# the numeric fields validate_config checks by range (section.field)
+_PROBABILITY_KEYS = ("data.plain_background_p", "data.visib_fract_min", "data.occlusion_aug", "data.aug_brightness_p",
+                     "data.aug_contrast_p", "data.aug_saturation_p", "data.aug_gain_p", "data.aug_blur_p",
+                     "data.aug_noise_p", "loss.cpr_gt_maps", "loss.cpr_gt_maps_end")
+_POSITIVE_KEYS = ("train.batch_size", "train.max_steps", "optim.lr", "data.dzi_pad", "loss.pm_points",
+                  "data.code_supersample", "data.mask_supersample", "optim.cpr_lr_scale", "loss.sym_disc_step",
+                  "model.backbone_width", "model.decoder_channels", "model.cpr_channels", "model.cpr_fc",
+                  "model.input_size")
+_NON_NEGATIVE_KEYS = ("data.dzi_scale", "data.dzi_shift", "data.num_workers", "optim.weight_decay",
+                      "optim.warmup_steps", "optim.grad_clip", "train.log_every", "train.ckpt_every", "train.val_every",
+                      "train.val_crops", "data.pre_render", "data.image_cache_mb", "data.aug_brightness",
+                      "data.aug_contrast", "data.aug_saturation", "data.aug_gain", "data.aug_blur_sigma_min",
+                      "data.aug_noise_std", "loss.bit_weight_sigma", "loss.cpr_gt_maps_blur", "loss.hidden_part_px",
+                      *(f"loss.{name}" for name in _hints(LossConfig) if name.endswith("_weight")))
+
+
 def validate_config(cfg: Config, source: str = "config") -> None:
     for sec in _SECTIONS:
         check_section(getattr(cfg, sec), source)
@@ -410,30 +426,13 @@ def validate_config(cfg: Config, source: str = "config") -> None:
     if not 1 <= m.cpr_strides <= 3:
         raise ValueError(f"{source}: model.cpr_strides must be 1, 2 or 3 (CPR's stride-2 convolutions of three), "
                          f"got {m.cpr_strides}")
-    for key in ("data.plain_background_p", "data.visib_fract_min", "data.occlusion_aug", "data.aug_brightness_p",
-                "data.aug_contrast_p", "data.aug_saturation_p", "data.aug_gain_p", "data.aug_blur_p",
-                "data.aug_noise_p"):
-        sec, name = key.split(".")
-        check_probability(key, getattr(getattr(cfg, sec), name), source)
-    check_probability("loss.cpr_gt_maps", cfg.loss.cpr_gt_maps, source)
-    check_probability("loss.cpr_gt_maps_end", cfg.loss.cpr_gt_maps_end, source)
-    check_non_negative("loss.cpr_gt_maps_blur", cfg.loss.cpr_gt_maps_blur, source)
-    check_non_negative("loss.hidden_part_px", cfg.loss.hidden_part_px, source)
-    for key in ("train.batch_size", "train.max_steps", "optim.lr", "data.dzi_pad", "loss.pm_points",
-                "data.code_supersample", "data.mask_supersample", "optim.cpr_lr_scale", "loss.sym_disc_step",
-                "model.backbone_width", "model.decoder_channels", "model.cpr_channels", "model.cpr_fc",
-                "model.input_size"):
-        sec, name = key.split(".")
-        check_positive(key, getattr(getattr(cfg, sec), name), source)
+    for check, keys in ((check_probability, _PROBABILITY_KEYS), (check_positive, _POSITIVE_KEYS),
+                        (check_non_negative, _NON_NEGATIVE_KEYS)):
+        for key in keys:
+            sec, name = key.split(".")
+            check(key, getattr(getattr(cfg, sec), name), source)
     if cfg.train.max_minutes is not None:  # 0: stop after the first step (a smoke run)
         check_non_negative("train.max_minutes", cfg.train.max_minutes, source)
-    for key in ("data.dzi_scale", "data.dzi_shift", "data.num_workers", "optim.weight_decay", "optim.warmup_steps",
-                "optim.grad_clip", "train.log_every", "train.ckpt_every", "train.val_every", "train.val_crops",
-                "data.pre_render", "data.image_cache_mb", "data.aug_brightness", "data.aug_contrast",
-                "data.aug_saturation", "data.aug_gain", "data.aug_blur_sigma_min", "data.aug_noise_std",
-                "loss.bit_weight_sigma", *(f"loss.{name}" for name in _hints(LossConfig) if name.endswith("_weight"))):
-        sec, name = key.split(".")
-        check_non_negative(key, getattr(getattr(cfg, sec), name), source)
     if cfg.data.aug_blur_sigma_max < cfg.data.aug_blur_sigma_min:
         raise ValueError(f"{source}: data.aug_blur_sigma_max must be >= data.aug_blur_sigma_min (the blur's sigma "
                          f"range in px), got {cfg.data.aug_blur_sigma_max} < {cfg.data.aug_blur_sigma_min}")
