@@ -951,14 +951,24 @@ class BopDataset:
     def models_dir(self, name: str | None = None, preference: Sequence[str] = MODEL_DIR_NAMES) -> Path:
         return find_models_dir(self.root, name, preference)
 
+    # One home for the three scene files' paths: callers name them in their error messages.
+    def scene_camera_path(self, split: str, scene_id: int) -> Path:
+        return self.scene_dir(split, scene_id) / "scene_camera.json"
+
+    def scene_gt_path(self, split: str, scene_id: int) -> Path:
+        return self.scene_dir(split, scene_id) / "scene_gt.json"
+
+    def scene_gt_info_path(self, split: str, scene_id: int) -> Path:
+        return self.scene_dir(split, scene_id) / "scene_gt_info.json"
+
     def scene_camera(self, split: str, scene_id: int) -> dict[int, dict]:
-        return load_scene_camera(self.scene_dir(split, scene_id) / "scene_camera.json")
+        return load_scene_camera(self.scene_camera_path(split, scene_id))
 
     def scene_gt(self, split: str, scene_id: int) -> dict[int, list[dict]]:
-        return load_scene_gt(self.scene_dir(split, scene_id) / "scene_gt.json")
+        return load_scene_gt(self.scene_gt_path(split, scene_id))
 
     def scene_gt_info(self, split: str, scene_id: int) -> dict[int, list[dict]]:
-        return load_scene_gt_info(self.scene_dir(split, scene_id) / "scene_gt_info.json")
+        return load_scene_gt_info(self.scene_gt_info_path(split, scene_id))
 
     def rgb_path(self, split: str, scene_id: int, im_id: int) -> Path:
         d = self.scene_dir(split, scene_id)
@@ -1062,9 +1072,8 @@ def _count(info: dict, key: str) -> int | None:
 
 
 def _scene_images(ds: BopDataset, split: str, scene_id: int, require_info: bool) -> Iterator[GtImage]:
-    sdir = ds.scene_dir(split, scene_id)
     gts = ds.scene_gt(split, scene_id)
-    info_path = sdir / "scene_gt_info.json"
+    info_path = ds.scene_gt_info_path(split, scene_id)
     infos = ds.scene_gt_info(split, scene_id) if require_info or info_path.is_file() else None
     cams = ds.scene_camera(split, scene_id)
     for im_id in sorted(gts):
@@ -1074,7 +1083,7 @@ def _scene_images(ds: BopDataset, split: str, scene_id: int, require_info: bool)
             raise BopFormatError(f"{info_path}: image {im_id}: expected {len(gt)} entries like "
                                  f"scene_gt.json, got {0 if info is None else len(info)}")
         if im_id not in cams:
-            raise BopFormatError(f"{sdir / 'scene_camera.json'}: no camera for image {im_id}")
+            raise BopFormatError(f"{ds.scene_camera_path(split, scene_id)}: no camera for image {im_id}")
         cam = cams[im_id]
         out = []
         for gt_id, g in enumerate(gt):
@@ -1101,7 +1110,7 @@ def iter_gt_images(dataset: BopDataset | str | os.PathLike, split: str, *,
     :data:`NO_BOX`)."""
     ds = dataset if isinstance(dataset, BopDataset) else BopDataset(dataset)
     for scene_id in ds.scene_ids(split) if scene_ids is None else scene_ids:
-        if (ds.scene_dir(split, scene_id) / "scene_gt.json").is_file():
+        if ds.scene_gt_path(split, scene_id).is_file():
             yield from _scene_images(ds, split, scene_id, require_info)
 
 

@@ -775,7 +775,7 @@ def _test_depth(inputs: EvalInputs, key: tuple[int, int]) -> np.ndarray:
     """(H, W) float32 depth (mm) of a target image, checked against the image size."""
     path = inputs.dataset.depth_path(inputs.split, *key)
     if inputs.images[key].depth_scale is None:
-        cams = inputs.dataset.scene_dir(inputs.split, key[0]) / "scene_camera.json"
+        cams = inputs.dataset.scene_camera_path(inputs.split, key[0])
         raise bop.BopFormatError(f"{cams}: image {key[1]}: no 'depth_scale' (mm per depth PNG unit), which VSD "
                                  f"needs to read {path}")
     depth = bop.load_depth(path, inputs.images[key].depth_scale)

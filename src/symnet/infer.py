@@ -109,7 +109,7 @@ def _image_cameras(ds: bop.BopDataset, split: str, keys: list[tuple[int, int]],
     out = {}
     for scene_id, im_id in keys:
         if scene_id not in cams:
-            path = ds.scene_dir(split, scene_id) / "scene_camera.json"
+            path = ds.scene_camera_path(split, scene_id)
             if not path.is_file():
                 raise bop.BopFormatError(
                     f"{source}: detections for scene {scene_id}, which split {split!r} of {ds.root} "

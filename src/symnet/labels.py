@@ -464,7 +464,7 @@ def list_images(dataset_dir: str | os.PathLike, split: str) -> list[tuple[int, i
     ds = bop.BopDataset(dataset_dir)
     out = []
     for scene_id in ds.scene_ids(split):
-        p = ds.scene_dir(split, scene_id) / "scene_gt.json"
+        p = ds.scene_gt_path(split, scene_id)
         if p.is_file():
             out += [(scene_id, im_id) for im_id in sorted(bop.load_scene_gt(p))]
     return out
@@ -555,7 +555,7 @@ class _LabelJob:
 
         gts, cams = self.scene_files(scene_id)
         if im_id not in cams:
-            raise bop.BopFormatError(f"{self.ds.scene_dir(self.split, scene_id) / 'scene_camera.json'}: "
+            raise bop.BopFormatError(f"{self.ds.scene_camera_path(self.split, scene_id)}: "
                                      f"no camera for image {im_id}")
         K = cams[im_id]["cam_K"]
         width, height = bop.image_size(self.ds, self.split, scene_id, im_id)

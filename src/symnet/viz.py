@@ -341,7 +341,7 @@ def viz_overlay(results_csv: str | Path, dataset_dir: str | Path, split: str | N
         renderer.add_model(o, models[o].vertices, models[o].faces)
     plt = _plt()
     for scene_id, im_id in sorted(by_image)[:max_images]:
-        cam_path = ds.scene_dir(split, scene_id) / "scene_camera.json"
+        cam_path = ds.scene_camera_path(split, scene_id)
         if not cam_path.is_file():
             raise bop.BopFormatError(f"{results_csv}: scene {scene_id} is not in split {split!r} of {dataset_dir}")
         cams = bop.load_scene_camera(cam_path)
@@ -349,7 +349,7 @@ def viz_overlay(results_csv: str | Path, dataset_dir: str | Path, split: str | N
             raise bop.BopFormatError(f"{results_csv}: scene {scene_id} image {im_id} is not in split {split!r} of {dataset_dir}")
         K = cams[im_id]["cam_K"]
         image = bop.load_image(ds.rgb_path(split, scene_id, im_id))
-        gt_path = ds.scene_dir(split, scene_id) / "scene_gt.json"
+        gt_path = ds.scene_gt_path(split, scene_id)
         gts = bop.load_scene_gt(gt_path).get(im_id, []) if gt_path.is_file() else []
         gts = [g for g in gts if g["obj_id"] in models]
         for g in gts:
