@@ -202,6 +202,8 @@ def test_a_key_given_twice_in_a_config_file_is_an_error(tmp_path):
     ("data.pre_render=-3", "data.pre_render must be a finite number >= 0"),
     ("data.aug_noise_std=-1", "data.aug_noise_std must be a finite number >= 0"),
     ("data.aug_blur_sigma_max=0.1", r"data.aug_blur_sigma_max must be >= data.aug_blur_sigma_min"),
+    # was accepted, then failed inside numpy's SeedSequence without naming the key
+    ("train.seed=-1", "train.seed must be a finite number >= 0"),
 ])
 def test_numeric_options_out_of_range_are_refused_by_key(override, message):
     with pytest.raises(ValueError, match="overrides: " + message):

@@ -23,6 +23,25 @@ def _ids(text: str | None) -> list[int] | None:
         raise argparse.ArgumentTypeError(f"expected comma-separated object ids, got {text!r}") from None
 
 
+def _int_at_least(low: int, what: str):
+    """An argparse type: an integer >= ``low``. Checked here because the library takes some of
+    these values unchecked (a negative seed fails deep inside numpy's ``default_rng`` without
+    naming the option; ``train``'s ``max_steps`` replaces the validated config's)."""
+    def parse(text: str) -> int:
+        try:
+            value = int(text)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"expected {what} (an integer >= {low}), got {text!r}") from None
+        if value < low:
+            raise argparse.ArgumentTypeError(f"expected {what} (an integer >= {low}), got {text!r}")
+        return value
+    return parse
+
+
+_seed = _int_at_least(0, "a seed")
+_steps = _int_at_least(1, "a number of steps")
+
+
 def _shard(text: str) -> tuple[int, int]:
     try:
         i, n = (int(x) for x in text.split("/"))
@@ -137,7 +156,7 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--test-images", type=int, default=10)
     s.add_argument("--width", type=int, default=720)
     s.add_argument("--height", type=int, default=540)
-    s.add_argument("--seed", type=int, default=0)
+    s.add_argument("--seed", type=_seed, default=0)
     s.add_argument("--workers", type=int, default=1,
                    help="processes writing scenes of 25 images (the same bytes for any count)")
     s.set_defaults(func=cmd_synth)
@@ -152,7 +171,7 @@ def build_parser() -> argparse.ArgumentParser:
                    help="parts file (JSON) for mixture objects (default: DATASET_DIR/parts.json when present)")
     s.add_argument("--no-parts", action="store_true", help="ignore DATASET_DIR/parts.json")
     s.add_argument("--out", type=Path, default=None)
-    s.add_argument("--seed", type=int, default=0)
+    s.add_argument("--seed", type=_seed, default=0)
     s.add_argument("--plain-kmeans", action="store_true", help="plain instead of balanced 2-means")
     s.set_defaults(func=cmd_encode)
 
@@ -173,8 +192,8 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--config", default=None,
                    help="YAML file or a shipped name (cpu_small, tless_pbr); default cpu_small, or on --resume the stored one")
     s.add_argument("--out", type=Path, required=True)
-    s.add_argument("--max-steps", type=int, default=None)
-    s.add_argument("--seed", type=int, default=None)
+    s.add_argument("--max-steps", type=_steps, default=None)
+    s.add_argument("--seed", type=_seed, default=None)
     s.add_argument("--resume", action="store_true")
     s.add_argument("overrides", nargs="*", help="section.key=value")
     s.set_defaults(func=cmd_train)
@@ -193,7 +212,7 @@ def build_parser() -> argparse.ArgumentParser:
     g.add_argument("--boxes", type=Path,
                    help='with --images: {"NAME.png": [{"obj_id", "bbox": [x, y, w, h], "score"}]}')
     s.add_argument("--box-noise", type=float, default=0.0)
-    s.add_argument("--box-seed", type=int, default=None, help="seed of --box-noise's jitter (default 0)")
+    s.add_argument("--box-seed", type=_seed, default=None, help="seed of --box-noise's jitter (default 0)")
     s.add_argument("--code-dir", type=Path, default=None,
                    help="code tables for --solver epnp-ransac (default: the checkpoint's)")
     s.add_argument("--out", type=Path, required=True)
@@ -236,7 +255,7 @@ def build_parser() -> argparse.ArgumentParser:
     s = sub.add_parser("demo", help="the whole pipeline on built-in objects (symnet.demo.run_demo)")
     s.add_argument("--out", type=Path, default=Path("demo_out"))
     s.add_argument("--minutes", type=float, default=None, help="training budget (default: whole demo <= 15 min)")
-    s.add_argument("--seed", type=int, default=0)
+    s.add_argument("--seed", type=_seed, default=0)
     s.set_defaults(func=cmd_demo)
     return p
 

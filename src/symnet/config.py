@@ -406,7 +406,7 @@ _POSITIVE_KEYS = ("train.batch_size", "train.max_steps", "optim.lr", "data.dzi_p
                   "data.code_supersample", "data.mask_supersample", "optim.cpr_lr_scale", "loss.sym_disc_step",
                   "model.backbone_width", "model.decoder_channels", "model.cpr_channels", "model.cpr_fc",
                   "model.input_size")
-_NON_NEGATIVE_KEYS = ("data.dzi_scale", "data.dzi_shift", "data.num_workers", "optim.weight_decay",
+_NON_NEGATIVE_KEYS = ("train.seed", "data.dzi_scale", "data.dzi_shift", "data.num_workers", "optim.weight_decay",
                       "optim.warmup_steps", "optim.grad_clip", "train.log_every", "train.ckpt_every", "train.val_every",
                       "train.val_crops", "data.pre_render", "data.image_cache_mb", "data.aug_brightness",
                       "data.aug_contrast", "data.aug_saturation", "data.aug_gain", "data.aug_blur_sigma_min",
