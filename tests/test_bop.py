@@ -80,6 +80,39 @@ def test_ply_round_trip_and_errors(tmp_path, rng):
         bop.load_ply(tmp_path / "missing.ply")
 
 
+_TET_HEADER = ("ply\nformat ascii 1.0\nelement vertex 4\nproperty float x\nproperty float y\nproperty float z\n"
+               "element face {}\nproperty list uchar int vertex_indices\nend_header\n")
+_TET_FACES = "3 0 1 2\n3 0 1 3\n3 0 2 3\n3 1 2 3\n"
+
+
+@pytest.mark.parametrize("name, text, message", [
+    # each was read: the NaN vertex failed much later in encode ("could not densify the mesh"), the
+    # truncated file came back with 1 of its 4 faces, the vertex-only file was said to have no vertices
+    ("nan.ply", _TET_HEADER.format(4) + "0 0 0\nnan 0 0\n0 10 0\n0 0 10\n" + _TET_FACES,
+     r"nan.ply: 1 vertices have non-finite coordinates \(first: vertex 1, \[nan, 0.0, 0.0\]\)"),
+    ("inf.ply", _TET_HEADER.format(4) + "0 0 0\n10 0 0\n0 -inf 0\n0 0 10\n" + _TET_FACES,
+     r"inf.ply: 1 vertices have non-finite coordinates \(first: vertex 2,"),
+    ("cut.ply", _TET_HEADER.format(4) + "0 0 0\n10 0 0\n0 10 0\n0 0 10\n3 0 1 2\n3 0 1",
+     r"cut.ply: PLY header declares 4 vertex and 4 face rows \(8\), the file has 6: cut short\?"),
+    ("points.ply", _TET_HEADER.format(0) + "0 0 0\n10 0 0\n0 10 0\n0 0 10\n",
+     r"points.ply: PLY has 4 vertices and no faces \(expected a triangle mesh\)"),
+])
+def test_ply_bad_bodies_named(tmp_path, name, text, message):
+    (tmp_path / name).write_text(text)
+    with pytest.raises(BopFormatError, match=message):
+        bop.load_ply(tmp_path / name)
+
+
+def test_binary_ply_with_nan_vertex_named(tmp_path):
+    import trimesh
+
+    v = np.array([[0, 0, 0], [10, 0, 0], [0, 10, 0], [0, 0, np.nan]])
+    trimesh.Trimesh(v, [[0, 1, 2], [0, 1, 3], [0, 2, 3], [1, 2, 3]], process=False).export(
+        tmp_path / "b.ply", encoding="binary")
+    with pytest.raises(BopFormatError, match=r"b.ply: 1 vertices have non-finite coordinates \(first: vertex 3"):
+        bop.load_ply(tmp_path / "b.ply")
+
+
 def _trimesh_ply(path):
     import trimesh
 

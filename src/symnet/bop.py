@@ -304,6 +304,57 @@ def symmetry_type(info: dict) -> str:
     return "none"
 
 
+PlyElement = tuple[str, int, list[str], list[str]]  # name, count, scalar property names, list property names
+
+
+def _ply_header(data: bytes) -> tuple[str, list[PlyElement], int] | None:
+    """(format, elements, offset of the newline ending ``end_header``) of a PLY file's bytes;
+    None when the header has a line this reader does not know (trimesh then reads the file, or
+    says what is wrong)."""
+    end = data.find(b"end_header")
+    body = data.find(b"\n", end)
+    if not data.startswith(b"ply") or end < 0 or body < 0:
+        return None
+    fmt = ""
+    elements: list[PlyElement] = []
+    for line in data[:end].decode("ascii", "replace").splitlines()[1:]:
+        words = line.split()
+        if not words or words[0] in ("comment", "obj_info"):
+            continue
+        if words[0] == "format" and len(words) >= 2:
+            fmt = words[1]
+        elif words[0] == "element" and len(words) == 3 and words[2].isdigit():
+            elements.append((words[1], int(words[2]), [], []))
+        elif words[0] == "property" and elements and len(words) >= 3:
+            (elements[-1][3] if words[1] == "list" else elements[-1][2]).append(words[-1])
+        else:
+            return None
+    return fmt, elements, body
+
+
+def _check_ply_counts(path: Path, data: bytes) -> None:
+    """BopFormatError unless the header declares vertices and faces and, in an ASCII file, the
+    body has a row for each: trimesh reads an ASCII file cut short without a word (4 faces
+    declared, 1 read), and turns a vertex-only file into an empty mesh."""
+    header = _ply_header(data)
+    if header is None:
+        return
+    fmt, elements, body = header
+    counts = {name: n for name, n, _, _ in elements}
+    if not counts.get("vertex"):
+        raise BopFormatError(f"{path}: PLY has no vertices (expected a triangle mesh)")
+    if not counts.get("face"):
+        raise BopFormatError(f"{path}: PLY has {counts['vertex']} vertices and no faces (expected a triangle mesh)")
+    if fmt == "ascii":
+        lines = data[body + 1:].split(b"\n")
+        rows = len(lines) - lines.count(b"")  # every element is one line in ASCII PLY
+        declared = sum(n for _, n, _, _ in elements)
+        if rows < declared:
+            per = " and ".join(f"{n} {name}" for name, n, _, _ in elements)
+            raise BopFormatError(f"{path}: PLY header declares {per} rows ({declared}), the file has {rows}: "
+                                 f"cut short?")
+
+
 def _ascii_triangle_ply(path: Path) -> tuple[np.ndarray, np.ndarray, np.ndarray | None] | None:
     """The common BOP case, read with numpy: an ASCII PLY of one vertex element of scalar
     properties (x, y, z, optionally red, green, blue, others ignored) and one face element whose
@@ -314,29 +365,11 @@ def _ascii_triangle_ply(path: Path) -> tuple[np.ndarray, np.ndarray, np.ndarray 
     trimesh does, so both give the same arrays (tests/test_bop.py compares them).
     """
     data = path.read_bytes()
-    end = data.find(b"end_header")
-    if not data.startswith(b"ply") or end < 0:
+    header = _ply_header(data)
+    if header is None or header[0] != "ascii" or [e[0] for e in header[1]] != ["vertex", "face"]:
         return None
-    elements: list[tuple[str, int, list[str], list[str]]] = []  # name, count, scalar names, list names
-    for line in data[:end].decode("ascii", "replace").splitlines()[1:]:
-        words = line.split()
-        if not words or words[0] in ("comment", "obj_info"):
-            continue
-        if words[0] == "format" and words[1:2] != ["ascii"]:
-            return None
-        if words[0] == "element" and len(words) == 3 and words[2].isdigit():
-            elements.append((words[1], int(words[2]), [], []))
-        elif words[0] == "property" and elements and len(words) >= 3:
-            (elements[-1][3] if words[1] == "list" else elements[-1][2]).append(words[-1])
-        elif words[0] != "format":
-            return None  # a line this reader does not know: trimesh reads the file, or says what is wrong
-    if [e[0] for e in elements] != ["vertex", "face"]:
-        return None
-    (_, n_v, v_props, v_lists), (_, n_f, f_props, f_lists) = elements
+    _, ((_, n_v, v_props, v_lists), (_, n_f, f_props, f_lists)), body = header
     if v_lists or f_props or len(f_lists) != 1 or not {"x", "y", "z"} <= set(v_props) or n_v == 0:
-        return None
-    body = data.find(b"\n", end)
-    if body < 0:
         return None
     rows = data[body + 1:].split(b"\n", n_v)
     if len(rows) <= n_v:
@@ -372,10 +405,17 @@ def load_ply(path: str | os.PathLike) -> tuple[np.ndarray, np.ndarray, np.ndarra
     path = Path(path)
     if not path.is_file():
         raise BopFormatError(f"{path}: PLY file not found")
-    mesh = _ascii_triangle_ply(path) or _trimesh_ply(path)
+    mesh = _ascii_triangle_ply(path)
+    if mesh is None:  # the fast reader's files are complete by construction; check the others first
+        _check_ply_counts(path, path.read_bytes())
+        mesh = _trimesh_ply(path)
     vertices, faces, _ = mesh
     if faces.min() < 0 or faces.max() >= len(vertices):
         raise BopFormatError(f"{path}: face vertex indices outside 0..{len(vertices) - 1}")
+    bad = np.flatnonzero(~np.isfinite(vertices).all(axis=1))
+    if len(bad):  # a NaN vertex made encode fail much later ("could not densify the mesh")
+        raise BopFormatError(f"{path}: {len(bad)} vertices have non-finite coordinates (first: vertex {bad[0]}, "
+                             f"{vertices[bad[0]].tolist()}); expected finite x, y, z in mm")
     return mesh
 
 
