@@ -246,6 +246,37 @@ def test_results_csv_errors(tmp_path):
     assert not (tmp_path / "o.csv").exists()
 
 
+_ROW = {"scene_id": "1", "im_id": "0", "obj_id": "4", "score": "0.9", "R": "1 0 0 0 1 0 0 0 1", "t": "0 0 700",
+        "time": "0.1"}
+
+
+@pytest.mark.parametrize("column, value, message", [
+    # a scaled, a reflected and a non-orthonormal matrix were evaluated as rotations
+    ("R", "2 0 0 0 2 0 0 0 2", r"line 2: R is not a rotation: .* \(det=8, max \|R R\^T - I\| = 3\)"),
+    ("R", "-1 0 0 0 1 0 0 0 1", r"line 2: R is not a rotation: .*determinant \+1 \(det=-1,"),
+    ("R", "1 0.1 0 0 1 0 0 0 1", r"line 2: R is not a rotation"),
+    # each named no column nor value ("scene_id, im_id, obj_id must be integers and score, time numbers")
+    ("scene_id", "1.5", r"line 2: scene_id must be an integer, got '1.5'"),
+    ("obj_id", "four", r"line 2: obj_id must be an integer, got 'four'"),
+    ("score", "high", r"line 2: score must be a number, got 'high'"),
+    ("time", "", r"line 2: time must be a number, got ''"),
+])
+def test_results_csv_bad_value_named(tmp_path, column, value, message):
+    p = tmp_path / "x.csv"
+    p.write_text(bop.RESULTS_HEADER + "\n" + ",".join({**_ROW, column: value}.values()) + "\n")
+    with pytest.raises(BopFormatError, match=r"x.csv: " + message):
+        bop.load_results_csv(p)
+
+
+def test_results_csv_rotation_printed_with_few_digits_is_read(tmp_path):
+    p = tmp_path / "x.csv"
+    c, s = np.cos(0.3), np.sin(0.3)
+    R = " ".join(f"{x:.4f}" for x in (c, -s, 0, s, c, 0, 0, 0, 1))
+    p.write_text(bop.RESULTS_HEADER + "\n" + ",".join({**_ROW, "R": R}.values()) + "\n")
+    (row,) = bop.load_results_csv(p)
+    assert row.R[0, 1] == pytest.approx(-s, abs=1e-4)
+
+
 def test_detections_round_trip_and_errors(tmp_path):
     dets = [bop.Detection(1, 0, 4, np.array([10.0, 20.0, 30.0, 40.0]), 0.9, 0.05)]
     bop.save_detections(tmp_path / "d.json", dets)

@@ -193,12 +193,13 @@ def _array(path: Path, where: str, value: Any, size: int, name: str) -> np.ndarr
 # Models
 
 
-def _check_rigid(path: Path, where: str, R: np.ndarray, tol: float = 1e-4) -> None:
-    if not np.allclose(R @ R.T, np.eye(3), atol=tol) or abs(np.linalg.det(R) - 1.0) > tol:
-        raise BopFormatError(
-            f"{path}: {where}: symmetry matrix is not a rigid motion "
-            f"(rotation part must be orthonormal with determinant +1, det={np.linalg.det(R):.6g})"
-        )
+def _check_rigid(path: Path, where: str, R: np.ndarray, tol: float = 1e-4,
+                 what: str = "symmetry matrix is not a rigid motion: its rotation part") -> None:
+    """BopFormatError naming the file and entry unless ``R`` (3, 3) is a rotation within ``tol``."""
+    err = np.abs(R @ R.T - np.eye(3)).max()
+    if err > tol or abs(np.linalg.det(R) - 1.0) > tol:
+        raise BopFormatError(f"{path}: {where}: {what} must be orthonormal with determinant +1 "
+                             f"(det={np.linalg.det(R):.6g}, max |R R^T - I| = {err:.2g})")
 
 
 def load_models_info(path: str | os.PathLike) -> dict[int, dict]:
@@ -807,6 +808,21 @@ class PoseEstimate:
 
 
 RESULTS_HEADER = "scene_id,im_id,obj_id,score,R,t,time"
+_RESULTS_COLUMNS = RESULTS_HEADER.split(",")
+# |R R^T - I| and |det R - 1| a results row may have: files printed with a few digits pass, a
+# matrix that is no rotation (a scaled, reflected or transposed-wrong one) does not
+RESULTS_ROTATION_TOL = 1e-3
+
+
+def _results_field(path: Path, lineno: int, parts: list[str], i: int, kind: type) -> Any:
+    """Column ``i`` of a results row as ``kind`` (int or float); else BopFormatError naming the
+    file, line, column and value."""
+    try:
+        return kind(parts[i])
+    except ValueError:
+        what = "an integer" if kind is int else "a number"
+        raise BopFormatError(f"{path}: line {lineno}: {_RESULTS_COLUMNS[i]} must be {what}, "
+                             f"got {parts[i].strip()!r}") from None
 
 
 def _results_row(path: Path, lineno: int, line: str) -> PoseEstimate:
@@ -817,12 +833,8 @@ def _results_row(path: Path, lineno: int, line: str) -> PoseEstimate:
             f"{path}: line {lineno}: expected 7 comma-separated fields "
             f"({RESULTS_HEADER}), got {len(parts)}"
         )
-    try:
-        scene_id, im_id, obj_id = int(parts[0]), int(parts[1]), int(parts[2])
-        score = float(parts[3])
-        time_s = float(parts[6])
-    except ValueError:
-        raise BopFormatError(f"{path}: line {lineno}: scene_id, im_id, obj_id must be integers and score, time numbers") from None
+    scene_id, im_id, obj_id = (_results_field(path, lineno, parts, i, int) for i in range(3))
+    score, time_s = (_results_field(path, lineno, parts, i, float) for i in (3, 6))
     try:
         R = np.array([float(x) for x in parts[4].split()], dtype=np.float64)
         t = np.array([float(x) for x in parts[5].split()], dtype=np.float64)
@@ -836,6 +848,8 @@ def _results_row(path: Path, lineno: int, line: str) -> PoseEstimate:
         raise BopFormatError(f"{path}: line {lineno}: R and t must be finite")
     if not (np.isfinite(score) and np.isfinite(time_s)):
         raise BopFormatError(f"{path}: line {lineno}: score and time must be finite (time -1 when unknown)")
+    # a matrix that is no rotation was scored as one (its errors against the GT are meaningless)
+    _check_rigid(path, f"line {lineno}", R.reshape(3, 3), RESULTS_ROTATION_TOL, "R is not a rotation: its 9 values (row-major 3x3)")
     return PoseEstimate(scene_id, im_id, obj_id, score, R.reshape(3, 3), t, time_s)
 
 
