@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import functools
 import os
+import shutil
 
 import numpy as np
 import pytest
@@ -428,6 +429,58 @@ def test_code_table_round_trip_and_missing_field(tless_models_dir, tmp_path):
         load_code_table(tmp_path / "bad.npz")
     with pytest.raises(ValueError, match="not found"):
         load_code_table(tmp_path / "none.npz")
+
+
+@pytest.fixture
+def two_tables(tmp_path):
+    """A code folder of the built-in objects 1 and 5 (4 bits), as `symnet encode` writes it."""
+    from symnet.synth import write_builtin_models
+
+    write_builtin_models(tmp_path / "ds" / "models", [1, 5])
+    return encode_dataset(tmp_path / "ds", bits=4, out_dir=tmp_path / "codes", min_vertices=4000, verbose=False)
+
+
+def test_code_table_under_another_objects_name_is_refused(two_tables):
+    from symnet.labels import load_code_tables
+
+    # was read as object 1's table: its labels and lookups used object 5's mesh and codes
+    shutil.copy(two_tables / "obj_000005.npz", two_tables / "obj_000001.npz")
+    message = r"obj_000001.npz: holds the code table of object 5, the file name says object 1"
+    with pytest.raises(ValueError, match=message):
+        load_code_table(two_tables / "obj_000001.npz")
+    with pytest.raises(ValueError, match=message):
+        load_code_tables(two_tables)
+
+
+@pytest.mark.parametrize("name", ["obj_000001_backup.npz", "obj_old.npz", "obj_1.npz"])
+def test_code_folder_with_a_stray_table_name_is_refused(two_tables, tmp_path, name):
+    from symnet.labels import load_code_tables
+
+    # obj_000001_backup.npz was read as object 1 (the last of the two names won); obj_old.npz was
+    # "invalid literal for int() with base 10: 'old'" without a file name
+    shutil.copy(two_tables / "obj_000005.npz", two_tables / name)
+    message = rf"{name}: not a code table name \(expected obj_XXXXXX.npz"
+    with pytest.raises(ValueError, match=message):
+        load_code_tables(two_tables)
+    with pytest.raises(ValueError, match=message):
+        encode_dataset(tmp_path / "ds", bits=4, obj_ids=[5], out_dir=two_tables, min_vertices=4000, verbose=False)
+
+
+def test_broken_code_folder_files_are_named(two_tables, tmp_path):
+    from symnet.bop import BopFormatError
+
+    # each was a bare JSONDecodeError / numpy message naming no file
+    (two_tables / "obj_000001.json").write_text("{ broken")
+    with pytest.raises(BopFormatError, match=r"obj_000001.json: not valid JSON \(line 1, column 3"):
+        load_code_table(two_tables / "obj_000001.npz")
+    (two_tables / "obj_000001.json").write_text("{}")
+    (two_tables / "summary.json").write_text("{ broken")
+    with pytest.raises(BopFormatError, match=r"summary.json: not valid JSON \(line 1"):
+        encode_dataset(tmp_path / "ds", bits=4, obj_ids=[5], out_dir=two_tables, min_vertices=4000, verbose=False)
+    (two_tables / "summary.json").unlink()
+    (two_tables / "obj_000001.npz").write_bytes(b"not a zip")
+    with pytest.raises(ValueError, match=r"obj_000001.npz: not a readable npz code table"):
+        encode_dataset(tmp_path / "ds", bits=4, obj_ids=[5], out_dir=two_tables, min_vertices=4000, verbose=False)
 
 
 def test_encode_dataset_errors(tmp_path):

@@ -59,8 +59,8 @@ candidate symmetries, and the mean nearest-neighbour Hamming distance (locality)
 from __future__ import annotations
 
 import io
-import json
 import os
+import re
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -71,6 +71,7 @@ from scipy.spatial import cKDTree
 
 from symnet.bop import (
     ObjectModel,
+    _load_json,
     atomic_write,
     find_models_dir,
     load_models_info,
@@ -404,8 +405,27 @@ def save_code_table(path: str | os.PathLike, table: CodeTable) -> None:
         f.write(buf.getvalue())
 
 
+_TABLE_NAME = re.compile(r"obj_(\d{6})\.npz")
+
+
+def code_table_paths(code_dir: str | os.PathLike) -> dict[int, Path]:
+    """``{obj_id: code_dir/obj_XXXXXX.npz}`` of the tables in ``code_dir`` (none when it is not a
+    folder). Any other ``obj_*.npz`` raises ValueError naming it: ``obj_000004_backup.npz`` read
+    as object 4 would shadow (or be shadowed by) the real table, ``obj_old.npz`` has no id."""
+    code_dir = Path(code_dir)
+    out = {}
+    for p in sorted(code_dir.glob("obj_*.npz")) if code_dir.is_dir() else []:
+        m = _TABLE_NAME.fullmatch(p.name)
+        if m is None:
+            raise ValueError(f"{p}: not a code table name (expected obj_XXXXXX.npz, the object id in six "
+                             f"digits); move the file out of {code_dir}")
+        out[int(m.group(1))] = p
+    return out
+
+
 def load_code_table(path: str | os.PathLike) -> CodeTable:
-    """Read a code table npz; ValueError naming the file and the missing or bad field."""
+    """Read a code table npz; ValueError naming the file and the missing or bad field, or an
+    object id other than the file name's (a table copied under another object's name)."""
     path = Path(path)
     if not path.is_file():
         raise ValueError(f"{path}: code table not found (run `symnet encode`)")
@@ -427,8 +447,12 @@ def load_code_table(path: str | os.PathLike) -> CodeTable:
     if groups["group_kind"] is not None and groups["group_transform_offsets"] is not None and \
             len(groups["group_transform_offsets"]) != len(groups["group_kind"]) + 1:
         raise ValueError(f"{path}: field 'group_transform_offsets' needs {len(groups['group_kind']) + 1} entries")
+    name = _TABLE_NAME.fullmatch(path.name)
+    if name is not None and int(name.group(1)) != int(data["obj_id"]):
+        raise ValueError(f"{path}: holds the code table of object {int(data['obj_id'])}, the file name says "
+                         f"object {int(name.group(1))} (run `symnet encode` for it)")
     json_path = path.with_suffix(".json")
-    summary = json.loads(json_path.read_text()) if json_path.is_file() else {}
+    summary = _load_json(json_path) if json_path.is_file() else {}
     return CodeTable(
         vertices=data["vertices"].astype(np.float32), faces=data["faces"].astype(np.int64),
         codes=data["codes"].astype(np.uint32), bits=int(data["bits"]),
@@ -520,7 +544,7 @@ def encode_dataset(dataset_dir: str | os.PathLike, models_dir_name: str | None =
     out = Path(out_dir) if out_dir is not None else dataset_dir / scheme
     others = _tables_kept(out, set(models), bits, scheme)
     out.mkdir(parents=True, exist_ok=True)
-    old_summary = json.loads((out / "summary.json").read_text()) if (out / "summary.json").is_file() else {}
+    old_summary = _load_json(out / "summary.json") if (out / "summary.json").is_file() else {}
     summaries = {o: old_summary[str(o)] for o in sorted(others) if str(o) in old_summary}
     for obj_id, model in models.items():
         try:
@@ -548,12 +572,11 @@ def _tables_kept(out: Path, encoding: set[int], bits: int, scheme: str) -> set[i
     """Ids of the tables in ``out`` that an encode of the objects ``encoding`` keeps; ValueError
     when one has another number of bits or scheme (the folder would mix code lengths)."""
     kept = set()
-    for p in sorted(out.glob("obj_*.npz")) if out.is_dir() else []:
-        obj_id = int(p.stem.split("_")[1])
+    for obj_id, p in code_table_paths(out).items():
         if obj_id in encoding:
             continue
-        with np.load(p) as z:
-            old_bits, old_scheme = int(z["bits"]), str(z["scheme"])
+        old = load_code_table(p)  # a broken table is named, not a numpy / zipfile traceback
+        old_bits, old_scheme = int(old.bits), str(old.scheme)
         if (old_bits, old_scheme) != (bits, scheme):
             raise ValueError(f"{out}: holds {p.name} ({old_bits} bits, {old_scheme}), which this encode "
                              f"({bits} bits, {scheme}) of objects {sorted(encoding)} would leave beside "
@@ -562,6 +585,6 @@ def _tables_kept(out: Path, encoding: set[int], bits: int, scheme: str) -> set[i
     return kept
 
 
-__all__ = ["CodeTable", "encode_object", "encode_dataset", "dataset_parts_path", "load_code_table", "save_code_table",
+__all__ = ["CodeTable", "encode_object", "encode_dataset", "dataset_parts_path", "load_code_table", "save_code_table", "code_table_paths",
            "code_of_points", "codes_of_points", "group_fields", "hierarchical_codes", "code_bits", "hamming", "nn_hamming",
            "check_bits", "TYPE_CODES"]

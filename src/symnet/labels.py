@@ -108,12 +108,11 @@ def load_code_tables(code_dir: str | os.PathLike, obj_ids: Sequence[int] | None 
     code_dir = Path(code_dir)
     ds = dataset_dir if dataset_dir is not None else code_dir.parent
     hint = f"run `symnet encode {ds} --scheme {scheme}` first (it writes {code_dir}/obj_XXXXXX.npz)"
-    paths = sorted(code_dir.glob("obj_*.npz")) if code_dir.is_dir() else []
-    if not paths:
-        raise FileNotFoundError(f"{code_dir}: no code tables (obj_XXXXXX.npz); {hint}")
-    from symnet.encoding import load_code_table
+    from symnet.encoding import code_table_paths, load_code_table
 
-    found = {int(p.stem.split("_")[1]): p for p in paths}
+    found = code_table_paths(code_dir)
+    if not found:
+        raise FileNotFoundError(f"{code_dir}: no code tables (obj_XXXXXX.npz); {hint}")
     ids = sorted(found) if obj_ids is None else [int(i) for i in obj_ids]
     missing = [i for i in ids if i not in found]
     if missing:

@@ -111,13 +111,13 @@ def _table_path(code_dir: Path, obj_id: int) -> Path:
 
 def _code_tables(dataset_dir: Path, scheme: str, code_dir: str | Path | None,
                  obj_ids: list[int] | None) -> tuple[Path, dict]:
-    from symnet.encoding import load_code_table
+    from symnet.encoding import code_table_paths, load_code_table
 
     code_dir = Path(code_dir) if code_dir is not None else dataset_dir / scheme
     if not code_dir.is_dir():
         raise FileNotFoundError(f"{code_dir}: no code tables (run `symnet encode {dataset_dir} --scheme {scheme}` first)")
     if obj_ids is None:
-        obj_ids = sorted(int(p.stem.split("_")[1]) for p in code_dir.glob("obj_*.npz"))
+        obj_ids = sorted(code_table_paths(code_dir))
         if not obj_ids:
             raise FileNotFoundError(f"{code_dir}: no obj_XXXXXX.npz code tables")
     tables = {}
