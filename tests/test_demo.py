@@ -80,10 +80,23 @@ def test_demo_end_to_end(tmp_path):
         assert 0.0 <= scores["bop19_average_recall"] <= 1.0
 
 
+def test_demo_marker_is_written_atomically(tmp_path, monkeypatch):
+    from symnet import demo
+
+    written = []
+    real = bop.atomic_write
+    monkeypatch.setattr(bop, "atomic_write", lambda path, *a, **k: written.append(path) or real(path, *a, **k))
+    demo._prepare_out_dir(tmp_path / "demo")
+    assert written == [tmp_path / "demo" / demo.DEMO_MARKER]  # it was written in place
+    assert (tmp_path / "demo" / demo.DEMO_MARKER).read_text().startswith("written by `symnet demo`")
+
+
 def test_demo_refuses_bad_options_before_any_work(tmp_path):
     from symnet.demo import run_demo
 
-    for kwargs, message in (({"minutes": -1.0}, "minutes must be a finite number > 0"),
+    # a negative seed failed inside numpy after the output folder was made
+    for kwargs, message in (({"minutes": -1.0}, "^minutes must be a finite number > 0"),
+                            ({"seed": -1}, "^seed must be a finite number >= 0, got -1"),
                             ({"overrides": ["optim.lr=abc"]}, "optim.lr")):
         with pytest.raises(ValueError, match=message):
             run_demo(tmp_path / "demo", **kwargs)

@@ -234,6 +234,14 @@ def test_workers_write_the_same_bytes(tmp_path):
         synth.make_dataset(tmp_path / "bad", workers=0, **kw)
 
 
+def test_negative_seed_refused_before_anything_is_written(tmp_path):
+    # it failed inside numpy ("expected non-negative integer") after the models, parts and camera were
+    # written, and the half-made folder then refused the next run
+    with pytest.raises(ValueError, match="seed must be >= 0, got -1"):
+        synth.make_dataset(tmp_path / "neg", n_train=1, n_test=1, width=48, height=36, seed=-1)
+    assert not (tmp_path / "neg").exists()
+
+
 def test_no_jobs_no_renderer(tmp_path, monkeypatch):
     """A split without images builds no renderer (no GL context) and writes nothing."""
     def no_writer(*args):

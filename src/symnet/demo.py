@@ -292,7 +292,8 @@ def _prepare_out_dir(out_dir: Path) -> None:
             if (out_dir / sub).is_dir():
                 shutil.rmtree(out_dir / sub)
     out_dir.mkdir(parents=True, exist_ok=True)
-    (out_dir / DEMO_MARKER).write_text("written by `symnet demo`; its outputs here are replaced on the next run\n")
+    with bop.atomic_write(out_dir / DEMO_MARKER) as f:
+        f.write("written by `symnet demo`; its outputs here are replaced on the next run\n")
 
 
 
@@ -309,7 +310,7 @@ def run_demo(out_dir: str | Path = "demo_out", minutes: float | None = None, see
     dataset; ``config``/``overrides`` the training (``section.key=value``);
     ``encode_min_vertices`` the mesh densification of ``symnet encode`` (default: its own).
     """
-    from symnet.config import check_positive, load_config
+    from symnet.config import check_non_negative, check_positive, load_config
     from symnet.data import build_train_data, build_val_crops
     from symnet.encoding import dataset_parts_path, encode_dataset
     from symnet.eval import evaluate
@@ -319,8 +320,9 @@ def run_demo(out_dir: str | Path = "demo_out", minutes: float | None = None, see
     from symnet.viz import viz_code, viz_overlay
 
     # bad options fail here, not after minutes of synthesis
-    check_positive("minutes", minutes, "symnet demo", allow_none=True)
-    check_positive("total_minutes", total_minutes, "symnet demo")
+    check_positive("minutes", minutes, allow_none=True)
+    check_positive("total_minutes", total_minutes)
+    check_non_negative("seed", seed)
     load_config(config, overrides or [])
     t0 = time.perf_counter()
     out_dir = Path(out_dir)

@@ -593,6 +593,8 @@ def make_dataset(out_dir: str | os.PathLike, models_dir: str | os.PathLike | Non
         raise ValueError(f"image counts must be >= 0, got n_train={n_train}, n_test={n_test}")
     if width < 16 or height < 16:
         raise ValueError(f"image size must be at least 16x16, got {width}x{height}")
+    if seed < 0:  # numpy takes no negative seed: it failed after the models were written
+        raise ValueError(f"seed must be >= 0, got {seed}")
     if obj_ids is not None and len(obj_ids) == 0:
         raise ValueError("obj_ids: give at least one object id")
     root = Path(out_dir)
