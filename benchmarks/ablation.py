@@ -332,9 +332,10 @@ def main(argv: list[str] | None = None) -> int:
                "results": {n: {s: ([{k: v for k, v in r.items() if k != "recalls"} for r in sc] if multi else
                                    {k: v for k, v in sc.items() if k != "recalls"}) for s, sc in d.items()}
                            for n, d in res["results"].items()}}
-    tmp = out / "ablation.json.tmp"
-    tmp.write_text(json.dumps(summary, indent=2, default=str) + "\n")
-    tmp.replace(out / "ablation.json")
+    from symnet.bop import atomic_write
+
+    with atomic_write(out / "ablation.json") as f:
+        f.write(json.dumps(summary, indent=2, default=str) + "\n")
     print("timings: " + ", ".join(f"{k} {v:.1f}" for k, v in res["timings"].items()))
     print(f"budget {budget_name}: {budget.steps} steps, data seed {a.seed}, training seeds {seeds or [a.seed]}, "
           f"objects {obj_ids}")
@@ -355,9 +356,10 @@ def report(out: Path) -> int:
         text = "\n\n".join([format_object_table(results), format_comparisons(results), format_seed_table(results)])
     else:
         text = format_table(results)
-    tmp = out / "ablation.md.tmp"
-    tmp.write_text(text + "\n")
-    tmp.replace(out / "ablation.md")
+    from symnet.bop import atomic_write
+
+    with atomic_write(out / "ablation.md") as f:
+        f.write(text + "\n")
     print(text)
     return 0
 

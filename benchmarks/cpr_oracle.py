@@ -146,10 +146,10 @@ def main(argv: list[str] | None = None) -> int:
             rows.append({"step": step, "loss": float(loss.detach()), **f})
             print(f"{step} {float(loss.detach()):.3f} " + " ".join(f"{f[c]:.3f}" for c in cols), flush=True)
     print(f"# train {time.perf_counter() - t1:.0f} s")
-    tmp = a.out / "oracle.csv.tmp"
-    with open(tmp, "w") as fh:
+    from symnet.bop import atomic_write
+
+    with atomic_write(a.out / "oracle.csv") as fh:
         fh.write(",".join(rows[0]) + "\n" + "".join(",".join(f"{v}" for v in r.values()) + "\n" for r in rows))
-    tmp.replace(a.out / "oracle.csv")
     return 0
 
 
