@@ -233,6 +233,13 @@ def test_predict_bad_inputs(tiny_run, tmp_path):
                       progress=False)
     (row,) = bop.load_results_csv(out)
     assert row.obj_id == e.obj_id and row.score == pytest.approx(0.7) and row.time_s > 0.25
+    # a box off the image named no file, and its index counted that image's detections only
+    outside = tmp_path / "outside.json"
+    bop.save_detections(outside, [bop.Detection(e.scene_id, e.im_id, e.obj_id, np.array([5000.0, 10, 30, 30]))])
+    with pytest.raises(ValueError, match=rf"outside.json: detection 0 of scene {e.scene_id} image {e.im_id} "
+                                         rf"\(obj {e.obj_id}\): bbox .* lies outside the"):
+        predict(tiny_run.ckpt, tiny_run.data, split=split, detections=outside, out=tmp_path / "o.csv", progress=False)
+    assert not (tmp_path / "o.csv").exists()
 
 
 def test_gt_box_detections_follow_targets_and_jitter(bop_fixture_dir):
@@ -486,3 +493,8 @@ def test_predict_refuses_box_noise_it_would_not_use_and_an_output_folder(tmp_pat
         predict("ck.pt", tmp_path, detections="d.json", box_noise=0.5)
     with pytest.raises(bop.BopFormatError, match="is a folder"):
         predict("ck.pt", tmp_path, gt_boxes=True, out=tmp_path)
+    # cpr reads no code table: the folder was ignored without a word
+    for kwargs in ({"code_dir": tmp_path}, {"members": True}):
+        with pytest.raises(ValueError, match=r"code_dir \(--code-dir\) and members are for solver 'epnp-ransac'; "
+                                             r"solver 'cpr' uses no code tables"):
+            predict("ck.pt", tmp_path, gt_boxes=True, **kwargs)

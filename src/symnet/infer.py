@@ -415,9 +415,11 @@ class Predictor:
             poses.append((R, t) if ok else None)
         return poses
 
-    def predict_image(self, image: np.ndarray, K: np.ndarray, detections: list[bop.Detection]) -> ImagePrediction:
-        """:meth:`predict` with the number of EPnP failures and the pose time."""
-        _check_image_input(image, K, detections)
+    def predict_image(self, image: np.ndarray, K: np.ndarray, detections: list[bop.Detection],
+                      source: str | None = None) -> ImagePrediction:
+        """:meth:`predict` with the number of EPnP failures and the pose time; ``source`` (the
+        detections' file) names a bad box's origin."""
+        _check_image_input(image, K, detections, source)
         unknown = sorted({d.obj_id for d in detections if d.obj_id not in self._obj_index})
         if unknown:
             raise ValueError(f"{self.source}: the checkpoint does not know objects {unknown} "
@@ -458,7 +460,7 @@ class Predictor:
 
 
 def _run(predictor: Predictor, items, n_images: int, out: str | Path, progress: bool,
-         stats: dict | None) -> Path:
+         stats: dict | None, source: str) -> Path:
     """Predict every ``(detections, image loader, K)`` of ``items`` and write the CSV ``out``."""
     from tqdm import tqdm
 
@@ -468,7 +470,7 @@ def _run(predictor: Predictor, items, n_images: int, out: str | Path, progress: 
     bar = tqdm(items, total=n_images, unit="img", desc=f"predict ({predictor.solver})",
                disable=not progress, mininterval=1.0, file=sys.stderr)
     for im_dets, load_image, K in bar:
-        res = predictor.predict_image(load_image(), K, im_dets)
+        res = predictor.predict_image(load_image(), K, im_dets, source)
         estimates += res.estimates
         n_failed += res.epnp_failures
         pose_s_total += res.pose_s
@@ -485,10 +487,15 @@ def _run(predictor: Predictor, items, n_images: int, out: str | Path, progress: 
     return out
 
 
-def _check_args(solver: str, batch: int, n_sources: int, what: str) -> None:
+def _check_args(solver: str, batch: int, n_sources: int, what: str, code_dir: str | Path | None,
+                members: bool) -> None:
     _check_solver(solver, batch)
     if n_sources != 1:
         raise ValueError(f"give exactly one of {what}")
+    if solver != "epnp-ransac" and (code_dir is not None or members):
+        # cpr reads no code table: a --code-dir given with it was ignored without a word
+        raise ValueError(f"code_dir (--code-dir) and members are for solver 'epnp-ransac'; solver {solver!r} "
+                         f"uses no code tables")
 
 
 def predict(checkpoint: str | Path, dataset_dir: str | Path, split: str | None = None,
@@ -509,7 +516,7 @@ def predict(checkpoint: str | Path, dataset_dir: str | Path, split: str | None =
     ``crops``, ``epnp_failures`` (crops given no pose), ``pose_s`` (summed pose time).
     """
     _check_args(solver, batch, int(detections is not None) + int(bool(gt_boxes)),
-                "detections=FILE or gt_boxes=True")
+                "detections=FILE or gt_boxes=True", code_dir, members)
     if not (np.isfinite(box_noise) and box_noise >= 0):
         raise ValueError(f"box_noise must be a finite fraction >= 0, got {box_noise}")
     if box_noise > 0 and not gt_boxes:
@@ -540,7 +547,7 @@ def predict(checkpoint: str | Path, dataset_dir: str | Path, split: str | None =
     predictor.load_lookups([d.obj_id for d in dets])
     items = ((im_dets, lambda k=key: bop.load_image(ds.rgb_path(split, *k)), cams[key])
              for key, im_dets in groups.items())
-    return _run(predictor, items, len(groups), out, progress, stats)
+    return _run(predictor, items, len(groups), out, progress, stats, source)
 
 
 # --------------------------------------------------------------------------------------
@@ -550,10 +557,11 @@ def predict(checkpoint: str | Path, dataset_dir: str | Path, split: str | None =
 IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg", ".bmp", ".tif", ".tiff")
 
 
-def _check_image_input(image: np.ndarray, K: np.ndarray, detections: list[bop.Detection]) -> None:
+def _check_image_input(image: np.ndarray, K: np.ndarray, detections: list[bop.Detection],
+                       source: str | None = None) -> None:
     """ValueError unless image is (H, W, 3) uint8, K a pinhole (3, 3) (:func:`symnet.bop.check_camera_K`)
     whose principal point lies inside the image, and every detection's box [x, y, w, h] (px) finite, of
-    positive size, overlapping the image, its score finite."""
+    positive size, overlapping the image, its score finite (a bad one named with ``source``, its file)."""
     if not (isinstance(image, np.ndarray) and image.dtype == np.uint8 and image.ndim == 3 and image.shape[2] == 3):
         got = f"{image.dtype} {image.shape}" if isinstance(image, np.ndarray) else type(image).__name__
         raise ValueError(f"image: expected an (H, W, 3) uint8 RGB array (symnet.bop.load_image), got {got}")
@@ -570,7 +578,9 @@ def _check_image_input(image: np.ndarray, K: np.ndarray, detections: list[bop.De
                          "expected the intrinsics of this image's resolution")
     for i, d in enumerate(detections):
         x, y, bw, bh = (float(v) for v in d.bbox_xywh)
-        where = f"detection {i} (scene {d.scene_id}, image {d.im_id}, obj {d.obj_id})"
+        # i counts this image's detections, not the file's: say so, and name the file
+        where = (f"{source + ': ' if source else ''}detection {i} of scene {d.scene_id} image {d.im_id} "
+                 f"(obj {d.obj_id})")
         if not (np.isfinite([x, y, bw, bh]).all() and bw > 0 and bh > 0):
             raise ValueError(f"{where}: bbox [x, y, w, h] must be finite with w, h > 0, got {[x, y, bw, bh]}")
         if x >= w or y >= h or x + bw <= 0 or y + bh <= 0:
@@ -648,7 +658,7 @@ def predict_images(checkpoint: str | Path, images_dir: str | Path, camera: str |
     tables for ``epnp-ransac`` when the checkpoint's are elsewhere. Other arguments as in :func:`predict`.
     """
     _check_args(solver, batch, int(detections is not None) + int(boxes is not None),
-                "detections=FILE or boxes=FILE")
+                "detections=FILE or boxes=FILE", code_dir, members)
     bop.check_output_file(out)
     images = list_images(images_dir)
     K = load_camera(camera)
@@ -666,7 +676,7 @@ def predict_images(checkpoint: str | Path, images_dir: str | Path, camera: str |
                                           code_dir=code_dir)
     groups = _group_detections(predictor.known_detections(dets, source))
     items = ((im_dets, lambda k=key: bop.load_image(images[k[1]]), K) for key, im_dets in groups.items())
-    return _run(predictor, items, len(groups), out, progress, stats)
+    return _run(predictor, items, len(groups), out, progress, stats, source)
 
 
 __all__ = ["predict", "predict_images", "Predictor", "ImagePrediction", "gt_box_detections", "load_camera",
