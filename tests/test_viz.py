@@ -103,6 +103,9 @@ def test_counts_out_of_range_are_refused(tmp_path):
 
     with pytest.raises(ValueError, match="n_crops must be >= 0"):
         viz_code(tmp_path, tmp_path / "pictures", n_crops=-1)
+    with pytest.raises(ValueError, match=r"split 'nope' is where the training crops come from, and n_crops \(--crops\) is 0"):
+        viz_code(tmp_path, tmp_path / "pictures", split="nope", n_crops=0)
+    assert not (tmp_path / "pictures").exists()
     with pytest.raises(ValueError, match="max_images must be >= 1, got 0"):
         viz_overlay(tmp_path / "r.csv", tmp_path, max_images=0)
     with pytest.raises(ValueError, match="workers must be >= 1, got 0"):

@@ -144,6 +144,9 @@ def viz_code(dataset_dir: str | Path, out_dir: str | Path, obj_ids: list[int] | 
 
     if n_crops < 0 or n_views < 1:
         raise ValueError(f"n_crops must be >= 0 and n_views >= 1, got {n_crops} and {n_views}")
+    if split is not None and n_crops == 0:  # the split was ignored (not even checked) without a word
+        raise ValueError(f"split {split!r} is where the training crops come from, and n_crops (--crops) is 0: "
+                         f"give n_crops > 0 with it, or no split")
     dataset_dir = Path(dataset_dir)
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
