@@ -20,6 +20,9 @@ from symnet.cli import parse_args
     (["train", "ds", "--out", "run", "--max-steps", "0"], "--max-steps", "a number of steps (an integer >= 1)"),
     (["train", "ds", "--out", "run", "--max-steps", "-5"], "--max-steps", "a number of steps (an integer >= 1)"),
     (["train", "ds", "--out", "run", "--max-steps", "1.5"], "--max-steps", "a number of steps (an integer >= 1)"),
+    # an empty id list selected no object: encode wrote an empty summary.json, viz no picture
+    (["encode", "ds", "--objects", ""], "--objects", "comma-separated object ids (at least one)"),
+    (["viz", "code", "ds", "--out", "v", "--objects", ","], "--objects", "comma-separated object ids (at least one)"),
 ])
 def test_out_of_range_option_is_an_argparse_error_naming_it(argv, option, expected, capsys):
     with pytest.raises(SystemExit) as e:

@@ -488,6 +488,9 @@ def test_encode_dataset_errors(tmp_path):
         encode_dataset(tmp_path)
     with pytest.raises(ValueError, match="from 1 to 20"):
         encode_dataset(tmp_path, bits=0)
+    with pytest.raises(ValueError, match=r"obj_ids: give at least one object id"):
+        encode_dataset(tmp_path, obj_ids=[], out_dir=tmp_path / "codes")
+    assert not (tmp_path / "codes").exists()
 
 
 # --------------------------------------------------------------------------------------

@@ -105,6 +105,8 @@ def test_counts_out_of_range_are_refused(tmp_path):
         viz_code(tmp_path, tmp_path / "pictures", n_crops=-1)
     with pytest.raises(ValueError, match=r"split 'nope' is where the training crops come from, and n_crops \(--crops\) is 0"):
         viz_code(tmp_path, tmp_path / "pictures", split="nope", n_crops=0)
+    with pytest.raises(ValueError, match=r"obj_ids: give at least one object id"):
+        viz_code(tmp_path, tmp_path / "pictures", obj_ids=[])
     assert not (tmp_path / "pictures").exists()
     with pytest.raises(ValueError, match="max_images must be >= 1, got 0"):
         viz_overlay(tmp_path / "r.csv", tmp_path, max_images=0)

@@ -18,9 +18,12 @@ def _ids(text: str | None) -> list[int] | None:
     if text is None:
         return None
     try:
-        return [int(x) for x in text.replace(" ", "").split(",") if x]
+        ids = [int(x) for x in text.replace(" ", "").split(",") if x]
     except ValueError:
         raise argparse.ArgumentTypeError(f"expected comma-separated object ids, got {text!r}") from None
+    if not ids:  # an empty list selected no object: encode and viz wrote nothing and said it was done
+        raise argparse.ArgumentTypeError(f"expected comma-separated object ids (at least one), got {text!r}")
+    return ids
 
 
 def _int_at_least(low: int, what: str):

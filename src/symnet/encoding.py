@@ -534,6 +534,8 @@ def encode_dataset(dataset_dir: str | os.PathLike, models_dir_name: str | None =
     bits = check_bits(bits)
     if scheme not in SCHEMES:
         raise ValueError(f"scheme must be one of {SCHEMES}, got {scheme!r}")
+    if obj_ids is not None and len(obj_ids) == 0:  # it wrote an empty summary.json and no table
+        raise ValueError("obj_ids: give at least one object id (None: every object of models_info.json)")
     dataset_dir = Path(dataset_dir)
     models_dir = find_models_dir(dataset_dir, models_dir_name)
     parts = load_parts(parts_path) if parts_path is not None else {}

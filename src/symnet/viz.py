@@ -113,6 +113,8 @@ def _code_tables(dataset_dir: Path, scheme: str, code_dir: str | Path | None,
                  obj_ids: list[int] | None) -> tuple[Path, dict]:
     from symnet.encoding import code_table_paths, load_code_table
 
+    if obj_ids is not None and len(obj_ids) == 0:  # viz_code drew nothing and said the pictures were written
+        raise ValueError("obj_ids: give at least one object id (None: every table of the code folder)")
     code_dir = Path(code_dir) if code_dir is not None else dataset_dir / scheme
     if not code_dir.is_dir():
         raise FileNotFoundError(f"{code_dir}: no code tables (run `symnet encode {dataset_dir} --scheme {scheme}` first)")
@@ -149,8 +151,8 @@ def viz_code(dataset_dir: str | Path, out_dir: str | Path, obj_ids: list[int] | 
                          f"give n_crops > 0 with it, or no split")
     dataset_dir = Path(dataset_dir)
     out_dir = Path(out_dir)
-    out_dir.mkdir(parents=True, exist_ok=True)
     code_dir, tables = _code_tables(dataset_dir, scheme, code_dir, obj_ids)
+    out_dir.mkdir(parents=True, exist_ok=True)  # after the tables: a bad code folder leaves no empty one
     renderer = Renderer(view_size, view_size)
     for o, tab in tables.items():
         renderer.add_model(o, tab.vertices, tab.faces)
