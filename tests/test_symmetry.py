@@ -291,6 +291,29 @@ def test_parts_file_not_json(tmp_path):
         load_parts(p)
 
 
+_KNOB = '{"regions": [{"name": "knob", "box": {"min": [19.5, -6.5, 7.5], "max": [40.5, 6.5, 24.5]}, "assign": "none"}]}'
+
+
+@pytest.mark.parametrize("text, message", [
+    # each was read: the first entry of object 4 was lost, the region's first name too, and the
+    # string "40.5" and true were taken for numbers
+    ('{"4": {"regions": []}, "4": ' + _KNOB + '}', r"p.json: key '4' given twice in one JSON object"),
+    (_KNOB.replace('"name": "knob"', '"name": "knob", "name": "other"').join(['{"4": ', '}']),
+     r"p.json: key 'name' given twice"),
+    (_KNOB.replace("40.5", '"40.5"').join(['{"4": ', '}']),
+     r"p.json: object 4: region 0 \('knob'\): box: max must be 3 numbers, got \['40.5', 6.5, 24.5\]"),
+    ('{"4": {"symmetries": {"continuous": [{"axis": [0, 0, true], "offset": [0, 0, 0]}]}}}',
+     r"p.json: object 4: symmetries.continuous\[0\]: axis must be 3 numbers"),
+    ('{"4": {"symmetries": {"discrete": [[1, 0, 0, 0, 0, 1, 0, 0, 0, 0, 1, 0, 0, 0, 0, "1"]]}}}',
+     r"p.json: object 4: symmetries.discrete\[0\]: expected 16 finite numbers"),
+])
+def test_parts_file_repeated_keys_and_non_numbers_refused(tmp_path, text, message):
+    p = tmp_path / "p.json"
+    p.write_text(text)
+    with pytest.raises(ValueError, match=message):
+        load_parts(p)
+
+
 # --------------------------------------------------------------------------------------
 # ZebraPoseSAT: closest symmetric pose
 

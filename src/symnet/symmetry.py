@@ -81,7 +81,6 @@ closest to a canonical rotation in Frobenius norm (Pitteri et al. 2019).
 
 from __future__ import annotations
 
-import json
 import math
 import os
 from dataclasses import dataclass, field
@@ -91,6 +90,7 @@ from typing import Any
 import numpy as np
 from scipy.spatial import cKDTree
 
+from symnet.bop import _is_number, _load_json
 from symnet.geometry import rotation_about_axis, transform_points
 
 SYM_NONE, SYM_CONTINUOUS, SYM_DISCRETE, SYM_NFOLD = 0, 1, 2, 3
@@ -204,8 +204,19 @@ class Candidate:
         return d
 
 
+def _all_numbers(value: Any) -> bool:
+    """Whether every element of ``value`` is a number: strings and booleans are refused, not
+    converted (numpy reads "40.5" and true as numbers), as in the BOP readers."""
+    try:
+        return all(_is_number(x) for x in np.asarray(value, dtype=object).reshape(-1))
+    except (TypeError, ValueError):
+        return False
+
+
 def _vec3(value: Any, where: str, name: str) -> np.ndarray:
     try:
+        if not _all_numbers(value):
+            raise TypeError
         a = np.asarray(value, dtype=np.float64).reshape(-1)
     except (TypeError, ValueError):
         raise ValueError(f"{where}: {name} must be 3 numbers, got {value!r}") from None
@@ -356,11 +367,8 @@ def load_parts(path: str | os.PathLike) -> dict[int, dict]:
     path = Path(path)
     if not path.is_file():
         raise ValueError(f"{path}: parts file not found")
-    try:
-        raw = json.loads(path.read_text())
-    except json.JSONDecodeError as e:
-        raise ValueError(f"{path}: not valid JSON (line {e.lineno}: {e.msg})") from None
-    return validate_parts(raw, str(path))
+    # the BOP reader: a key given twice is refused (json keeps the last: an object's first entry was lost)
+    return validate_parts(_load_json(path), str(path))
 
 
 def validate_parts(raw: Any, source: str = "parts") -> dict[int, dict]:
@@ -405,7 +413,7 @@ def _validate_symmetries(syms: Any, w: str) -> None:
             raise ValueError(f"{w}: symmetries.nfold[{i}]: 'n' must be an integer >= 2, got {n!r}")
     for i, m in enumerate(syms.get("discrete", [])):
         try:
-            a = np.asarray(m, dtype=np.float64).reshape(-1) if isinstance(m, list) else np.zeros(0)
+            a = np.asarray(m, dtype=np.float64).reshape(-1) if isinstance(m, list) and _all_numbers(m) else np.zeros(0)
         except (TypeError, ValueError):
             a = np.zeros(0)
         if a.size != 16 or not np.isfinite(a).all():
