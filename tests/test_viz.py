@@ -76,6 +76,18 @@ def test_viz_overlay_bad_csv(bop_fixture_dir, tmp_path):
         viz_overlay(bad, bop_fixture_dir / "tless", split="test_primesense", out_dir=tmp_path / "o")
 
 
+def test_viz_overlay_checks_every_image_before_the_first_picture(bop_fixture_dir, tmp_path):
+    from symnet.viz import viz_overlay
+
+    # a row for a scene the split lacks, after a good one: the good image's picture was written, then the error
+    rows = (bop_fixture_dir / "results" / "noisy_tless-test.csv").read_text().splitlines()[:2]
+    bad = tmp_path / "bad.csv"
+    bad.write_text("\n".join(rows + ["77," + rows[1].split(",", 1)[1]]) + "\n")
+    with pytest.raises(bop.BopFormatError, match=r"bad.csv: estimates for scene 77, which split 'test_primesense'"):
+        viz_overlay(bad, bop_fixture_dir / "tless", split="test_primesense", out_dir=tmp_path / "o")
+    assert not (tmp_path / "o").exists()
+
+
 def test_viz_code_writes_model_and_crop_pictures(bop_fixture_dir, tmp_path):
     """Code tables of two T-LESS fixture models (continuous and discrete symmetry, coarse mesh
     for speed) -> model views and per-bit crop maps from the fixture's split."""

@@ -1049,6 +1049,27 @@ class BopDataset:
         """:func:`image_size` of one image of this dataset."""
         return image_size(self, split, scene_id, im_id)
 
+    def image_cameras(self, split: str, keys: Sequence[tuple[int, int]], source: str,
+                      what: str) -> dict[tuple[int, int], np.ndarray]:
+        """K (3, 3) of every (scene, image) of ``keys``; a scene, image or image file the split
+        lacks raises naming ``source`` (the file whose ``what``, e.g. detections, asked for it).
+        Called before any work, so that a bad row stops a run before it writes anything."""
+        cams: dict[int, dict] = {}
+        out = {}
+        for scene_id, im_id in keys:
+            if scene_id not in cams:
+                path = self.scene_camera_path(split, scene_id)
+                if not path.is_file():
+                    raise BopFormatError(f"{source}: {what} for scene {scene_id}, which split {split!r} of "
+                                         f"{self.root} does not have (no {path})")
+                cams[scene_id] = load_scene_camera(path)
+            if im_id not in cams[scene_id]:
+                raise BopFormatError(f"{source}: {what} for scene {scene_id} image {im_id}, which split "
+                                     f"{split!r} of {self.root} does not have (not in scene_camera.json)")
+            self.rgb_path(split, scene_id, im_id)  # raises naming the missing image file
+            out[(scene_id, im_id)] = cams[scene_id][im_id]["cam_K"]
+        return out
+
 
 def image_size(ds: BopDataset, split: str, scene_id: int, im_id: int) -> tuple[int, int]:
     """(width, height) px of an image of a split, read from the file header only: its depth

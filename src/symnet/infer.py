@@ -102,28 +102,6 @@ def _group_detections(dets: list[bop.Detection]) -> dict[tuple[int, int], list[b
     return dict(sorted(groups.items()))
 
 
-def _image_cameras(ds: bop.BopDataset, split: str, keys: list[tuple[int, int]],
-                   source: str) -> dict[tuple[int, int], np.ndarray]:
-    """K (3, 3) of every (scene, image); a missing scene or image raises naming it."""
-    cams: dict[int, dict] = {}
-    out = {}
-    for scene_id, im_id in keys:
-        if scene_id not in cams:
-            path = ds.scene_camera_path(split, scene_id)
-            if not path.is_file():
-                raise bop.BopFormatError(
-                    f"{source}: detections for scene {scene_id}, which split {split!r} of {ds.root} "
-                    f"does not have (no {path})")
-            cams[scene_id] = bop.load_scene_camera(path)
-        if im_id not in cams[scene_id]:
-            raise bop.BopFormatError(
-                f"{source}: detections for scene {scene_id} image {im_id}, which split {split!r} "
-                f"of {ds.root} does not have (not in scene_camera.json)")
-        ds.rgb_path(split, scene_id, im_id)  # raises naming the missing image file
-        out[(scene_id, im_id)] = cams[scene_id][im_id]["cam_K"]
-    return out
-
-
 # --------------------------------------------------------------------------------------
 # Code maps -> correspondences -> EPnP
 
@@ -543,7 +521,7 @@ def predict(checkpoint: str | Path, dataset_dir: str | Path, split: str | None =
                                           code_dir=code_dir, dataset_dir=dataset_dir)
     dets = predictor.known_detections(dets, source)
     groups = _group_detections(dets)
-    cams = _image_cameras(ds, split, list(groups), source)
+    cams = ds.image_cameras(split, list(groups), source, "detections")
     predictor.load_lookups([d.obj_id for d in dets])
     items = ((im_dets, lambda k=key: bop.load_image(ds.rgb_path(split, *k)), cams[key])
              for key, im_dets in groups.items())

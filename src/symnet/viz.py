@@ -340,19 +340,16 @@ def viz_overlay(results_csv: str | Path, dataset_dir: str | Path, split: str | N
     unknown = sorted({e.obj_id for e in ests} - set(models))
     if unknown:
         raise ValueError(f"{results_csv}: estimates for objects {unknown} that {ds.models_dir(models_dir_name)} does not have")
+    picked = sorted(by_image)[:max_images]
+    # every picked image checked before the first picture: a bad row left some pictures and an error
+    cams = ds.image_cameras(split, picked, str(results_csv), "estimates")
     out_dir.mkdir(parents=True, exist_ok=True)
     renderer = Renderer(64, 64)
     for o in sorted({e.obj_id for e in ests}):
         renderer.add_model(o, models[o].vertices, models[o].faces)
     plt = _plt()
-    for scene_id, im_id in sorted(by_image)[:max_images]:
-        cam_path = ds.scene_camera_path(split, scene_id)
-        if not cam_path.is_file():
-            raise bop.BopFormatError(f"{results_csv}: scene {scene_id} is not in split {split!r} of {dataset_dir}")
-        cams = bop.load_scene_camera(cam_path)
-        if im_id not in cams:
-            raise bop.BopFormatError(f"{results_csv}: scene {scene_id} image {im_id} is not in split {split!r} of {dataset_dir}")
-        K = cams[im_id]["cam_K"]
+    for scene_id, im_id in picked:
+        K = cams[(scene_id, im_id)]
         image = bop.load_image(ds.rgb_path(split, scene_id, im_id))
         gt_path = ds.scene_gt_path(split, scene_id)
         gts = bop.load_scene_gt(gt_path).get(im_id, []) if gt_path.is_file() else []
