@@ -270,6 +270,20 @@ def test_bop_models_folder(tless_models_dir, tmp_path):
         synth.make_dataset(out, models_dir=tless_models_dir, obj_ids=[1], n_train=1, n_test=0)
 
 
+def test_bad_model_of_a_models_folder_refused_before_anything_is_written(tmp_path):
+    # a NaN vertex failed on the copy (naming the copy, not the source) after models_info.json,
+    # the PLY and camera.json of the new dataset were written
+    src = tmp_path / "src"
+    synth.write_builtin_models(src, [1, 5])
+    text = (src / "obj_000005.ply").read_text().splitlines()
+    row = text.index("end_header") + 1
+    text[row] = "nan " + text[row].split(" ", 1)[1]
+    (src / "obj_000005.ply").write_text("\n".join(text) + "\n")
+    with pytest.raises(bop.BopFormatError, match=r"src/obj_000005.ply: 1 vertices have non-finite coordinates"):
+        synth.make_dataset(tmp_path / "ds", models_dir=src, obj_ids=[1, 5], n_train=1, n_test=0, width=W, height=H)
+    assert not (tmp_path / "ds").exists()
+
+
 def test_cli(tmp_path, capsys):
     out = tmp_path / "cli"
     rc = main(["synth", str(out), "--objects", "1,5", "--train-images", "1", "--test-images", "1",

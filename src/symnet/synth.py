@@ -280,8 +280,8 @@ def copy_bop_models(src_dir: str | os.PathLike, dst_dir: str | os.PathLike,
     for i in ids:  # every check before the first copy: an error leaves nothing behind
         if i not in info:
             raise ValueError(f"{src_dir / 'models_info.json'}: unknown obj_id {i} (have {sorted(info)})")
-        if not (src_dir / f"obj_{i:06d}.ply").is_file():
-            raise bop.BopFormatError(f"{src_dir / f'obj_{i:06d}.ply'}: PLY file not found")
+        # read, not only found: a bad mesh failed on the copy, naming it, after the dataset was begun
+        bop.load_ply(src_dir / f"obj_{i:06d}.ply")
     for i in ids:
         src = src_dir / f"obj_{i:06d}.ply"
         bop.atomic_write_bytes(dst_dir / src.name, src.read_bytes())
