@@ -277,6 +277,27 @@ def test_results_csv_rotation_printed_with_few_digits_is_read(tmp_path):
     assert row.R[0, 1] == pytest.approx(-s, abs=1e-4)
 
 
+def test_results_csv_skipped_rows_in_line_order_with_the_first_bad_rotation_raised(tmp_path):
+    """The rotation check runs over all rows at once: without ``skipped`` the first bad line is named; with it,
+    the non-rotations join the malformed rows in line order and only the good rows are returned."""
+    p = tmp_path / "x.csv"
+    rows = [_ROW, {**_ROW, "R": "2 0 0 0 2 0 0 0 2"}, {**_ROW, "t": "0 0"}, _ROW, {**_ROW, "R": "-1 0 0 0 1 0 0 0 1"}]
+    p.write_text(bop.RESULTS_HEADER + "\n" + "".join(",".join(r.values()) + "\n" for r in rows))
+    with pytest.raises(BopFormatError, match="line 4: t must have 3 values"):
+        bop.load_results_csv(p)  # the row-format errors are raised while reading, before the rotation check
+    del rows[2]
+    p.write_text(bop.RESULTS_HEADER + "\n" + "".join(",".join(r.values()) + "\n" for r in rows))
+    with pytest.raises(BopFormatError, match=r"x.csv: line 3: R is not a rotation"):
+        bop.load_results_csv(p)
+    rows.insert(2, {**_ROW, "t": "0 0"})
+    p.write_text(bop.RESULTS_HEADER + "\n" + "".join(",".join(r.values()) + "\n" for r in rows))
+    skipped: list = [(99, "from an earlier file")]
+    kept = bop.load_results_csv(p, skipped=skipped)
+    assert len(kept) == 2 and all(np.array_equal(e.R, np.eye(3)) for e in kept)
+    assert [n for n, _ in skipped] == [99, 3, 4, 6]
+    assert "R is not a rotation" in skipped[1][1] and "t must have 3 values" in skipped[2][1]
+
+
 def test_detections_round_trip_and_errors(tmp_path):
     dets = [bop.Detection(1, 0, 4, np.array([10.0, 20.0, 30.0, 40.0]), 0.9, 0.05)]
     bop.save_detections(tmp_path / "d.json", dets)

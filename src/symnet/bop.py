@@ -848,8 +848,6 @@ def _results_row(path: Path, lineno: int, line: str) -> PoseEstimate:
         raise BopFormatError(f"{path}: line {lineno}: R and t must be finite")
     if not (np.isfinite(score) and np.isfinite(time_s)):
         raise BopFormatError(f"{path}: line {lineno}: score and time must be finite (time -1 when unknown)")
-    # a matrix that is no rotation was scored as one (its errors against the GT are meaningless)
-    _check_rigid(path, f"line {lineno}", R.reshape(3, 3), RESULTS_ROTATION_TOL, "R is not a rotation: its 9 values (row-major 3x3)")
     return PoseEstimate(scene_id, im_id, obj_id, score, R.reshape(3, 3), t, time_s)
 
 
@@ -863,7 +861,7 @@ def load_results_csv(path: str | os.PathLike,
     path = Path(path)
     if not path.is_file():
         raise BopFormatError(f"{path}: results file not found")
-    out = []
+    out, linenos, first_skipped = [], [], len(skipped or [])
     with open(path, newline="") as f:
         for lineno, line in enumerate(f, start=1):
             line = line.strip()
@@ -877,11 +875,41 @@ def load_results_csv(path: str | os.PathLike,
                 continue
             try:
                 out.append(_results_row(path, lineno, line))
+                linenos.append(lineno)
             except BopFormatError as e:
                 if skipped is None:
                     raise
                 skipped.append((lineno, str(e)))
+    out = _rotation_rows(path, out, linenos, skipped)
+    if skipped is not None:
+        skipped[first_skipped:] = sorted(skipped[first_skipped:])
     return out
+
+
+def _rotation_rows(path: Path, rows: list[PoseEstimate], linenos: list[int],
+                   skipped: list[tuple[int, str]] | None) -> list[PoseEstimate]:
+    """The rows whose R is a rotation within RESULTS_ROTATION_TOL; another raises naming its line
+    (or, with ``skipped``, is appended to it). A matrix that is no rotation was scored as one,
+    its errors against the GT meaningless. Checked at once: row by row it doubled the reading
+    time of a 50k-row file."""
+    if not rows:
+        return rows
+    R = np.stack([r.R for r in rows])
+    bad = ((np.abs(R @ R.transpose(0, 2, 1) - np.eye(3)).max(axis=(1, 2)) > RESULTS_ROTATION_TOL)
+           | (np.abs(np.linalg.det(R) - 1.0) > RESULTS_ROTATION_TOL))
+    if not bad.any():
+        return rows
+    keep = ~bad
+    for i in np.flatnonzero(bad):
+        try:
+            _check_rigid(path, f"line {linenos[i]}", R[i], RESULTS_ROTATION_TOL,
+                         "R is not a rotation: its 9 values (row-major 3x3)")
+            keep[i] = True  # at the tolerance's edge the one-matrix product rounds the other way
+        except BopFormatError as e:
+            if skipped is None:
+                raise
+            skipped.append((linenos[i], str(e)))
+    return [r for r, k in zip(rows, keep) if k]
 
 
 def save_results_csv(path: str | os.PathLike, estimates: Sequence[PoseEstimate]) -> None:
