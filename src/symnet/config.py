@@ -173,8 +173,9 @@ class LossConfig(_Section):
     # the depth term's weight beside the two centre terms inside the translation loss (GDR-Net weighs
     # its centre and z losses apart); with depth_loss relative, ~1.6 gives the built-in scenes' depth
     # term the mean weight SITE's unit gives it (t_z s / f / 64 mm averages 1.64 over the demo's crops).
-    # Issue-9 runs DW2 (2 with site, cpu_small, 3,000 steps, two seeds, fresh sets 4242 / 777): depth better on
-    # all four (-0.016 d), ADD(-S) +0.016, but rotation +3.3 deg and CPR AR -0.002: a trade, not confirmed, 1 stays
+    # Issue-9 runs DW2 (2 with site, cpu_small, 3,000 steps, four seeds, fresh sets 4242 / 777): depth -0.014 d
+    # and ADD(-S) +0.024 (7 of 8 cells each), but rotation +3.1 deg and CPR AR -0.002; in the timed seed-0 demo
+    # CPR AR -0.020 / -0.014 / -0.022 and rotation +2.8 / +7.7 deg: a trade that the demo loses, 1 stays
     depth_weight: float = 1.0
     pm_weight: float = 1.0  # symmetry-aware point matching (ADD-S style)
     pm_points: int = 512
