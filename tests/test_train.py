@@ -823,3 +823,16 @@ def test_cpr_lr_scale_gives_cpr_its_own_learning_rate_through_the_schedule():
         sched.step()
     assert groups[1]["lr"] == pytest.approx(3.0 * groups[0]["lr"]) and groups[0]["lr"] < 2e-3
     assert len(_optimizer(replace(cfg, optim={"cpr_lr_scale": 1.0}), model).param_groups) == 1
+
+
+@pytest.mark.parametrize("kwargs, message", [
+    # set after the config's check: max_steps 0 and seed -1 went through, 2.5 was cut to 2
+    ({"max_steps": 0}, r"train: train.max_steps must be a finite number > 0, got 0"),
+    ({"seed": -1}, r"train: train.seed must be a finite number >= 0, got -1"),
+    ({"max_steps": 2.5}, r"train: max_steps must be an integer, got 2.5"),
+    ({"seed": True}, r"train: seed must be an integer, got True"),
+])
+def test_train_checks_its_seed_and_max_steps_before_any_work(tmp_path, kwargs, message):
+    with pytest.raises(ValueError, match=message):
+        train(tmp_path / "no_dataset", out_dir=tmp_path / "run", **kwargs)
+    assert not (tmp_path / "run").exists()

@@ -887,6 +887,22 @@ def find_resume_checkpoint(ckpt_dir: str | os.PathLike) -> tuple[Path, dict[str,
     return None
 
 
+def _with_run_args(cfg: Config, seed: int | None, max_steps: int | None, where: str) -> Config:
+    """``cfg`` with train()'s ``seed`` and ``max_steps`` (None: kept), checked like the config's own
+    keys: they are set after its check, so ``max_steps=0`` or ``seed=-1`` went through unchecked
+    and ``max_steps=2.5`` was cut to 2."""
+    for key, value in (("seed", seed), ("max_steps", max_steps)):
+        if value is None:
+            continue
+        if isinstance(value, bool) or not isinstance(value, (int, np.integer)):
+            raise ValueError(f"{where}: {key} must be an integer, got {value!r}")
+        setattr(cfg.train, key, int(value))
+    from symnet.config import validate_config
+
+    validate_config(cfg, where)
+    return cfg
+
+
 def _resolve_config(config: str | os.PathLike | Config | None, overrides: list[str] | None) -> Config:
     if isinstance(config, Config):
         if overrides:
@@ -1134,12 +1150,8 @@ def resume_request(stored: Config, config: str | os.PathLike | Config | None, ov
     ``train.max_steps`` override asks for another: a config file's ``max_steps`` is only a cap
     and must not stretch the resumed schedule."""
     base = config_from_dict(stored.to_dict(), source=where) if config is None else config  # a copy
-    requested = _resolve_config(base, overrides)
-    if seed is not None:
-        requested.train.seed = int(seed)
-    if max_steps is not None:
-        requested.train.max_steps = int(max_steps)
-    elif stored.train.schedule_span == "minutes" and not any(
+    requested = _with_run_args(_resolve_config(base, overrides), seed, max_steps, "train")
+    if max_steps is None and stored.train.schedule_span == "minutes" and not any(
             o.split("=", 1)[0].strip() == "train.max_steps" for o in overrides or []):
         requested.train.max_steps = stored.train.max_steps
     return requested
@@ -1170,11 +1182,8 @@ def train(dataset_dir: str | os.PathLike, config: str | os.PathLike | Config | N
         if not resume and (out / "checkpoints").is_dir() and any((out / "checkpoints").glob("*.pt")):
             raise ValueError(f"{out}: the run folder already has checkpoints; pass --resume to continue it "
                              f"or choose another --out")
-        cfg = _resolve_config("cpu_small" if config is None else config, overrides)
-        if seed is not None:
-            cfg.train.seed = int(seed)
-        if max_steps is not None:
-            cfg.train.max_steps = int(max_steps)
+        cfg = _with_run_args(_resolve_config("cpu_small" if config is None else config, overrides), seed,
+                             max_steps, "train")
     main = int(os.environ.get("RANK", "0")) == 0
     data = build_train_data(dataset_dir, cfg, progress=main)
     val = None
