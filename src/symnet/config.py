@@ -164,6 +164,8 @@ class LossConfig(_Section):
     # 4242 / 777): bit 3 -0.002 and bits 1-2 +0.001 / +0.005 on average, CPR AR +0.003: within the noise, off
     bit_weighting: bool = False
     bit_weight_sigma: float = 3.0  # sigma of the weights exp(sigma * min(H, 0.5 - H)); ZebraPose's code uses 3
+    # Issue-9 runs RW2 (2, cpu_small, 3,000 steps, two seeds, fresh sets 4242 / 777): CPR AR +0.001, the rotation
+    # worse (+3.1 deg on average), bit 1 worse on all four: not a winner, 1 stays
     rot_weight: float = 1.0
     trans_weight: float = 1.0
     # the depth term of the SITE loss. site: the paper, |dz| in SITE's unit (z = t_z * s / f), which weighs
@@ -175,7 +177,8 @@ class LossConfig(_Section):
     # term the mean weight SITE's unit gives it (t_z s / f / 64 mm averages 1.64 over the demo's crops).
     # Issue-9 runs DW2 (2 with site, cpu_small, 3,000 steps, four seeds, fresh sets 4242 / 777): depth -0.014 d
     # and ADD(-S) +0.024 (7 of 8 cells each), but rotation +3.1 deg and CPR AR -0.002; in the timed seed-0 demo
-    # CPR AR -0.020 / -0.014 / -0.022 and rotation +2.8 / +7.7 deg: a trade that the demo loses, 1 stays
+    # CPR AR -0.020 / -0.014 / -0.022 and rotation +2.8 / +7.7 deg: a trade that the demo loses, 1 stays.
+    # DW05 (0.5, two seeds): depth worse on all four (+0.037 d), ADD(-S) -0.025, CPR AR -0.003: not a winner
     depth_weight: float = 1.0
     pm_weight: float = 1.0  # symmetry-aware point matching (ADD-S style)
     pm_points: int = 512
