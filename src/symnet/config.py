@@ -157,6 +157,8 @@ class LossConfig(_Section):
     # +0.006 to +0.014, the most occluded crops' depth better, all crops' median depth worse, CPR AR -0.003 to
     # +0.008 on average: not a winner, 1 stays
     hidden_amodal_weight: float = 1.0
+    # Issue-9 runs CW2 (2, cpu_small, 3,000 steps, four seeds, fresh sets 4242 / 777): CPR AR +0.018 on seeds 0-1,
+    # -0.041 on seed 2, +0.025 on seed 3 (+0.005 over the eight cells): within the seed noise, 1 stays
     code_weight: float = 1.0
     code_loss: Literal["l1", "bce", "ce"] = "l1"  # l1: the paper; ce: cross-entropy over the cells (model.code_cells)
     code_mask: Literal["amodal", "visible", "predicted"] = "amodal"
