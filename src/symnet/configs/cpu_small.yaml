@@ -10,6 +10,8 @@
 # validation figure at equal samples (two training seeds, two test sets).
 model:
   backbone: resnet18
+  # layer4 kept (runs L4, 3,000 steps, two seeds, fresh sets 4242 / 777): bits better on 11 of 12 cells by
+  # 0.002-0.012, CPR AR +0.002, ADD(-S) -0.002, at 1.28x a step: not a winner
   backbone_layers: 3
   # half of torchvision's widths (32-64-128 channels): 1.8x the steps in the same time on 2 cores.
   # Issue-9 runs W32 (10 minutes, three seeds, three fresh test sets): rotation median -3.4 / -8.5 /
