@@ -31,7 +31,8 @@ model:
   input_size: 128
   output_size: 32
   # 128 at this input (runs DC128i, 3,000 steps, two seeds, fresh sets 4242 / 777): bits 1-3 better on all twelve
-  # cells (-0.006 to -0.014), CPR AR +0.013, but 1.44x a step; at equal time the demo split is even. 64 stays on CPU
+  # cells (-0.006 to -0.014), CPR AR +0.013, but 1.44x a step; in the timed demo (seed 0, 63% of the steps) CPR AR
+  # +0.006 / -0.044 / -0.020 (demo split, 4242, 777). 64 stays on CPU
   decoder_channels: 64
   # issue-9 runs T4 (10 minutes, two seeds, two fresh test sets): bits 1-3 -0.008 / -0.021 / -0.002
   # and -0.040 / -0.015 / -0.012 against d = 8, whose bits 4-8 stay at 0.44-0.49 at this budget
