@@ -57,6 +57,7 @@ from symnet.config import (
     check_probability,
     config_from_dict,
     load_config,
+    validate_config,
 )
 from symnet.model import SymNet, build_model
 from symnet.model.losses import build_loss
@@ -897,8 +898,6 @@ def _with_run_args(cfg: Config, seed: int | None, max_steps: int | None, where: 
         if isinstance(value, bool) or not isinstance(value, (int, np.integer)):
             raise ValueError(f"{where}: {key} must be an integer, got {value!r}")
         setattr(cfg.train, key, int(value))
-    from symnet.config import validate_config
-
     validate_config(cfg, where)
     return cfg
 
@@ -909,8 +908,6 @@ def _resolve_config(config: str | os.PathLike | Config | None, overrides: list[s
             from symnet.config import apply_overrides
 
             return apply_overrides(config, overrides)
-        from symnet.config import validate_config
-
         validate_config(config, "config")  # a Config built in Python gets the same checks as a file
         return config
     return load_config(config, overrides)
